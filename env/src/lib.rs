@@ -7,7 +7,11 @@
 //! [`expert`] labels any state; [`observation`] encodes a state in each observation space.
 //! The rules are those of `docs/ENV_SPEC.md`.
 
+pub mod dataset;
 pub mod episode;
+pub mod export;
+pub mod observation;
+pub mod render;
 pub mod expert;
 pub mod instruction;
 pub mod rng;
@@ -21,3 +25,5 @@ pub use instruction::{Instruction, Property};
 pub use rules::Action;
 pub use spaces::{ActionSpace, Combination, InstructionSpace, ObservationSpace, parse_spec};
 pub use state::{Color, Direction, Item, Object, Place, Pos, Shape, State};
+pub use observation::{Observation, Observer};
+pub use render::{Renderer, View};

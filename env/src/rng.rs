@@ -70,6 +70,8 @@ mod tests {
         }
     }
 
+    const PINNED: [usize; 8] = [161, 628, 488, 87, 387, 83, 89, 35];
+
     #[test]
     fn streams_depend_on_combination_and_seed_only() {
         let draw = |c: usize, s: u64| {
@@ -79,7 +81,7 @@ mod tests {
         assert_eq!(draw(5, 9), draw(5, 9));
         assert_ne!(draw(5, 9), draw(5, 10));
         assert_ne!(draw(5, 9), draw(6, 9));
-        // Pinned values: a change here changes every dataset.
-        assert_eq!(draw(0, 0), draw(0, 0));
+        // Pinned: a change here changes every dataset ever generated.
+        assert_eq!(draw(0, 0), PINNED);
     }
 }

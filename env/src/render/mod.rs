@@ -1,0 +1,217 @@
+//! The TopView and SideView images, drawn with tiny-skia.
+//!
+//! Every figure that can appear (each object kind on each cell, the agent on each cell in each
+//! facing) is drawn once, when a [`Renderer`] is made, into a small premultiplied sprite; a
+//! frame is the background plus the state's sprites composited in the view's order. That
+//! keeps a frame to a few microseconds, cheap enough to render on the fly in training.
+
+mod legible;
+mod side_view;
+mod top_view;
+
+pub use legible::{observation_picture, Picture};
+
+use thiserror::Error;
+use tiny_skia::Pixmap;
+
+use crate::state::{CELLS, Direction, Object, Pos, State};
+
+/// Which image space.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum View {
+    Top,
+    Side,
+}
+
+/// Smallest and largest image side the renderer accepts.
+pub const MIN_SIZE: usize = 28;
+pub const MAX_SIZE: usize = 1024;
+
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+pub enum RenderError {
+    #[error("image size {0} is out of range; use a side of {MIN_SIZE} to {MAX_SIZE} pixels")]
+    BadSize(usize),
+}
+
+/// A view's drawing rules: the background, and one figure at a time on a transparent canvas.
+trait Painter {
+    fn background(&self, pm: &mut Pixmap);
+    fn object(&self, pm: &mut Pixmap, at: Pos, object: Object);
+    fn agent(&self, pm: &mut Pixmap, at: Pos, dir: Direction);
+}
+
+/// A figure cropped to its bounding box, premultiplied RGBA.
+struct Sprite {
+    x0: usize,
+    y0: usize,
+    w: usize,
+    rgba: Vec<[u8; 4]>,
+}
+
+impl Sprite {
+    fn from_pixmap(pm: &Pixmap) -> Sprite {
+        let (w, h) = (pm.width() as usize, pm.height() as usize);
+        let px = pm.pixels();
+        let (mut x0, mut y0, mut x1, mut y1) = (w, h, 0, 0);
+        for y in 0..h {
+            for x in 0..w {
+                if px[y * w + x].alpha() > 0 {
+                    (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x + 1), y1.max(y + 1));
+                }
+            }
+        }
+        if x0 >= x1 {
+            return Sprite { x0: 0, y0: 0, w: 0, rgba: Vec::new() };
+        }
+        let mut rgba = Vec::with_capacity((x1 - x0) * (y1 - y0));
+        for y in y0..y1 {
+            for p in &px[y * w + x0..y * w + x1] {
+                rgba.push([p.red(), p.green(), p.blue(), p.alpha()]);
+            }
+        }
+        Sprite { x0, y0, w: x1 - x0, rgba }
+    }
+
+    /// Source-over onto a CHW RGB frame.
+    fn composite(&self, frame: &mut [u8], size: usize) {
+        if self.w == 0 {
+            return;
+        }
+        let plane = size * size;
+        for (row, line) in self.rgba.chunks_exact(self.w).enumerate() {
+            let base = (self.y0 + row) * size + self.x0;
+            for (k, &[r, g, b, a]) in line.iter().enumerate() {
+                if a == 0 {
+                    continue;
+                }
+                let i = base + k;
+                let keep = 255 - a as u32;
+                for (c, src) in [r, g, b].into_iter().enumerate() {
+                    let dst = &mut frame[c * plane + i];
+                    *dst = (src as u32 + (*dst as u32 * keep + 127) / 255).min(255) as u8;
+                }
+            }
+        }
+    }
+}
+
+/// All sprites of one view at one size.
+struct Sheet {
+    background: Vec<u8>,
+    /// By `cell * 16 + shape * 4 + color`.
+    objects: Vec<Sprite>,
+    /// By `cell * 4 + dir`.
+    agents: Vec<Sprite>,
+}
+
+impl Sheet {
+    fn build(painter: &dyn Painter, size: usize) -> Sheet {
+        let mut pm = Pixmap::new(size as u32, size as u32).expect("size checked");
+        painter.background(&mut pm);
+        let mut background = vec![0u8; 3 * size * size];
+        for (i, p) in pm.pixels().iter().enumerate() {
+            background[i] = p.red();
+            background[size * size + i] = p.green();
+            background[2 * size * size + i] = p.blue();
+        }
+        let mut draw = |f: &dyn Fn(&mut Pixmap)| {
+            pm.fill(tiny_skia::Color::TRANSPARENT);
+            f(&mut pm);
+            Sprite::from_pixmap(&pm)
+        };
+        let mut objects = Vec::with_capacity(CELLS * 16);
+        let mut agents = Vec::with_capacity(CELLS * 4);
+        for at in Pos::all() {
+            for shape in crate::state::Shape::ALL {
+                for color in crate::state::Color::ALL {
+                    objects.push(draw(&|pm| painter.object(pm, at, Object::new(shape, color))));
+                }
+            }
+            for dir in Direction::ALL {
+                agents.push(draw(&|pm| painter.agent(pm, at, dir)));
+            }
+        }
+        Sheet { background, objects, agents }
+    }
+
+    fn object(&self, at: Pos, o: Object) -> &Sprite {
+        &self.objects[at.cell() * 16 + o.shape.index() * 4 + o.color.index()]
+    }
+
+    fn agent(&self, at: Pos, dir: Direction) -> &Sprite {
+        &self.agents[at.cell() * 4 + dir.index()]
+    }
+}
+
+/// Renders TopView and SideView frames of one size.
+pub struct Renderer {
+    size: usize,
+    top: Sheet,
+    side: Sheet,
+}
+
+impl Renderer {
+    pub fn new(size: usize) -> Result<Renderer, RenderError> {
+        if !(MIN_SIZE..=MAX_SIZE).contains(&size) {
+            return Err(RenderError::BadSize(size));
+        }
+        Ok(Renderer {
+            size,
+            top: Sheet::build(&top_view::TopView::new(size), size),
+            side: Sheet::build(&side_view::SideView::new(size), size),
+        })
+    }
+
+    /// Side of the square frame in pixels.
+    pub fn size(&self) -> usize {
+        self.size
+    }
+
+    /// Writes the frame as RGB u8 `[3, size, size]` (channels, rows, columns).
+    pub fn render(&self, view: View, s: &State, out: &mut [u8]) {
+        let size = self.size;
+        assert_eq!(out.len(), 3 * size * size, "frame buffer of a {size}×{size} RGB image");
+        match view {
+            View::Top => {
+                out.copy_from_slice(&self.top.background);
+                // The agent first: an object on its cell is drawn over it and stays visible.
+                self.top.agent(s.agent, s.dir).composite(out, size);
+                for (o, p) in s.floor_objects() {
+                    self.top.object(p, o).composite(out, size);
+                }
+            }
+            View::Side => {
+                out.copy_from_slice(&self.side.background);
+                // Back (north) to front; on a shared cell the agent stands in front of the object.
+                let mut agent_pending = true;
+                for (o, p) in s.floor_objects_row_major() {
+                    if agent_pending && p.cell() > s.agent.cell() {
+                        self.side.agent(s.agent, s.dir).composite(out, size);
+                        agent_pending = false;
+                    }
+                    self.side.object(p, o).composite(out, size);
+                }
+                if agent_pending {
+                    self.side.agent(s.agent, s.dir).composite(out, size);
+                }
+            }
+        }
+    }
+
+    /// The frame as an interleaved RGBA PNG.
+    pub fn png(&self, view: View, s: &State) -> Vec<u8> {
+        let mut chw = vec![0u8; 3 * self.size * self.size];
+        self.render(view, s, &mut chw);
+        chw_to_png(&chw, self.size, self.size)
+    }
+}
+
+/// Encodes an RGB `[3, h, w]` image as PNG.
+pub fn chw_to_png(chw: &[u8], width: usize, height: usize) -> Vec<u8> {
+    let mut pm = Pixmap::new(width as u32, height as u32).expect("positive size");
+    let plane = width * height;
+    for (i, px) in pm.pixels_mut().iter_mut().enumerate() {
+        *px = tiny_skia::PremultipliedColorU8::from_rgba(chw[i], chw[plane + i], chw[2 * plane + i], 255).expect("opaque");
+    }
+    pm.encode_png().expect("PNG encoding of an in-memory pixmap")
+}
