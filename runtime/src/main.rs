@@ -1,1 +1,40 @@
-fn main() {}
+//! `coin`: the command-line tool. Thin by design: every subcommand parses its arguments and
+//! calls into the libraries, which do the work and can be tested alone.
+
+mod cli;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "coin", version, about = "COIN: compositional interfaces for compositional generalization")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Expert datasets: generate, export, summarise.
+    #[command(subcommand)]
+    Data(cli::data::DataCommand),
+    /// Look at the world: render an observation, play an episode.
+    #[command(subcommand)]
+    Env(cli::env::EnvCommand),
+    /// The main job: the world, its expert and its datasets, end to end.
+    Demo(cli::demo::DemoArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Data(c) => cli::data::run(c),
+        Command::Env(c) => cli::env::run(c),
+        Command::Demo(a) => cli::demo::run(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => cli::report(&e),
+    }
+}

@@ -109,7 +109,7 @@ const GRID_LABELS: [&str; GRID_CHANNELS] =
     ["agent", "box", "ball", "snake", "key", "red", "green", "yellow", "blue", "N", "E", "S", "W"];
 
 fn inventory_table(pic: &mut Picture, x: usize, y: usize, inv: &Inventory, cell: usize) {
-    pic.text(x, y, "inventory (bottom to top): shape BOSK, color rgyb; mask", 1);
+    pic.text(x, y, "inventory [4, 8], mask [4]", 1);
     table(pic, x, y + 12, &inv.rows, INVENTORY_ROWS, INVENTORY_WIDTH, cell);
     table(pic, x + (INVENTORY_WIDTH + 1) * cell, y + 12, &inv.mask, INVENTORY_ROWS, 1, cell);
 }

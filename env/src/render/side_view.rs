@@ -17,11 +17,11 @@ const ARROW: [u8; 3] = [210, 210, 210];
 const VISOR: [u8; 3] = [250, 250, 250];
 
 /// Camera height and distance south of the grid's south edge, in cells.
-const CAMERA_HEIGHT: f32 = 6.0;
-const CAMERA_BACK: f32 = 4.0;
-const OBJECT_WIDTH: f32 = 0.62;
+const CAMERA_HEIGHT: f32 = 7.0;
+const CAMERA_BACK: f32 = 2.5;
+const OBJECT_WIDTH: f32 = 0.7;
 const OBJECT_HEIGHT: f32 = 0.85;
-const AGENT_WIDTH: f32 = 0.5;
+const AGENT_WIDTH: f32 = 0.55;
 const AGENT_HEIGHT: f32 = 0.6;
 
 pub(super) struct SideView {
@@ -77,12 +77,12 @@ impl SideView {
         (self.scale * u + self.offset.0, self.scale * v + self.offset.1)
     }
 
-    /// An upright figure standing at `(x, z)`: its base centre, width and height in pixels.
+    /// An upright figure standing at `(x, z)`, facing the camera (a billboard, so it keeps its
+    /// height however steeply the camera looks down): its base centre, width and height in pixels.
     fn figure(&self, x: f32, z: f32, width: f32, height: f32) -> (f32, f32, f32, f32) {
         let (bx, by) = self.screen(x, 0.0, z);
-        let (_, ty) = self.screen(x, height, z);
         let (_, _, depth) = self.unit3(x, 0.0, z);
-        (bx, by, self.scale * width / depth, by - ty)
+        (bx, by, self.scale * width / depth, self.scale * height / depth)
     }
 
     fn quad(&self, pm: &mut Pixmap, corners: [(f32, f32, f32); 4], color: [u8; 3]) {

@@ -86,15 +86,17 @@ impl Painter for TopView {
             }
             Shape::Key => {
                 // A round bow on the left, a shaft to the right, one bit hanging down.
-                let bow = PathBuilder::from_circle(0.34 * c, 0.42 * c, 0.13 * c).expect("bow");
+                let bow = PathBuilder::from_circle(0.34 * c, 0.4 * c, 0.16 * c).expect("bow");
                 pm.fill_path(&bow, &color, FillRule::Winding, t, None);
                 let mut pb = PathBuilder::new();
-                pb.move_to(0.4 * c, 0.42 * c);
-                pb.line_to(0.78 * c, 0.42 * c);
-                pb.move_to(0.7 * c, 0.42 * c);
-                pb.line_to(0.7 * c, 0.64 * c);
+                pb.move_to(0.44 * c, 0.4 * c);
+                pb.line_to(0.82 * c, 0.4 * c);
+                pb.move_to(0.74 * c, 0.4 * c);
+                pb.line_to(0.74 * c, 0.68 * c);
+                pb.move_to(0.6 * c, 0.4 * c);
+                pb.line_to(0.6 * c, 0.6 * c);
                 let path = pb.finish().expect("shaft");
-                pm.stroke_path(&path, &color, &Stroke { width: 0.1 * c, ..Stroke::default() }, t, None);
+                pm.stroke_path(&path, &color, &Stroke { width: 0.12 * c, ..Stroke::default() }, t, None);
             }
         }
     }

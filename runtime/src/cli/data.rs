@@ -1,0 +1,169 @@
+//! `coin data gen | export | stats`.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::Subcommand;
+use coin_env::dataset::{self, Dataset, DatasetSpec};
+use coin_env::export::EpisodeJson;
+use coin_env::{ActionSpace, InstructionSpace, Split};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+
+use super::{Combos, UsageError, combos_arg};
+
+#[derive(Subcommand)]
+pub enum DataCommand {
+    /// Generate a dataset of expert episodes into a folder (resumes an interrupted run).
+    Gen {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// `all`, or a comma list of OBS:ACT:INSTR with * wildcards.
+        #[arg(long, value_parser = combos_arg)]
+        combos: Combos,
+        /// Episodes per combination.
+        #[arg(long)]
+        episodes: u64,
+        #[arg(long, default_value = "train")]
+        split: Split,
+        /// Worker threads (default: all cores).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+    },
+    /// Write the episodes that `gen` makes for the same arguments as JSON Lines to stdout.
+    Export {
+        #[arg(long, value_parser = combos_arg)]
+        combos: Combos,
+        #[arg(long)]
+        episodes: u64,
+        #[arg(long, default_value = "train")]
+        split: Split,
+    },
+    /// Print a dataset's counts and expert plan lengths per instruction × action space.
+    Stats {
+        /// Dataset folder.
+        dir: PathBuf,
+    },
+}
+
+pub fn run(command: DataCommand) -> anyhow::Result<()> {
+    match command {
+        DataCommand::Gen { out, combos, episodes, split, threads } => generate(out, combos, episodes, split, threads),
+        DataCommand::Export { combos, episodes, split } => export(combos, episodes, split),
+        DataCommand::Stats { dir } => stats(dir),
+    }
+}
+
+fn check_episodes(episodes: u64) -> anyhow::Result<()> {
+    if episodes == 0 {
+        return Err(UsageError("--episodes 0 asks for nothing; give at least 1".into()).into());
+    }
+    if episodes > coin_env::rng::EVAL_SEED_BASE {
+        return Err(UsageError(format!("--episodes {episodes} is past the training seed range of 2^32")).into());
+    }
+    Ok(())
+}
+
+pub fn generate(out: PathBuf, combos: Combos, episodes: u64, split: Split, threads: usize) -> anyhow::Result<()> {
+    check_episodes(episodes)?;
+    let spec = DatasetSpec { combos: combos.0, episodes, split };
+    let total = spec.combos.len() as u64 * episodes;
+    let bar = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} episodes ({per_sec}, eta {eta})")
+            .expect("a valid template"),
+    );
+    let stop = super::stop_on_ctrl_c();
+    let started = Instant::now();
+    let report = dataset::generate(&out, &spec, threads, &|n| bar.inc(n), &stop);
+    bar.finish_and_clear();
+    let report = report.with_context(|| format!("generating {} into {}", coin_env::spaces::format_spec(&spec.combos), out.display()))?;
+    eprintln!(
+        "{}: {} combinations ({} written, {} already complete), {} {} episodes in {:.1} s",
+        out.display(),
+        report.written + report.kept,
+        report.written,
+        report.kept,
+        report.episodes,
+        split,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn export(combos: Combos, episodes: u64, split: Split) -> anyhow::Result<()> {
+    check_episodes(episodes)?;
+    let stdout = std::io::stdout();
+    let mut out = std::io::BufWriter::new(stdout.lock());
+    for combo in combos.0 {
+        let lines: Vec<String> = (0..episodes)
+            .into_par_iter()
+            .map(|i| serde_json::to_string(&EpisodeJson::of(&dataset::expert_episode(combo, split, i))).expect("JSON"))
+            .collect();
+        for line in lines {
+            if let Err(e) = writeln!(out, "{line}") {
+                // A closed pipe (`| head`) is the reader's choice, not an error.
+                if e.kind() == std::io::ErrorKind::BrokenPipe {
+                    return Ok(());
+                }
+                return Err(e).context("writing to standard output");
+            }
+        }
+    }
+    match out.flush() {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e).context("writing to standard output"),
+        _ => Ok(()),
+    }
+}
+
+#[derive(Default)]
+struct Lengths {
+    episodes: u64,
+    steps: u64,
+    max: u64,
+    bound: u64,
+}
+
+fn stats(dir: PathBuf) -> anyhow::Result<()> {
+    let data = Dataset::open(&dir)?;
+    let m = &data.manifest;
+    println!(
+        "{}: {} {} episodes, {} per combination, {} combinations, seeds {}..{}, format {} (spec {})",
+        dir.display(),
+        m.total_episodes,
+        m.split,
+        m.episodes_per_combination,
+        m.combinations.len(),
+        m.seed_range[0],
+        m.seed_range[1],
+        m.format_version,
+        m.spec_version
+    );
+    let mut by: BTreeMap<(InstructionSpace, ActionSpace), Lengths> = BTreeMap::new();
+    for combo in data.combos() {
+        let cell = by.entry((combo.instruction, combo.action)).or_default();
+        for r in data.episodes(combo)? {
+            let n = r.actions.len() as u64;
+            cell.episodes += 1;
+            cell.steps += n;
+            cell.max = cell.max.max(n);
+            cell.bound += r.bound as u64;
+        }
+    }
+    println!();
+    println!("{:<18} {:<19} {:>8} {:>10} {:>5} {:>14}", "instruction", "action", "episodes", "mean len", "max", "optimum");
+    for ((ins, act), l) in &by {
+        let mean = l.steps as f64 / l.episodes as f64;
+        let bound = l.bound as f64 / l.episodes as f64;
+        let opt = match ins {
+            InstructionSpace::SortByProperty => format!("{bound:.2}"),
+            InstructionSpace::PickupN | InstructionSpace::PickupInOrder => "in its class".to_string(),
+            _ => "optimal".to_string(),
+        };
+        println!("{:<18} {:<19} {:>8} {:>10.2} {:>5} {:>14}", ins.name(), act.name(), l.episodes, mean, l.max, opt);
+    }
+    Ok(())
+}
