@@ -1,1 +1,25 @@
-fn main() {}
+//! `coin-bench`: benchmarks that print machine-readable results and, where a peer exists, our
+//! ratio to it measured in the same run.
+
+mod env;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "coin-bench", about = "COIN benchmarks")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The world: steps/s per observation space, expert episodes/s, frames/s; MiniGrid beside it.
+    Env(env::EnvArgs),
+}
+
+fn main() -> anyhow::Result<()> {
+    match Cli::parse().command {
+        Command::Env(a) => env::run(a),
+    }
+}

@@ -11,6 +11,8 @@
 //! arrangement stays among the fewest-move ones), so following the planner step by step takes
 //! no longer than its first plan.
 
+use std::collections::HashSet;
+
 use arrayvec::ArrayVec;
 
 use crate::instruction::{Instruction, Property};
@@ -21,7 +23,7 @@ use super::nav::{Nav, NavState, nav_of, nav_state};
 use super::search::Plan;
 
 /// One object's move: from its cell (`None` if held) to `to`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 struct Move {
     item: usize,
     from: Option<Pos>,
@@ -50,9 +52,21 @@ fn blocks() -> impl Iterator<Item = [Pos; 4]> {
     (0..6u8).flat_map(|by| (0..6u8).map(move |bx| [Pos::new(bx, by), Pos::new(bx + 1, by), Pos::new(bx, by + 1), Pos::new(bx + 1, by + 1)]))
 }
 
-/// Ways to finish one group: the moves that put it in some block, only to cells free now.
-fn group_options(s: &State, group: &[usize]) -> Vec<Moves> {
+/// Fewest moves that could finish one group: the members outside its best-filled block (a
+/// held member is never in place); a lone object only has to leave the inventory.
+fn fewest_moves(s: &State, group: &[usize]) -> usize {
+    if group.len() == 1 {
+        return usize::from(floor_cell(s, group[0]).is_none());
+    }
+    let inside = |b: [Pos; 4]| group.iter().filter(|&&i| floor_cell(s, i).is_some_and(|p| b.contains(&p))).count();
+    group.len() - blocks().map(inside).max().unwrap_or(0)
+}
+
+/// Ways to finish one group with at most `max_moves` moves: the moves that put it in some
+/// block, only to cells free now.
+fn group_options(s: &State, group: &[usize], max_moves: usize) -> Vec<Moves> {
     let mut out: Vec<Moves> = Vec::new();
+    let mut seen: HashSet<Moves> = HashSet::new();
     if group.len() == 1 {
         // A lone object only has to leave the inventory.
         let i = group[0];
@@ -65,15 +79,18 @@ fn group_options(s: &State, group: &[usize]) -> Vec<Moves> {
         let staying: ArrayVec<usize, MAX_OBJECTS> =
             group.iter().copied().filter(|&i| floor_cell(s, i).is_some_and(|p| block.contains(&p))).collect();
         let moving: ArrayVec<usize, MAX_OBJECTS> = group.iter().copied().filter(|i| !staying.contains(i)).collect();
+        if moving.len() > max_moves {
+            continue;
+        }
         let free: ArrayVec<Pos, 4> = block.iter().copied().filter(|&p| s.floor_object_at(p).is_none()).collect();
         if free.len() < moving.len() {
             continue;
         }
         for_each_injection(moving.len(), free.len(), &mut |pick| {
+            // Moves come in item order, so equal arrangements from different blocks are equal values.
             let moves: Moves =
                 moving.iter().zip(pick).map(|(&item, &k)| Move { item, from: floor_cell(s, item), to: free[k] }).collect();
-            let same_final = |m: &Moves| m.len() == moves.len() && moves.iter().all(|x| m.contains(x));
-            if !out.iter().any(same_final) {
+            if seen.insert(moves.clone()) {
                 out.push(moves);
             }
         });
@@ -196,14 +213,16 @@ pub fn plan_sort(nav: &Nav, s: &State, property: Property) -> Option<Plan> {
     if instruction.is_satisfied(s) {
         return Some(Plan { actions: vec![done] });
     }
-    let options: Vec<Vec<Moves>> = groups(s, property).iter().map(|g| group_options(s, g)).collect();
-    if options.iter().any(|o| o.is_empty()) {
-        return None;
-    }
-    let fewest: usize = options.iter().map(|o| o.iter().map(|m| m.len()).min().unwrap_or(0)).sum();
+    let groups = groups(s, property);
+    let fewest: Vec<usize> = groups.iter().map(|g| fewest_moves(s, g)).collect();
+    // The fewest moves in all first; a move or two more only if the cells they need are taken.
     for extra in 0..=2 {
+        let options: Vec<Vec<Moves>> = groups.iter().zip(&fewest).map(|(g, &f)| group_options(s, g, f + extra)).collect();
+        if options.iter().any(|o| o.is_empty()) {
+            continue;
+        }
         let mut sets: Vec<(u32, usize, Moves)> = Vec::new();
-        combine(&options, 0, &mut Moves::new(), fewest + extra, &mut |m| {
+        combine(&options, 0, &mut Moves::new(), fewest.iter().sum::<usize>() + extra, &mut |m| {
             let targets_distinct = m.iter().enumerate().all(|(i, a)| m[i + 1..].iter().all(|b| b.to != a.to));
             if targets_distinct {
                 sets.push((moves_bound(nav, m), sets.len(), m.clone()));
@@ -229,12 +248,10 @@ pub fn plan_sort(nav: &Nav, s: &State, property: Property) -> Option<Plan> {
     None
 }
 
-/// Every combination of one option per group whose moves total exactly `total`.
+/// Every combination of one option per group with at most `total` moves.
 fn combine(options: &[Vec<Moves>], g: usize, cur: &mut Moves, total: usize, f: &mut dyn FnMut(&Moves)) {
     if g == options.len() {
-        if cur.len() == total {
-            f(cur);
-        }
+        f(cur);
         return;
     }
     for o in &options[g] {
@@ -276,9 +293,9 @@ pub fn sort_lower_bound(nav: &Nav, s: &State, property: Property) -> u32 {
     let mut moves = 0;
     let mut reach = u32::MAX;
     for g in groups(s, property).iter().filter(|g| g.len() > 1) {
-        let inside = blocks().map(|b| g.iter().filter(|&&i| floor_cell(s, i).is_some_and(|p| b.contains(&p))).count()).max().unwrap_or(0);
-        if inside < g.len() {
-            moves += (g.len() - inside) as u32;
+        let fewest = fewest_moves(s, g);
+        if fewest > 0 {
+            moves += fewest as u32;
             for &i in g {
                 reach = reach.min(nav.to_cell(nav_of(s), floor_cell(s, i).expect("nothing held")));
             }
