@@ -28,8 +28,9 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
 
     println!("== 3. Frames of the two image spaces");
     let observer = Observer::new(256)?;
+    // The first episode with four objects: the busiest kind of scene.
     let combo: Combination = "top_view:cardinals:bring_object".parse()?;
-    let env = Env::new(combo, 7);
+    let env = (0..).map(|seed| Env::new(combo, seed)).find(|e| e.state().items().len() == 4).expect("some seed has four objects");
     for (view, name) in [(View::Top, "top_view.png"), (View::Side, "side_view.png")] {
         let path = args.out.join(name);
         std::fs::write(&path, observer.renderer().png(view, env.state()))?;
