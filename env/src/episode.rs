@@ -35,7 +35,10 @@ impl Split {
     pub fn seed(self, index: u64) -> u64 {
         match self {
             Split::Train => {
-                assert!(index < EVAL_SEED_BASE, "training episode index {index} is past the training seed range");
+                assert!(
+                    index < EVAL_SEED_BASE,
+                    "training episode index {index} is past the training seed range"
+                );
                 index
             }
             Split::Eval => EVAL_SEED_BASE + index,
@@ -80,15 +83,25 @@ impl Episode {
                 continue;
             };
             if expert_finishes(&state, &instruction, combo) {
-                return Episode { combo, seed, initial: state, instruction };
+                return Episode {
+                    combo,
+                    seed,
+                    initial: state,
+                    instruction,
+                };
             }
         }
     }
 
     /// The expert's actions for this episode, `done` last.
     pub fn expert_actions(&self) -> Vec<u8> {
-        expert::rollout(&self.initial, &self.instruction, self.combo.action, MAX_STEPS)
-            .expect("sampling keeps only episodes the expert finishes")
+        expert::rollout(
+            &self.initial,
+            &self.instruction,
+            self.combo.action,
+            MAX_STEPS,
+        )
+        .expect("sampling keeps only episodes the expert finishes")
     }
 }
 
@@ -141,7 +154,11 @@ pub enum Status {
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
 pub enum StepError {
     #[error("action id {id} is not in the {space} action space (ids 0..{n})")]
-    BadAction { id: u8, space: crate::spaces::ActionSpace, n: usize },
+    BadAction {
+        id: u8,
+        space: crate::spaces::ActionSpace,
+        n: usize,
+    },
     #[error("the episode is over ({0:?}); reset it before stepping")]
     Over(Status),
 }
@@ -161,7 +178,12 @@ impl Env {
     }
 
     pub fn from_episode(episode: Episode) -> Env {
-        Env { state: episode.initial, episode, steps: 0, status: Status::Running }
+        Env {
+            state: episode.initial,
+            episode,
+            steps: 0,
+            status: Status::Running,
+        }
     }
 
     /// Takes action `id` of the combination's action space.
@@ -170,7 +192,11 @@ impl Env {
             return Err(StepError::Over(self.status));
         }
         let space = self.episode.combo.action;
-        let action = space.action(id).ok_or(StepError::BadAction { id, space, n: space.num_actions() })?;
+        let action = space.action(id).ok_or(StepError::BadAction {
+            id,
+            space,
+            n: space.num_actions(),
+        })?;
         self.steps += 1;
         if action == Action::Done && self.episode.instruction.is_satisfied(&self.state) {
             self.status = Status::Succeeded;
@@ -223,8 +249,14 @@ mod tests {
         for &i in InstructionSpace::ALL {
             let a = Episode::sample(combo(i), 11);
             assert_eq!(a, Episode::sample(combo(i), 11));
-            let distinct = (0..20).map(|s| format!("{:?}", Episode::sample(combo(i), s).initial)).collect::<std::collections::HashSet<_>>();
-            assert!(distinct.len() >= 18, "{i}: {} distinct of 20", distinct.len());
+            let distinct = (0..20)
+                .map(|s| format!("{:?}", Episode::sample(combo(i), s).initial))
+                .collect::<std::collections::HashSet<_>>();
+            assert!(
+                distinct.len() >= 18,
+                "{i}: {} distinct of 20",
+                distinct.len()
+            );
         }
     }
 
@@ -241,8 +273,12 @@ mod tests {
             assert!((1..=4).contains(&n));
             assert_eq!(s.inventory_len(), 0);
             // All cells distinct (State::new checks floor objects; the agent may not share at start).
-            assert!(s.floor_object_at(s.agent).is_none(), "seed {seed}: the agent starts on an object");
-            let kinds: std::collections::HashSet<_> = s.items().iter().map(|it| it.object).collect();
+            assert!(
+                s.floor_object_at(s.agent).is_none(),
+                "seed {seed}: the agent starts on an object"
+            );
+            let kinds: std::collections::HashSet<_> =
+                s.items().iter().map(|it| it.object).collect();
             assert_eq!(kinds.len(), n);
         }
         // GoTo never resamples, so the object count is uniform.
@@ -261,12 +297,19 @@ mod tests {
                 let e = Episode::sample(combo(i), seed);
                 let s = &e.initial;
                 assert_eq!(e.instruction.space(), i);
-                assert!(!e.instruction.is_satisfied(s), "{i} seed {seed}: goal holds at the start");
+                assert!(
+                    !e.instruction.is_satisfied(s),
+                    "{i} seed {seed}: goal holds at the start"
+                );
                 let floor: Vec<(Object, Pos)> = s.floor_objects().collect();
                 match &e.instruction {
                     Instruction::GoTo { target } => assert_ne!(*target, s.agent),
-                    Instruction::PickupN { n } => assert!((1..=floor.len()).contains(&(*n as usize))),
-                    Instruction::PickupColor { color } => assert!(floor.iter().any(|(o, _)| o.color == *color)),
+                    Instruction::PickupN { n } => {
+                        assert!((1..=floor.len()).contains(&(*n as usize)))
+                    }
+                    Instruction::PickupColor { color } => {
+                        assert!(floor.iter().any(|(o, _)| o.color == *color))
+                    }
                     Instruction::BringShape { shape, target } => {
                         assert!(floor.iter().any(|(o, _)| o.shape == *shape));
                         assert!(s.floor_object_at(*target).is_none());
@@ -284,7 +327,9 @@ mod tests {
                     }
                     Instruction::SortByProperty { property } => {
                         let shares = floor.iter().enumerate().any(|(a, (x, _))| {
-                            floor[a + 1..].iter().any(|(y, _)| property.value(*x) == property.value(*y))
+                            floor[a + 1..]
+                                .iter()
+                                .any(|(y, _)| property.value(*x) == property.value(*y))
                         });
                         assert!(shares, "seed {seed}: nothing to sort");
                     }
@@ -303,7 +348,10 @@ mod tests {
             assert_eq!(env.step(done).unwrap(), Status::Running);
         }
         assert_eq!(env.step(done).unwrap(), Status::Failed);
-        assert!(matches!(env.step(done), Err(StepError::Over(Status::Failed))));
+        assert!(matches!(
+            env.step(done),
+            Err(StepError::Over(Status::Failed))
+        ));
 
         // The expert's episode, delayed to end exactly at step 100, still succeeds.
         let actions = e.expert_actions();
@@ -313,7 +361,14 @@ mod tests {
         }
         for (k, &a) in actions.iter().enumerate() {
             let st = env.step(a).unwrap();
-            assert_eq!(st, if k + 1 == actions.len() { Status::Succeeded } else { Status::Running });
+            assert_eq!(
+                st,
+                if k + 1 == actions.len() {
+                    Status::Succeeded
+                } else {
+                    Status::Running
+                }
+            );
         }
         assert_eq!(env.steps(), 100);
     }
@@ -322,7 +377,10 @@ mod tests {
     fn bad_action_ids_are_refused_without_a_step() {
         let mut env = Env::new(combo(InstructionSpace::GoTo), 0);
         let e = env.step(7).unwrap_err();
-        assert_eq!(e.to_string(), "action id 7 is not in the cardinals action space (ids 0..7)");
+        assert_eq!(
+            e.to_string(),
+            "action id 7 is not in the cardinals action space (ids 0..7)"
+        );
         assert_eq!(env.steps(), 0);
     }
 }

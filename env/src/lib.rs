@@ -9,11 +9,11 @@
 
 pub mod dataset;
 pub mod episode;
+pub mod expert;
 pub mod export;
+pub mod instruction;
 pub mod observation;
 pub mod render;
-pub mod expert;
-pub mod instruction;
 pub mod rng;
 pub mod rules;
 pub mod spaces;
@@ -22,8 +22,8 @@ pub mod state;
 pub use episode::{Env, Episode, MAX_STEPS, Split, Status, StepError};
 pub use expert::{expert_action, plan};
 pub use instruction::{Instruction, Property};
+pub use observation::{Observation, Observer};
+pub use render::{Renderer, View};
 pub use rules::Action;
 pub use spaces::{ActionSpace, Combination, InstructionSpace, ObservationSpace, parse_spec};
 pub use state::{Color, Direction, Item, Object, Place, Pos, Shape, State};
-pub use observation::{Observation, Observer};
-pub use render::{Renderer, View};

@@ -7,8 +7,16 @@ use std::process::Command;
 pub fn coin_binary() -> PathBuf {
     let exe = std::env::current_exe().expect("the test binary's path");
     // target/<profile>/deps/<test> -> target/<profile>/coin
-    let bin = exe.parent().and_then(|d| d.parent()).expect("target/<profile>").join("coin");
-    assert!(bin.exists(), "{} is missing: build it with `cargo build --release -p coin-runtime`", bin.display());
+    let bin = exe
+        .parent()
+        .and_then(|d| d.parent())
+        .expect("target/<profile>")
+        .join("coin");
+    assert!(
+        bin.exists(),
+        "{} is missing: build it with `cargo build --release -p coin-runtime`",
+        bin.display()
+    );
     bin
 }
 
@@ -18,6 +26,10 @@ pub fn coin() -> Command {
 
 /// Sends `signal` (e.g. "INT", "KILL") to a process.
 pub fn signal(pid: u32, signal: &str) {
-    let status = Command::new("kill").arg(format!("-{signal}")).arg(pid.to_string()).status().expect("kill runs");
+    let status = Command::new("kill")
+        .arg(format!("-{signal}"))
+        .arg(pid.to_string())
+        .status()
+        .expect("kill runs");
     assert!(status.success(), "kill -{signal} {pid}");
 }

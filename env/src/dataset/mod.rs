@@ -33,11 +33,21 @@ const FORMAT_NAME: &str = "coin-episodes";
 
 #[derive(Debug, Error)]
 pub enum DatasetError {
-    #[error("{dir} holds a dataset of format version {found}; this coin reads and writes version {expected}: choose another --out or delete that folder")]
-    OtherFormat { dir: PathBuf, found: u32, expected: u32 },
-    #[error("{dir} holds {what}; rerun with those settings to add combinations to it, or choose another --out")]
+    #[error(
+        "{dir} holds a dataset of format version {found}; this coin reads and writes version {expected}: choose another --out or delete that folder"
+    )]
+    OtherFormat {
+        dir: PathBuf,
+        found: u32,
+        expected: u32,
+    },
+    #[error(
+        "{dir} holds {what}; rerun with those settings to add combinations to it, or choose another --out"
+    )]
     OtherSettings { dir: PathBuf, what: String },
-    #[error("{0} is not a dataset folder: it has no {MANIFEST} (generate one with `coin data gen --out {0}`)")]
+    #[error(
+        "{0} is not a dataset folder: it has no {MANIFEST} (generate one with `coin data gen --out {0}`)"
+    )]
     NotADataset(PathBuf),
     #[error("{path} is not a valid dataset manifest: {reason}")]
     BadManifest { path: PathBuf, reason: String },
@@ -45,19 +55,30 @@ pub enum DatasetError {
     Corrupt { path: PathBuf, reason: String },
     #[error("the dataset in {dir} does not have {combo}")]
     MissingCombination { dir: PathBuf, combo: Combination },
-    #[error("cannot {action} {path}: {source} (check the path, its permissions and the free disk space)")]
+    #[error(
+        "cannot {action} {path}: {source} (check the path, its permissions and the free disk space)"
+    )]
     Io {
         action: &'static str,
         path: PathBuf,
         #[source]
         source: std::io::Error,
     },
-    #[error("interrupted; the files already complete are kept, and rerunning the same command finishes the rest")]
+    #[error(
+        "interrupted; the files already complete are kept, and rerunning the same command finishes the rest"
+    )]
     Interrupted,
 }
 
-fn io<'a>(action: &'static str, path: &'a Path) -> impl FnOnce(std::io::Error) -> DatasetError + 'a {
-    move |source| DatasetError::Io { action, path: path.to_path_buf(), source }
+fn io<'a>(
+    action: &'static str,
+    path: &'a Path,
+) -> impl FnOnce(std::io::Error) -> DatasetError + 'a {
+    move |source| DatasetError::Io {
+        action,
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 /// The manifest: what the folder holds.
@@ -107,10 +128,16 @@ pub fn expert_episode(combo: Combination, split: Split, index: u64) -> EpisodeRe
     let episode = Episode::sample(combo, split.seed(index));
     let actions = episode.expert_actions();
     let bound = match &episode.instruction {
-        Instruction::SortByProperty { property } => expert::sort_lower_bound(&episode.initial, *property, combo.action),
+        Instruction::SortByProperty { property } => {
+            expert::sort_lower_bound(&episode.initial, *property, combo.action)
+        }
         _ => actions.len() as u32,
     };
-    EpisodeRecord { episode, actions, bound: bound.min(255) as u8 }
+    EpisodeRecord {
+        episode,
+        actions,
+        bound: bound.min(255) as u8,
+    }
 }
 
 fn file_name(combo: Combination) -> String {
@@ -118,12 +145,18 @@ fn file_name(combo: Combination) -> String {
 }
 
 fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 /// Writes `bytes` to `path` so that `path` is either absent or complete.
 fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
-    let tmp = path.with_extension(format!("{}.tmp", path.extension().and_then(|e| e.to_str()).unwrap_or("")));
+    let tmp = path.with_extension(format!(
+        "{}.tmp",
+        path.extension().and_then(|e| e.to_str()).unwrap_or("")
+    ));
     let mut f = fs::File::create(&tmp).map_err(io("create", &tmp))?;
     f.write_all(bytes).map_err(io("write", &tmp))?;
     f.sync_all().map_err(io("flush to disk", &tmp))?;
@@ -144,26 +177,53 @@ fn read_manifest(dir: &Path) -> Result<Option<Manifest>, DatasetError> {
         Err(e) => return Err(io("read", &path)(e)),
     };
     let value: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| DatasetError::BadManifest { path: path.clone(), reason: e.to_string() })?;
+        serde_json::from_str(&text).map_err(|e| DatasetError::BadManifest {
+            path: path.clone(),
+            reason: e.to_string(),
+        })?;
     // The format version first, so a future format gets the right message, not a parse error.
     let found = value.get("format_version").and_then(|v| v.as_u64());
     match found {
         Some(v) if v == FORMAT_VERSION as u64 => {}
-        Some(v) => return Err(DatasetError::OtherFormat { dir: dir.to_path_buf(), found: v as u32, expected: FORMAT_VERSION }),
-        None => return Err(DatasetError::BadManifest { path, reason: "it has no format_version".into() }),
+        Some(v) => {
+            return Err(DatasetError::OtherFormat {
+                dir: dir.to_path_buf(),
+                found: v as u32,
+                expected: FORMAT_VERSION,
+            });
+        }
+        None => {
+            return Err(DatasetError::BadManifest {
+                path,
+                reason: "it has no format_version".into(),
+            });
+        }
     }
-    let m: Manifest = serde_json::from_value(value).map_err(|e| DatasetError::BadManifest { path: path.clone(), reason: e.to_string() })?;
+    let m: Manifest = serde_json::from_value(value).map_err(|e| DatasetError::BadManifest {
+        path: path.clone(),
+        reason: e.to_string(),
+    })?;
     if m.format != FORMAT_NAME {
-        return Err(DatasetError::BadManifest { path, reason: format!("its format is '{}', not '{FORMAT_NAME}'", m.format) });
+        return Err(DatasetError::BadManifest {
+            path,
+            reason: format!("its format is '{}', not '{FORMAT_NAME}'", m.format),
+        });
     }
     Ok(Some(m))
 }
 
 /// Whether the file at `path` is a complete, intact file of `combo` for `spec`.
-fn complete_file(path: &Path, combo: Combination, spec: &DatasetSpec) -> Option<(Vec<u8>, Vec<EpisodeRecord>)> {
+fn complete_file(
+    path: &Path,
+    combo: Combination,
+    spec: &DatasetSpec,
+) -> Option<(Vec<u8>, Vec<EpisodeRecord>)> {
     let bytes = fs::read(path).ok()?;
     let (h, records) = record::decode(&bytes).ok()?;
-    let matches = h.combo == combo && h.split == spec.split && h.first_seed == spec.split.seed(0) && h.count as u64 == spec.episodes;
+    let matches = h.combo == combo
+        && h.split == spec.split
+        && h.first_seed == spec.split.seed(0)
+        && h.count as u64 == spec.episodes;
     matches.then_some((bytes, records))
 }
 
@@ -188,19 +248,31 @@ pub fn generate(
     stop: &AtomicBool,
 ) -> Result<GenReport, DatasetError> {
     if dir.exists() && !dir.is_dir() {
-        return Err(io("use as a folder", dir)(std::io::Error::new(std::io::ErrorKind::AlreadyExists, "it is a file")));
+        return Err(io("use as a folder", dir)(std::io::Error::new(
+            std::io::ErrorKind::AlreadyExists,
+            "it is a file",
+        )));
     }
     let previous = read_manifest(dir)?;
-    if let Some(m) = &previous {
-        if m.split != spec.split || m.episodes_per_combination != spec.episodes {
-            let what = format!("a {} dataset of {} episodes per combination", m.split, m.episodes_per_combination);
-            return Err(DatasetError::OtherSettings { dir: dir.to_path_buf(), what });
-        }
+    if let Some(m) = &previous
+        && (m.split != spec.split || m.episodes_per_combination != spec.episodes)
+    {
+        let what = format!(
+            "a {} dataset of {} episodes per combination",
+            m.split, m.episodes_per_combination
+        );
+        return Err(DatasetError::OtherSettings {
+            dir: dir.to_path_buf(),
+            what,
+        });
     }
     let episodes_dir = dir.join(EPISODES_DIR);
     fs::create_dir_all(&episodes_dir).map_err(io("create", &episodes_dir))?;
     // Leftovers of an interrupted write are never complete.
-    for e in fs::read_dir(&episodes_dir).map_err(io("list", &episodes_dir))?.flatten() {
+    for e in fs::read_dir(&episodes_dir)
+        .map_err(io("list", &episodes_dir))?
+        .flatten()
+    {
         if e.path().extension().is_some_and(|x| x == "tmp") {
             let _ = fs::remove_file(e.path());
         }
@@ -209,9 +281,11 @@ pub fn generate(
     let mut all: Vec<Combination> = spec.combos.clone();
     if let Some(m) = &previous {
         for e in &m.combinations {
-            let c: Combination = e.combo.parse().map_err(|err: crate::spaces::SpecError| DatasetError::BadManifest {
-                path: dir.join(MANIFEST),
-                reason: err.to_string(),
+            let c: Combination = e.combo.parse().map_err(|err: crate::spaces::SpecError| {
+                DatasetError::BadManifest {
+                    path: dir.join(MANIFEST),
+                    reason: err.to_string(),
+                }
             })?;
             all.push(c);
         }
@@ -219,7 +293,10 @@ pub fn generate(
     all.sort();
     all.dedup();
 
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("a thread pool");
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("a thread pool");
     let mut report = GenReport::default();
     let entries: Vec<Result<(ManifestEntry, bool), DatasetError>> = pool.install(|| {
         all.par_iter()
@@ -308,13 +385,21 @@ impl Dataset {
         if !dir.is_dir() {
             return Err(DatasetError::NotADataset(dir.to_path_buf()));
         }
-        let manifest = read_manifest(dir)?.ok_or_else(|| DatasetError::NotADataset(dir.to_path_buf()))?;
-        Ok(Dataset { dir: dir.to_path_buf(), manifest })
+        let manifest =
+            read_manifest(dir)?.ok_or_else(|| DatasetError::NotADataset(dir.to_path_buf()))?;
+        Ok(Dataset {
+            dir: dir.to_path_buf(),
+            manifest,
+        })
     }
 
     /// The combinations the dataset holds, in index order.
     pub fn combos(&self) -> Vec<Combination> {
-        self.manifest.combinations.iter().filter_map(|e| e.combo.parse().ok()).collect()
+        self.manifest
+            .combinations
+            .iter()
+            .filter_map(|e| e.combo.parse().ok())
+            .collect()
     }
 
     /// Every episode of `combo`, after checking the file against the manifest.
@@ -325,16 +410,25 @@ impl Dataset {
             .combinations
             .iter()
             .find(|e| e.combo == name)
-            .ok_or(DatasetError::MissingCombination { dir: self.dir.clone(), combo })?;
+            .ok_or(DatasetError::MissingCombination {
+                dir: self.dir.clone(),
+                combo,
+            })?;
         let path = self.dir.join(&entry.file);
-        let corrupt = |reason: String| DatasetError::Corrupt { path: path.clone(), reason };
+        let corrupt = |reason: String| DatasetError::Corrupt {
+            path: path.clone(),
+            reason,
+        };
         let bytes = fs::read(&path).map_err(io("read", &path))?;
         if sha256_hex(&bytes) != entry.sha256 {
             return Err(corrupt("its SHA-256 differs from the manifest's".into()));
         }
         let (header, records) = record::decode(&bytes).map_err(corrupt)?;
         if header.combo != combo || header.split != self.manifest.split {
-            return Err(corrupt(format!("it holds {} {} episodes", header.combo, header.split)));
+            return Err(corrupt(format!(
+                "it holds {} {} episodes",
+                header.combo, header.split
+            )));
         }
         Ok(records)
     }

@@ -44,7 +44,12 @@ pub fn plan(state: &State, instruction: &Instruction, space: ActionSpace) -> Opt
 }
 
 /// Drops the top `count` held objects, each on the nearest free cell, then plans from there.
-fn unload_then_plan(nav: &Nav, state: &State, instruction: &Instruction, count: usize) -> Option<Plan> {
+fn unload_then_plan(
+    nav: &Nav,
+    state: &State,
+    instruction: &Instruction,
+    count: usize,
+) -> Option<Plan> {
     if count == 0 {
         return None;
     }
@@ -80,7 +85,12 @@ pub fn expert_action(state: &State, instruction: &Instruction, space: ActionSpac
 
 /// The expert's episode from `state`: one [`expert_action`] per step until `done` succeeds, or
 /// `None` if that takes more than `max_steps`.
-pub fn rollout(state: &State, instruction: &Instruction, space: ActionSpace, max_steps: usize) -> Option<Vec<u8>> {
+pub fn rollout(
+    state: &State,
+    instruction: &Instruction,
+    space: ActionSpace,
+    max_steps: usize,
+) -> Option<Vec<u8>> {
     let mut s = *state;
     let mut actions = Vec::new();
     while actions.len() < max_steps {
@@ -97,7 +107,11 @@ pub fn rollout(state: &State, instruction: &Instruction, space: ActionSpace, max
 
 /// A lower bound on the shortest episode for `Sort items by PROPERTY.` from `state`, `done`
 /// included: what the generator reports beside the expert's length.
-pub fn sort_lower_bound(state: &State, property: crate::instruction::Property, space: ActionSpace) -> u32 {
+pub fn sort_lower_bound(
+    state: &State,
+    property: crate::instruction::Property,
+    space: ActionSpace,
+) -> u32 {
     sort::sort_lower_bound(Nav::of(space), state, property)
 }
 

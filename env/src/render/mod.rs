@@ -9,7 +9,7 @@ mod legible;
 mod side_view;
 mod top_view;
 
-pub use legible::{observation_picture, Picture};
+pub use legible::{Picture, observation_picture};
 
 use thiserror::Error;
 use tiny_skia::Pixmap;
@@ -61,7 +61,12 @@ impl Sprite {
             }
         }
         if x0 >= x1 {
-            return Sprite { x0: 0, y0: 0, w: 0, rgba: Vec::new() };
+            return Sprite {
+                x0: 0,
+                y0: 0,
+                w: 0,
+                rgba: Vec::new(),
+            };
         }
         let mut rgba = Vec::with_capacity((x1 - x0) * (y1 - y0));
         for y in y0..y1 {
@@ -69,7 +74,12 @@ impl Sprite {
                 rgba.push([p.red(), p.green(), p.blue(), p.alpha()]);
             }
         }
-        Sprite { x0, y0, w: x1 - x0, rgba }
+        Sprite {
+            x0,
+            y0,
+            w: x1 - x0,
+            rgba,
+        }
     }
 
     /// Source-over onto a CHW RGB frame.
@@ -124,14 +134,20 @@ impl Sheet {
         for at in Pos::all() {
             for shape in crate::state::Shape::ALL {
                 for color in crate::state::Color::ALL {
-                    objects.push(draw(&|pm| painter.object(pm, at, Object::new(shape, color))));
+                    objects.push(draw(&|pm| {
+                        painter.object(pm, at, Object::new(shape, color))
+                    }));
                 }
             }
             for dir in Direction::ALL {
                 agents.push(draw(&|pm| painter.agent(pm, at, dir)));
             }
         }
-        Sheet { background, objects, agents }
+        Sheet {
+            background,
+            objects,
+            agents,
+        }
     }
 
     fn object(&self, at: Pos, o: Object) -> &Sprite {
@@ -170,7 +186,11 @@ impl Renderer {
     /// Writes the frame as RGB u8 `[3, size, size]` (channels, rows, columns).
     pub fn render(&self, view: View, s: &State, out: &mut [u8]) {
         let size = self.size;
-        assert_eq!(out.len(), 3 * size * size, "frame buffer of a {size}×{size} RGB image");
+        assert_eq!(
+            out.len(),
+            3 * size * size,
+            "frame buffer of a {size}×{size} RGB image"
+        );
         match view {
             View::Top => {
                 out.copy_from_slice(&self.top.background);
@@ -211,7 +231,14 @@ pub fn chw_to_png(chw: &[u8], width: usize, height: usize) -> Vec<u8> {
     let mut pm = Pixmap::new(width as u32, height as u32).expect("positive size");
     let plane = width * height;
     for (i, px) in pm.pixels_mut().iter_mut().enumerate() {
-        *px = tiny_skia::PremultipliedColorU8::from_rgba(chw[i], chw[plane + i], chw[2 * plane + i], 255).expect("opaque");
+        *px = tiny_skia::PremultipliedColorU8::from_rgba(
+            chw[i],
+            chw[plane + i],
+            chw[2 * plane + i],
+            255,
+        )
+        .expect("opaque");
     }
-    pm.encode_png().expect("PNG encoding of an in-memory pixmap")
+    pm.encode_png()
+        .expect("PNG encoding of an in-memory pixmap")
 }

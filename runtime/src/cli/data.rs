@@ -52,8 +52,18 @@ pub enum DataCommand {
 
 pub fn run(command: DataCommand) -> anyhow::Result<()> {
     match command {
-        DataCommand::Gen { out, combos, episodes, split, threads } => generate(out, combos, episodes, split, threads),
-        DataCommand::Export { combos, episodes, split } => export(combos, episodes, split),
+        DataCommand::Gen {
+            out,
+            combos,
+            episodes,
+            split,
+            threads,
+        } => generate(out, combos, episodes, split, threads),
+        DataCommand::Export {
+            combos,
+            episodes,
+            split,
+        } => export(combos, episodes, split),
         DataCommand::Stats { dir } => stats(dir),
     }
 }
@@ -63,24 +73,45 @@ fn check_episodes(episodes: u64) -> anyhow::Result<()> {
         return Err(UsageError("--episodes 0 asks for nothing; give at least 1".into()).into());
     }
     if episodes > coin_env::rng::EVAL_SEED_BASE {
-        return Err(UsageError(format!("--episodes {episodes} is past the training seed range of 2^32")).into());
+        return Err(UsageError(format!(
+            "--episodes {episodes} is past the training seed range of 2^32"
+        ))
+        .into());
     }
     Ok(())
 }
 
-pub fn generate(out: PathBuf, combos: Combos, episodes: u64, split: Split, threads: usize) -> anyhow::Result<()> {
+pub fn generate(
+    out: PathBuf,
+    combos: Combos,
+    episodes: u64,
+    split: Split,
+    threads: usize,
+) -> anyhow::Result<()> {
     check_episodes(episodes)?;
-    let spec = DatasetSpec { combos: combos.0, episodes, split };
+    let spec = DatasetSpec {
+        combos: combos.0,
+        episodes,
+        split,
+    };
     let total = spec.combos.len() as u64 * episodes;
     let bar = ProgressBar::new(total).with_style(
-        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} episodes ({per_sec}, eta {eta})")
-            .expect("a valid template"),
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} episodes ({per_sec}, eta {eta})",
+        )
+        .expect("a valid template"),
     );
     let stop = super::stop_on_ctrl_c();
     let started = Instant::now();
     let report = dataset::generate(&out, &spec, threads, &|n| bar.inc(n), &stop);
     bar.finish_and_clear();
-    let report = report.with_context(|| format!("generating {} into {}", coin_env::spaces::format_spec(&spec.combos), out.display()))?;
+    let report = report.with_context(|| {
+        format!(
+            "generating {} into {}",
+            coin_env::spaces::format_spec(&spec.combos),
+            out.display()
+        )
+    })?;
     eprintln!(
         "{}: {} combinations ({} written, {} already complete), {} {} episodes in {:.1} s",
         out.display(),
@@ -101,7 +132,10 @@ fn export(combos: Combos, episodes: u64, split: Split) -> anyhow::Result<()> {
     for combo in combos.0 {
         let lines: Vec<String> = (0..episodes)
             .into_par_iter()
-            .map(|i| serde_json::to_string(&EpisodeJson::of(&dataset::expert_episode(combo, split, i))).expect("JSON"))
+            .map(|i| {
+                serde_json::to_string(&EpisodeJson::of(&dataset::expert_episode(combo, split, i)))
+                    .expect("JSON")
+            })
             .collect();
         for line in lines {
             if let Err(e) = writeln!(out, "{line}") {
@@ -114,7 +148,9 @@ fn export(combos: Combos, episodes: u64, split: Split) -> anyhow::Result<()> {
         }
     }
     match out.flush() {
-        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e).context("writing to standard output"),
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
+            Err(e).context("writing to standard output")
+        }
         _ => Ok(()),
     }
 }
@@ -154,16 +190,29 @@ fn stats(dir: PathBuf) -> anyhow::Result<()> {
         }
     }
     println!();
-    println!("{:<18} {:<19} {:>8} {:>10} {:>5} {:>14}", "instruction", "action", "episodes", "mean len", "max", "optimum");
+    println!(
+        "{:<18} {:<19} {:>8} {:>10} {:>5} {:>14}",
+        "instruction", "action", "episodes", "mean len", "max", "optimum"
+    );
     for ((ins, act), l) in &by {
         let mean = l.steps as f64 / l.episodes as f64;
         let bound = l.bound as f64 / l.episodes as f64;
         let opt = match ins {
             InstructionSpace::SortByProperty => format!("{bound:.2}"),
-            InstructionSpace::PickupN | InstructionSpace::PickupInOrder => "in its class".to_string(),
+            InstructionSpace::PickupN | InstructionSpace::PickupInOrder => {
+                "in its class".to_string()
+            }
             _ => "optimal".to_string(),
         };
-        println!("{:<18} {:<19} {:>8} {:>10.2} {:>5} {:>14}", ins.name(), act.name(), l.episodes, mean, l.max, opt);
+        println!(
+            "{:<18} {:<19} {:>8} {:>10.2} {:>5} {:>14}",
+            ins.name(),
+            act.name(),
+            l.episodes,
+            mean,
+            l.max,
+            opt
+        );
     }
     Ok(())
 }

@@ -24,9 +24,11 @@ pub fn report(e: &anyhow::Error) -> ExitCode {
     }
     match e.downcast_ref::<DatasetError>() {
         Some(DatasetError::Interrupted) => ExitCode::from(130),
-        Some(DatasetError::OtherFormat { .. } | DatasetError::OtherSettings { .. } | DatasetError::NotADataset(_)) => {
-            ExitCode::from(2)
-        }
+        Some(
+            DatasetError::OtherFormat { .. }
+            | DatasetError::OtherSettings { .. }
+            | DatasetError::NotADataset(_),
+        ) => ExitCode::from(2),
         _ => ExitCode::from(1),
     }
 }
@@ -56,7 +58,9 @@ pub fn combos_arg(s: &str) -> Result<Combos, String> {
 /// Parses `--combo` (one exact combination).
 pub fn combo_arg(s: &str) -> Result<Combination, String> {
     s.parse::<Combination>().map_err(|e| match e {
-        coin_env::spaces::SpecError::Malformed(_) => format!("'{s}' is not one combination; expected OBS:ACT:INSTR without *"),
+        coin_env::spaces::SpecError::Malformed(_) => {
+            format!("'{s}' is not one combination; expected OBS:ACT:INSTR without *")
+        }
         other => other.to_string(),
     })
 }
