@@ -339,6 +339,47 @@ mod tests {
     }
 
     #[test]
+    fn instruction_choices_are_uniform() {
+        // GoTo targets cover the cells evenly (each draw excludes only the agent's cell).
+        let mut cells = [0usize; 49];
+        let mut n_given_count = [[0usize; 5]; 5];
+        let mut properties = [0usize; 2];
+        for seed in 0..9800 {
+            let e = Episode::sample(combo(InstructionSpace::GoTo), seed);
+            let Instruction::GoTo { target } = e.instruction else {
+                unreachable!()
+            };
+            cells[target.cell()] += 1;
+            let e = Episode::sample(combo(InstructionSpace::PickupN), seed);
+            let Instruction::PickupN { n } = e.instruction else {
+                unreachable!()
+            };
+            n_given_count[e.initial.items().len()][n as usize] += 1;
+            if seed < 2000 {
+                let e = Episode::sample(combo(InstructionSpace::BringConditional), seed);
+                let Instruction::BringConditional { property } = e.instruction else {
+                    unreachable!()
+                };
+                properties[property as usize] += 1;
+            }
+        }
+        for c in cells {
+            assert!((140..260).contains(&c), "{cells:?}");
+        }
+        for (count, row) in n_given_count.iter().enumerate().skip(1) {
+            let total: usize = row.iter().sum();
+            for &k in &row[1..=count] {
+                let expected = total as f64 / count as f64;
+                assert!(
+                    (k as f64 - expected).abs() < 0.15 * expected + 20.0,
+                    "{count} objects: {row:?}"
+                );
+            }
+        }
+        assert!((900..1100).contains(&properties[0]), "{properties:?}");
+    }
+
+    #[test]
     fn the_step_limit_is_100_and_done_at_step_100_counts() {
         let e = Episode::sample(combo(InstructionSpace::GoTo), 3);
         let done = 6;

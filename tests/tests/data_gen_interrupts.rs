@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use coin_tests::{coin, signal};
 
 const SPEC: &str = "*:rotations:sort_by_property,*:cardinals:pickup_in_order";
-const EPISODES: &str = "150";
+const EPISODES: &str = "2000";
 
 fn generate(out: &Path) -> std::process::Command {
     let mut c = coin();

@@ -153,15 +153,20 @@ fn sha256_hex(bytes: &[u8]) -> String {
 
 /// Writes `bytes` to `path` so that `path` is either absent or complete.
 fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
-    let tmp = path.with_extension(format!(
-        "{}.tmp",
-        path.extension().and_then(|e| e.to_str()).unwrap_or("")
-    ));
-    let mut f = fs::File::create(&tmp).map_err(io("create", &tmp))?;
-    f.write_all(bytes).map_err(io("write", &tmp))?;
-    f.sync_all().map_err(io("flush to disk", &tmp))?;
-    drop(f);
-    fs::rename(&tmp, path).map_err(io("rename into place", path))?;
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    let written = (|| {
+        let mut f = fs::File::create(&tmp).map_err(io("create", &tmp))?;
+        f.write_all(bytes).map_err(io("write", &tmp))?;
+        f.sync_all().map_err(io("flush to disk", &tmp))?;
+        fs::rename(&tmp, path).map_err(io("rename into place", path))
+    })();
+    if written.is_err() {
+        // A full disk: free what the partial file took.
+        let _ = fs::remove_file(&tmp);
+        return written;
+    }
     if let Some(dir) = path.parent() {
         // Make the rename itself durable; some filesystems refuse to sync a directory.
         let _ = fs::File::open(dir).and_then(|d| d.sync_all());
