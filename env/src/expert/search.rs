@@ -216,8 +216,8 @@ pub fn astar(
     let h0 = lower_bound(nav, instruction, start);
     open.push(Reverse((h0, Reverse(0u32), 0u32)));
     while let Some(Reverse((_, Reverse(g), idx))) = open.pop() {
-        let (key, node_g, _, _) = nodes[idx as usize];
-        if node_g != g || best[&key] != g {
+        let key = nodes[idx as usize].0;
+        if best[&key] != g {
             continue; // a stale entry: this state was reached more cheaply since
         }
         let s = start.with_key(key);

@@ -2,11 +2,11 @@
 
 use std::collections::BTreeMap;
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use clap::Subcommand;
+use clap::{Args, Subcommand};
 use coin_env::dataset::{self, Dataset, DatasetSpec};
 use coin_env::export::EpisodeJson;
 use coin_env::{ActionSpace, InstructionSpace, Split};
@@ -15,6 +15,39 @@ use rayon::prelude::*;
 
 use super::{Combos, UsageError, combos_arg};
 
+/// Which episodes: the same arguments name the same episodes in `gen` and `export`.
+#[derive(Args, Clone)]
+pub struct EpisodeArgs {
+    /// `all`, or a comma list of OBS:ACT:INSTR with * wildcards.
+    #[arg(long, value_parser = combos_arg)]
+    combos: Combos,
+    /// Episodes per combination.
+    #[arg(long)]
+    episodes: u64,
+    #[arg(long, default_value = "train")]
+    split: Split,
+}
+
+impl EpisodeArgs {
+    pub fn spec(self) -> anyhow::Result<DatasetSpec> {
+        if self.episodes == 0 {
+            return Err(UsageError("--episodes 0 asks for nothing; give at least 1".into()).into());
+        }
+        if self.episodes > coin_env::rng::EVAL_SEED_BASE {
+            let msg = format!(
+                "--episodes {} is past the training seed range of 2^32",
+                self.episodes
+            );
+            return Err(UsageError(msg).into());
+        }
+        Ok(DatasetSpec {
+            combos: self.combos.0,
+            episodes: self.episodes,
+            split: self.split,
+        })
+    }
+}
+
 #[derive(Subcommand)]
 pub enum DataCommand {
     /// Generate a dataset of expert episodes into a folder (resumes an interrupted run).
@@ -22,26 +55,16 @@ pub enum DataCommand {
         /// Output folder.
         #[arg(long)]
         out: PathBuf,
-        /// `all`, or a comma list of OBS:ACT:INSTR with * wildcards.
-        #[arg(long, value_parser = combos_arg)]
-        combos: Combos,
-        /// Episodes per combination.
-        #[arg(long)]
-        episodes: u64,
-        #[arg(long, default_value = "train")]
-        split: Split,
+        #[command(flatten)]
+        which: EpisodeArgs,
         /// Worker threads (default: all cores).
         #[arg(long, default_value_t = 0)]
         threads: usize,
     },
     /// Write the episodes that `gen` makes for the same arguments as JSON Lines to stdout.
     Export {
-        #[arg(long, value_parser = combos_arg)]
-        combos: Combos,
-        #[arg(long)]
-        episodes: u64,
-        #[arg(long, default_value = "train")]
-        split: Split,
+        #[command(flatten)]
+        which: EpisodeArgs,
     },
     /// Print a dataset's counts and expert plan lengths per instruction × action space.
     Stats {
@@ -54,56 +77,23 @@ pub fn run(command: DataCommand) -> anyhow::Result<()> {
     match command {
         DataCommand::Gen {
             out,
-            combos,
-            episodes,
-            split,
+            which,
             threads,
-        } => generate(out, combos, episodes, split, threads),
-        DataCommand::Export {
-            combos,
-            episodes,
-            split,
-        } => export(combos, episodes, split),
-        DataCommand::Stats { dir } => stats(dir),
+        } => generate(&out, &which.spec()?, threads),
+        DataCommand::Export { which } => export(&which.spec()?),
+        DataCommand::Stats { dir } => stats(&dir),
     }
 }
 
-fn check_episodes(episodes: u64) -> anyhow::Result<()> {
-    if episodes == 0 {
-        return Err(UsageError("--episodes 0 asks for nothing; give at least 1".into()).into());
-    }
-    if episodes > coin_env::rng::EVAL_SEED_BASE {
-        return Err(UsageError(format!(
-            "--episodes {episodes} is past the training seed range of 2^32"
-        ))
-        .into());
-    }
-    Ok(())
-}
-
-pub fn generate(
-    out: PathBuf,
-    combos: Combos,
-    episodes: u64,
-    split: Split,
-    threads: usize,
-) -> anyhow::Result<()> {
-    check_episodes(episodes)?;
-    let spec = DatasetSpec {
-        combos: combos.0,
-        episodes,
-        split,
-    };
-    let total = spec.combos.len() as u64 * episodes;
-    let bar = ProgressBar::new(total).with_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} episodes ({per_sec}, eta {eta})",
-        )
-        .expect("a valid template"),
-    );
+pub fn generate(out: &Path, spec: &DatasetSpec, threads: usize) -> anyhow::Result<()> {
+    let total = spec.combos.len() as u64 * spec.episodes;
+    let style =
+        "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} episodes ({per_sec}, eta {eta})";
+    let bar = ProgressBar::new(total)
+        .with_style(ProgressStyle::with_template(style).expect("a valid template"));
     let stop = super::stop_on_ctrl_c();
     let started = Instant::now();
-    let report = dataset::generate(&out, &spec, threads, &|n| bar.inc(n), &stop);
+    let report = dataset::generate(out, spec, threads, &|n| bar.inc(n), &stop);
     bar.finish_and_clear();
     let report = report.with_context(|| {
         format!(
@@ -119,22 +109,21 @@ pub fn generate(
         report.written,
         report.kept,
         report.episodes,
-        split,
+        spec.split,
         started.elapsed().as_secs_f64()
     );
     Ok(())
 }
 
-fn export(combos: Combos, episodes: u64, split: Split) -> anyhow::Result<()> {
-    check_episodes(episodes)?;
+fn export(spec: &DatasetSpec) -> anyhow::Result<()> {
     let stdout = std::io::stdout();
     let mut out = std::io::BufWriter::new(stdout.lock());
-    for combo in combos.0 {
-        let lines: Vec<String> = (0..episodes)
+    for &combo in &spec.combos {
+        let lines: Vec<String> = (0..spec.episodes)
             .into_par_iter()
             .map(|i| {
-                serde_json::to_string(&EpisodeJson::of(&dataset::expert_episode(combo, split, i)))
-                    .expect("JSON")
+                let record = dataset::expert_episode(combo, spec.split, i);
+                serde_json::to_string(&EpisodeJson::of(&record)).expect("an episode serializes")
             })
             .collect();
         for line in lines {
@@ -163,8 +152,8 @@ struct Lengths {
     bound: u64,
 }
 
-fn stats(dir: PathBuf) -> anyhow::Result<()> {
-    let data = Dataset::open(&dir)?;
+fn stats(dir: &Path) -> anyhow::Result<()> {
+    let data = Dataset::open(dir)?;
     let m = &data.manifest;
     println!(
         "{}: {} {} episodes, {} per combination, {} combinations, seeds {}..{}, format {} (spec {})",

@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 
 use clap::Args;
+use coin_env::dataset::DatasetSpec;
 use coin_env::observation::Observer;
 use coin_env::render::View;
 use coin_env::{Combination, Env, Split, Status, expert_action};
@@ -22,13 +23,12 @@ pub struct DemoArgs {
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let data = args.out.join("data");
     println!("== 1. A dataset of expert episodes for all 240 combinations");
-    super::data::generate(
-        data.clone(),
-        super::Combos(Combination::all().collect()),
-        args.episodes,
-        Split::Train,
-        0,
-    )?;
+    let spec = DatasetSpec {
+        combos: Combination::all().collect(),
+        episodes: args.episodes,
+        split: Split::Train,
+    };
+    super::data::generate(&data, &spec, 0)?;
     println!("== 2. Its statistics");
     super::data::run(super::data::DataCommand::Stats { dir: data })?;
 
