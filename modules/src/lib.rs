@@ -1,2 +1,25 @@
-//! COIN's networks (perception modules, adapters, the controller, action heads), the
-//! tokenizer, batching, training and in-process evaluation. Not built yet: see issue 3.
+//! COIN's networks in candle, and how they learn: a perception module (with its adapter) per
+//! observation space, the shared GPT-2 controller, an action head per action space; the
+//! tokenizer; batching of episodes into tensors; behavioural cloning with AdamW; per-module
+//! checkpoints; in-process evaluation.
+
+pub mod action_head;
+pub mod adapter;
+pub mod batch;
+pub mod checkpoint;
+pub mod config;
+pub mod controller;
+pub mod error;
+pub mod model;
+pub mod nn;
+pub mod params;
+pub mod perception;
+pub mod tokenizer;
+
+pub use config::{Preset, RunConfig};
+pub use error::{ModelError, Result};
+pub use model::{CoinModel, Learning, ModuleId, Part};
+pub use tokenizer::CoinTokenizer;
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,43 @@
+//! The adapter of the paper's eq. (1)–(2): attention pooling of a perception module's `Lo`
+//! vectors `v_i` into `L` vectors `h_j = Σ_i α_ij (v_i + b_i)`, with one learned query `w_j`
+//! per output and one learned bias `b_i` per input position.
+//!
+//! Eq. (2) as printed normalises the scores `w_jᵀ v_i` by their sum before the softmax; that
+//! sum can be zero or negative, which makes the weights blow up or flip. We use the usual
+//! scaled form `α_ij = softmax_i(w_jᵀ v_i / √d)`, over the positions that hold something.
+
+use candle_core::Tensor;
+use candle_nn::{Init, VarBuilder};
+
+use crate::error::Result;
+use crate::nn::softmax;
+
+#[derive(Debug, Clone)]
+pub struct Adapter {
+    /// `[L, d]`
+    queries: Tensor,
+    /// `[Lo, d]`
+    bias: Tensor,
+}
+
+impl Adapter {
+    pub fn new(vb: VarBuilder, inputs: usize, outputs: usize, d: usize) -> Result<Adapter> {
+        Ok(Adapter {
+            queries: vb.get_with_hints((outputs, d), "queries", Init::Randn { mean: 0.0, stdev: 0.02 })?,
+            bias: vb.get_with_hints((inputs, d), "position_bias", Init::Randn { mean: 0.0, stdev: 0.02 })?,
+        })
+    }
+
+    /// `v` `[n, Lo, d]` with `mask` `[n, Lo]` (1 where a position holds something) to `[n, L, d]`.
+    pub fn forward(&self, v: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        let (n, lo, d) = v.dims3()?;
+        // [n, Lo, d] × [d, L] → [n, Lo, L]
+        let scores = v.reshape((n * lo, d))?.matmul(&self.queries.t()?)?.reshape((n, lo, ()))?;
+        let scores = (scores / (d as f64).sqrt())?;
+        // Empty positions get -1e9: exp underflows to exactly 0, and no NaN arises.
+        let hole = ((mask.ones_like()? - mask)? * -1e9)?.unsqueeze(2)?;
+        let alpha = softmax(&scores.broadcast_add(&hole)?, 1)?;
+        let values = v.broadcast_add(&self.bias.narrow(0, 0, lo)?)?;
+        Ok(alpha.transpose(1, 2)?.contiguous()?.matmul(&values)?)
+    }
+}

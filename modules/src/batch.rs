@@ -1,0 +1,162 @@
+//! Batches: states of any mix of combinations turned into the tensors' buffers. Rows are
+//! ordered by observation space so each perception module sees one contiguous group; the
+//! prompt of a row is its instruction's tokens then its action space description's.
+
+use std::collections::BTreeMap;
+
+use coin_env::observation::{
+    GRID_LEN, INVENTORY_LEN, INVENTORY_ROWS, LIST_LEN, LIST_ROWS, Observer, symbol, text, write_grid, write_inventory, write_list,
+};
+use coin_env::render::View;
+use coin_env::{ActionSpace, ObservationSpace, State};
+
+use crate::controller::Prompts;
+use crate::error::{ModelError, Result};
+use crate::perception::{InventoryInput, ObsInput};
+use crate::tokenizer::CoinTokenizer;
+
+/// One row to be: a state seen through an observation space, with its prompt.
+#[derive(Debug, Clone)]
+pub struct Item<'a> {
+    pub obs: ObservationSpace,
+    pub action: ActionSpace,
+    pub state: &'a State,
+    /// Instruction tokens (the action description's are added here).
+    pub instruction: &'a [u32],
+    /// The observation's tokens, if already known (Text and Symbol).
+    pub obs_tokens: Option<&'a [u32]>,
+    /// The expert's action, for training.
+    pub target: u8,
+}
+
+/// A batch ready for the model.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// Observation groups in row order.
+    pub groups: Vec<(ObservationSpace, ObsInput)>,
+    pub prompts: Prompts,
+    pub action_spaces: Vec<ActionSpace>,
+    pub targets: Vec<u32>,
+    /// `order[row]` is the index of the row's item in the slice the batch was made from.
+    pub order: Vec<usize>,
+}
+
+impl Batch {
+    pub fn rows(&self) -> usize {
+        self.order.len()
+    }
+}
+
+/// Turns items into batches: holds the tokenizer, the renderer and the tokens of the action
+/// space descriptions.
+pub struct BatchEncoder {
+    pub tokenizer: CoinTokenizer,
+    observer: Observer,
+    descriptions: BTreeMap<ActionSpace, Vec<u32>>,
+    pad: u32,
+}
+
+impl BatchEncoder {
+    pub fn new(tokenizer: CoinTokenizer, image_size: usize) -> Result<BatchEncoder> {
+        let observer = Observer::new(image_size).map_err(|e| ModelError::Invalid(e.to_string()))?;
+        let mut descriptions = BTreeMap::new();
+        for &a in ActionSpace::ALL {
+            descriptions.insert(a, tokenizer.encode(&a.description())?);
+        }
+        let pad = tokenizer.pad_id();
+        Ok(BatchEncoder { tokenizer, observer, descriptions, pad })
+    }
+
+    /// The tokens of a Text or Symbol observation.
+    pub fn observation_tokens(&self, obs: ObservationSpace, s: &State) -> Result<Vec<u32>> {
+        match obs {
+            ObservationSpace::Text => self.tokenizer.encode(&text(s)),
+            ObservationSpace::Symbol => self.tokenizer.encode(&symbol(s)),
+            _ => Ok(Vec::new()),
+        }
+    }
+
+    pub fn encode(&self, items: &[Item]) -> Result<Batch> {
+        let mut order: Vec<usize> = (0..items.len()).collect();
+        order.sort_by_key(|&i| items[i].obs);
+        let mut groups = Vec::new();
+        let mut start = 0;
+        while start < order.len() {
+            let space = items[order[start]].obs;
+            let end = start + order[start..].iter().take_while(|&&i| items[i].obs == space).count();
+            let members: Vec<&Item> = order[start..end].iter().map(|&i| &items[i]).collect();
+            groups.push((space, self.group(space, &members)?));
+            start = end;
+        }
+        let prompts: Vec<Vec<u32>> =
+            order.iter().map(|&i| [items[i].instruction, &self.descriptions[&items[i].action]].concat()).collect();
+        Ok(Batch {
+            groups,
+            prompts: Prompts::new(&prompts),
+            action_spaces: order.iter().map(|&i| items[i].action).collect(),
+            targets: order.iter().map(|&i| items[i].target as u32).collect(),
+            order,
+        })
+    }
+
+    fn inventory(members: &[&Item]) -> InventoryInput {
+        let n = members.len();
+        let mut inv = InventoryInput { rows: vec![0.0; n * INVENTORY_LEN], mask: vec![0.0; n * INVENTORY_ROWS] };
+        for (k, it) in members.iter().enumerate() {
+            write_inventory(
+                it.state,
+                &mut inv.rows[k * INVENTORY_LEN..(k + 1) * INVENTORY_LEN],
+                &mut inv.mask[k * INVENTORY_ROWS..(k + 1) * INVENTORY_ROWS],
+            );
+        }
+        inv
+    }
+
+    fn group(&self, space: ObservationSpace, members: &[&Item]) -> Result<ObsInput> {
+        let n = members.len();
+        Ok(match space {
+            ObservationSpace::Text | ObservationSpace::Symbol => {
+                let tokens: Vec<Vec<u32>> = members
+                    .iter()
+                    .map(|it| match it.obs_tokens {
+                        Some(t) => Ok(t.to_vec()),
+                        None => self.observation_tokens(space, it.state),
+                    })
+                    .collect::<Result<_>>()?;
+                let t = tokens.iter().map(|x| x.len()).max().unwrap_or(1).max(1);
+                let mut ids = vec![self.pad; n * t];
+                let mut mask = vec![0.0; n * t];
+                for (k, row) in tokens.iter().enumerate() {
+                    ids[k * t..k * t + row.len()].copy_from_slice(row);
+                    mask[k * t..k * t + row.len()].fill(1.0);
+                }
+                ObsInput::Tokens { ids, mask, n, t }
+            }
+            ObservationSpace::Grid => {
+                let mut cells = vec![0.0; n * GRID_LEN];
+                for (k, it) in members.iter().enumerate() {
+                    write_grid(it.state, &mut cells[k * GRID_LEN..(k + 1) * GRID_LEN]);
+                }
+                ObsInput::Grid { cells, inventory: Self::inventory(members) }
+            }
+            ObservationSpace::List => {
+                let mut rows = vec![0.0; n * LIST_LEN];
+                let mut mask = vec![0.0; n * LIST_ROWS];
+                for (k, it) in members.iter().enumerate() {
+                    write_list(it.state, &mut rows[k * LIST_LEN..(k + 1) * LIST_LEN], &mut mask[k * LIST_ROWS..(k + 1) * LIST_ROWS]);
+                }
+                ObsInput::List { rows, mask, inventory: Self::inventory(members) }
+            }
+            ObservationSpace::TopView | ObservationSpace::SideView => {
+                let view = if space == ObservationSpace::TopView { View::Top } else { View::Side };
+                let size = self.observer.renderer().size();
+                let frame = 3 * size * size;
+                let mut pixels = vec![0u8; n * frame];
+                for (k, it) in members.iter().enumerate() {
+                    self.observer.renderer().render(view, it.state, &mut pixels[k * frame..(k + 1) * frame]);
+                }
+                ObsInput::Image { pixels, size, inventory: Self::inventory(members) }
+            }
+        })
+    }
+}

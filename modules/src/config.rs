@@ -1,0 +1,307 @@
+//! Configurations: the controller's (Hugging Face GPT-2 `config.json`, read unchanged), the
+//! rest of the model's, the trainer's, and the presets that pick all three.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModelError, Result};
+
+fn default_eps() -> f64 {
+    1e-5
+}
+fn default_activation() -> String {
+    "gelu_new".to_string()
+}
+fn default_positions() -> usize {
+    1024
+}
+
+/// GPT-2's configuration, with Hugging Face's field names so a real `config.json` reads as is
+/// (fields we do not use are ignored).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Gpt2Config {
+    pub vocab_size: usize,
+    #[serde(default = "default_positions")]
+    pub n_positions: usize,
+    pub n_embd: usize,
+    pub n_layer: usize,
+    pub n_head: usize,
+    /// Width of the MLP; `None` means 4 × `n_embd`.
+    #[serde(default)]
+    pub n_inner: Option<usize>,
+    #[serde(default = "default_eps")]
+    pub layer_norm_epsilon: f64,
+    #[serde(default = "default_activation")]
+    pub activation_function: String,
+    #[serde(default)]
+    pub model_type: Option<String>,
+}
+
+impl Gpt2Config {
+    pub fn read(path: &Path) -> Result<Gpt2Config> {
+        let text = std::fs::read_to_string(path).map_err(|e| ModelError::io("read", path, e))?;
+        let cfg: Gpt2Config = serde_json::from_str(&text).map_err(|e| ModelError::Config {
+            path: path.to_path_buf(),
+            what: "GPT-2 config.json",
+            reason: e.to_string(),
+        })?;
+        cfg.check().map_err(|reason| ModelError::Config { path: path.to_path_buf(), what: "GPT-2 config.json", reason })?;
+        Ok(cfg)
+    }
+
+    pub fn check(&self) -> std::result::Result<(), String> {
+        if self.n_embd == 0 || self.n_head == 0 || self.n_embd % self.n_head != 0 {
+            return Err(format!("n_embd {} must be a positive multiple of n_head {}", self.n_embd, self.n_head));
+        }
+        if !matches!(self.activation_function.as_str(), "gelu_new" | "gelu_pytorch_tanh" | "gelu") {
+            return Err(format!("activation_function '{}' is not supported; use gelu_new", self.activation_function));
+        }
+        Ok(())
+    }
+
+    pub fn inner(&self) -> usize {
+        self.n_inner.unwrap_or(4 * self.n_embd)
+    }
+}
+
+/// Everything but the controller: the perception modules, adapters and action heads. Widths
+/// follow the controller's `n_embd`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// `L`: vectors per observation after the adapter.
+    pub obs_tokens: usize,
+    /// Action-query tokens, and so vectors per action embedding.
+    pub action_tokens: usize,
+    /// Side of TopView and SideView images.
+    pub image_size: usize,
+    /// Channels of the image CNN's first two layers (the third gives `n_embd`).
+    pub cnn_channels: [usize; 2],
+    /// Hidden channels of the Grid convolutions, the List and inventory 1-D convolutions.
+    pub hidden: usize,
+    /// Longest Text or Symbol observation in tokens.
+    pub max_obs_tokens: usize,
+    /// Hidden width of the action heads.
+    pub head_hidden: usize,
+}
+
+/// How training goes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub learning_rate: f64,
+    pub batch_size: usize,
+    pub epochs: usize,
+    /// Fraction of all steps spent warming the learning rate up from 0.
+    pub warmup: f64,
+    pub weight_decay: f64,
+    /// Largest global gradient norm.
+    pub clip_norm: f64,
+    /// Fraction of episodes held out for validation.
+    pub validation: f64,
+    pub seed: u64,
+}
+
+/// A named set of sizes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    Tiny,
+    Cpu,
+    Paper,
+}
+
+impl std::str::FromStr for Preset {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        match s {
+            "tiny" => Ok(Preset::Tiny),
+            "cpu" => Ok(Preset::Cpu),
+            "paper" => Ok(Preset::Paper),
+            _ => Err(format!("unknown preset '{s}'; expected tiny, cpu or paper")),
+        }
+    }
+}
+
+impl std::fmt::Display for Preset {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Preset::Tiny => "tiny",
+            Preset::Cpu => "cpu",
+            Preset::Paper => "paper",
+        })
+    }
+}
+
+/// The whole configuration of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunConfig {
+    pub preset: Preset,
+    pub controller: Gpt2Config,
+    pub model: ModelConfig,
+    pub train: TrainConfig,
+}
+
+impl Preset {
+    /// The preset's configuration for a tokenizer of `vocab_size` words.
+    pub fn config(self, vocab_size: usize) -> RunConfig {
+        let (d, layers, heads, positions) = match self {
+            Preset::Tiny => (32, 2, 2, 64),
+            Preset::Cpu => (96, 3, 4, 64),
+            Preset::Paper => (768, 6, 12, 1024),
+        };
+        let controller = Gpt2Config {
+            vocab_size,
+            n_positions: positions,
+            n_embd: d,
+            n_layer: layers,
+            n_head: heads,
+            n_inner: None,
+            layer_norm_epsilon: 1e-5,
+            activation_function: "gelu_new".into(),
+            model_type: Some("gpt2".into()),
+        };
+        let model = ModelConfig {
+            obs_tokens: 10,
+            action_tokens: 4,
+            image_size: 64,
+            cnn_channels: match self {
+                Preset::Tiny => [8, 16],
+                Preset::Cpu => [16, 32],
+                Preset::Paper => [32, 64],
+            },
+            hidden: match self {
+                Preset::Tiny => 32,
+                Preset::Cpu => 64,
+                Preset::Paper => 256,
+            },
+            max_obs_tokens: 96,
+            head_hidden: d,
+        };
+        let train = match self {
+            Preset::Tiny => TrainConfig {
+                learning_rate: 1e-3,
+                batch_size: 32,
+                epochs: 8,
+                warmup: 0.05,
+                weight_decay: 0.01,
+                clip_norm: 1.0,
+                validation: 0.05,
+                seed: 0,
+            },
+            Preset::Cpu => TrainConfig {
+                learning_rate: 1e-3,
+                batch_size: 64,
+                epochs: 10,
+                warmup: 0.03,
+                weight_decay: 0.01,
+                clip_norm: 1.0,
+                validation: 0.02,
+                seed: 0,
+            },
+            // The paper's: AdamW 3e-4 with a linear schedule, batch 8, 80 epochs.
+            Preset::Paper => TrainConfig {
+                learning_rate: 3e-4,
+                batch_size: 8,
+                epochs: 80,
+                warmup: 0.0,
+                weight_decay: 0.01,
+                clip_norm: 1.0,
+                validation: 0.02,
+                seed: 0,
+            },
+        };
+        RunConfig { preset: self, controller, model, train }
+    }
+}
+
+impl RunConfig {
+    pub fn d(&self) -> usize {
+        self.controller.n_embd
+    }
+
+    /// Overrides from a JSON file: any subset of `controller`, `model` and `train` fields.
+    pub fn with_overrides(self, path: &Path) -> Result<RunConfig> {
+        let text = std::fs::read_to_string(path).map_err(|e| ModelError::io("read", path, e))?;
+        let bad = |reason: String| ModelError::Config { path: path.to_path_buf(), what: "run configuration", reason };
+        let patch: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let mut base = serde_json::to_value(&self).expect("a config serializes");
+        merge(&mut base, &patch, "").map_err(bad)?;
+        let cfg: RunConfig = serde_json::from_value(base).map_err(|e| bad(e.to_string()))?;
+        cfg.check().map_err(bad)?;
+        Ok(cfg)
+    }
+
+    pub fn check(&self) -> std::result::Result<(), String> {
+        self.controller.check()?;
+        let t = &self.train;
+        if t.batch_size == 0 || t.epochs == 0 {
+            return Err(format!("batch_size {} and epochs {} must be positive", t.batch_size, t.epochs));
+        }
+        if !(t.learning_rate > 0.0 && t.learning_rate.is_finite()) {
+            return Err(format!("learning_rate {} must be positive", t.learning_rate));
+        }
+        if !(0.0..0.5).contains(&t.validation) || !(0.0..1.0).contains(&t.warmup) {
+            return Err(format!("validation {} must be in [0, 0.5) and warmup {} in [0, 1)", t.validation, t.warmup));
+        }
+        let m = &self.model;
+        if m.image_size % 8 != 0 || m.image_size < 32 {
+            return Err(format!("image_size {} must be a multiple of 8, at least 32", m.image_size));
+        }
+        if m.obs_tokens == 0 || m.action_tokens == 0 {
+            return Err("obs_tokens and action_tokens must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+/// Writes `patch` over `base`, refusing keys `base` does not have (a typo should not pass).
+fn merge(base: &mut serde_json::Value, patch: &serde_json::Value, at: &str) -> std::result::Result<(), String> {
+    match (base, patch) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(p)) => {
+            for (k, v) in p {
+                let here = if at.is_empty() { k.clone() } else { format!("{at}.{k}") };
+                match b.get_mut(k) {
+                    Some(slot) if slot.is_object() => merge(slot, v, &here)?,
+                    Some(slot) => *slot = v.clone(),
+                    None => return Err(format!("unknown setting '{here}'")),
+                }
+            }
+            Ok(())
+        }
+        (b, p) => {
+            *b = p.clone();
+            Ok(())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_hugging_face_distilgpt2_config_reads_unchanged() {
+        let json = r#"{"_num_labels": 1, "activation_function": "gelu_new", "architectures": ["GPT2LMHeadModel"],
+            "attn_pdrop": 0.1, "bos_token_id": 50256, "embd_pdrop": 0.1, "eos_token_id": 50256,
+            "initializer_range": 0.02, "layer_norm_epsilon": 1e-05, "model_type": "gpt2", "n_ctx": 1024,
+            "n_embd": 768, "n_head": 12, "n_layer": 6, "n_positions": 1024, "resid_pdrop": 0.1,
+            "summary_activation": null, "vocab_size": 50257}"#;
+        let cfg: Gpt2Config = serde_json::from_str(json).unwrap();
+        assert_eq!((cfg.n_embd, cfg.n_layer, cfg.n_head, cfg.vocab_size, cfg.inner()), (768, 6, 12, 50257, 3072));
+        assert!(cfg.check().is_ok());
+    }
+
+    #[test]
+    fn overrides_patch_known_fields_and_refuse_unknown_ones() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.json");
+        std::fs::write(&p, r#"{"train": {"epochs": 3}, "controller": {"n_layer": 1}}"#).unwrap();
+        let cfg = Preset::Tiny.config(50).with_overrides(&p).unwrap();
+        assert_eq!((cfg.train.epochs, cfg.controller.n_layer), (3, 1));
+        std::fs::write(&p, r#"{"train": {"epoch": 3}}"#).unwrap();
+        let e = Preset::Tiny.config(50).with_overrides(&p).unwrap_err();
+        assert!(e.to_string().contains("unknown setting 'train.epoch'"), "{e}");
+        std::fs::write(&p, r#"{"train": {"batch_size": 0}}"#).unwrap();
+        assert!(Preset::Tiny.config(50).with_overrides(&p).unwrap_err().to_string().contains("batch_size 0"));
+    }
+}

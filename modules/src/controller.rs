@@ -1,0 +1,196 @@
+//! The controller: a GPT-2 transformer with Hugging Face's weight names and shapes
+//! (`wte`, `wpe`, `h.N.ln_1`, `h.N.attn.c_attn` stored `[in, out]`, ..., `ln_f`), so a local
+//! DistilGPT-2 `model.safetensors` loads unchanged, plus COIN's learned action queries.
+//!
+//! Input per row: the `L` observation vectors, the prompt's token embeddings (instruction,
+//! then the action-space description) and the action queries, with position embeddings
+//! `0..T_row`. Rows are padded at the end, after their queries, so causal attention never
+//! looks at padding and a row's output does not depend on the rest of the batch. Output: the
+//! vectors at the query positions, `[B, action_tokens, d]`.
+
+use candle_core::{D, Device, Module, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use crate::config::Gpt2Config;
+use crate::error::{ModelError, Result};
+use crate::nn::{Dense, LayerNorm, softmax};
+
+#[derive(Debug, Clone)]
+struct Attention {
+    c_attn: Dense,
+    c_proj: Dense,
+    heads: usize,
+}
+
+#[derive(Debug, Clone)]
+struct Block {
+    ln_1: LayerNorm,
+    attn: Attention,
+    ln_2: LayerNorm,
+    c_fc: Dense,
+    mlp_proj: Dense,
+}
+
+impl Block {
+    fn new(vb: VarBuilder, cfg: &Gpt2Config) -> Result<Block> {
+        let d = cfg.n_embd;
+        // GPT-2 scales the residual projections by 1/√(2 · layers).
+        let proj_std = 0.02 / (2.0 * cfg.n_layer as f64).sqrt();
+        Ok(Block {
+            ln_1: LayerNorm::new(vb.pp("ln_1"), d, cfg.layer_norm_epsilon)?,
+            attn: Attention {
+                c_attn: Dense::new(vb.pp("attn").pp("c_attn"), d, 3 * d, 0.02)?,
+                c_proj: Dense::new(vb.pp("attn").pp("c_proj"), d, d, proj_std)?,
+                heads: cfg.n_head,
+            },
+            ln_2: LayerNorm::new(vb.pp("ln_2"), d, cfg.layer_norm_epsilon)?,
+            c_fc: Dense::new(vb.pp("mlp").pp("c_fc"), d, cfg.inner(), 0.02)?,
+            mlp_proj: Dense::new(vb.pp("mlp").pp("c_proj"), cfg.inner(), d, proj_std)?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, causal: &Tensor) -> candle_core::Result<Tensor> {
+        let a = self.attention(&self.ln_1.forward(x)?, causal)?;
+        let x = (x + a)?;
+        let m = self.mlp_proj.forward(&self.c_fc.forward(&self.ln_2.forward(&x)?)?.gelu()?)?;
+        x + m
+    }
+
+    fn attention(&self, x: &Tensor, causal: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, t, d) = x.dims3()?;
+        let h = self.attn.heads;
+        let dh = d / h;
+        let qkv = self.attn.c_attn.forward(x)?;
+        let split = |k: usize| qkv.narrow(D::Minus1, k * d, d)?.reshape((b, t, h, dh))?.transpose(1, 2)?.contiguous();
+        let (q, k, v) = (split(0)?, split(1)?, split(2)?);
+        let scores = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?.broadcast_add(causal)?;
+        let att = softmax(&scores, 3)?;
+        let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))?;
+        self.attn.c_proj.forward(&y)
+    }
+}
+
+/// The prompt tokens of a batch: row `r` has `lens[r]` ids at `ids[r * width..]`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Prompts {
+    pub ids: Vec<u32>,
+    pub lens: Vec<usize>,
+    pub width: usize,
+}
+
+impl Prompts {
+    pub fn new(rows: &[Vec<u32>]) -> Prompts {
+        let width = rows.iter().map(|r| r.len()).max().unwrap_or(0).max(1);
+        let mut ids = vec![0u32; rows.len() * width];
+        for (r, row) in rows.iter().enumerate() {
+            ids[r * width..r * width + row.len()].copy_from_slice(row);
+        }
+        Prompts { ids, lens: rows.iter().map(|r| r.len()).collect(), width }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Controller {
+    pub cfg: Gpt2Config,
+    wte: Tensor,
+    wpe: Tensor,
+    blocks: Vec<Block>,
+    ln_f: LayerNorm,
+    queries: Tensor,
+    obs_tokens: usize,
+}
+
+impl Controller {
+    pub fn new(vb: VarBuilder, cfg: &Gpt2Config, obs_tokens: usize, action_tokens: usize) -> Result<Controller> {
+        let d = cfg.n_embd;
+        let normal = Init::Randn { mean: 0.0, stdev: 0.02 };
+        let blocks = (0..cfg.n_layer).map(|i| Block::new(vb.pp("h").pp(i), cfg)).collect::<Result<Vec<_>>>()?;
+        Ok(Controller {
+            cfg: cfg.clone(),
+            wte: vb.pp("wte").get_with_hints((cfg.vocab_size, d), "weight", normal)?,
+            wpe: vb.pp("wpe").get_with_hints((cfg.n_positions, d), "weight", Init::Randn { mean: 0.0, stdev: 0.01 })?,
+            blocks,
+            ln_f: LayerNorm::new(vb.pp("ln_f"), d, cfg.layer_norm_epsilon)?,
+            queries: vb.pp("action_queries").get_with_hints((action_tokens, d), "weight", normal)?,
+            obs_tokens,
+        })
+    }
+
+    pub fn action_tokens(&self) -> usize {
+        self.queries.dim(0).expect("queries are 2-D")
+    }
+
+    /// The token embedding table (the Text and Symbol perception modules start from it).
+    pub fn token_embeddings(&self) -> &Tensor {
+        &self.wte
+    }
+
+    fn causal(t: usize, device: &Device) -> candle_core::Result<Tensor> {
+        let mask: Vec<f32> = (0..t * t).map(|k| if k % t > k / t { f32::NEG_INFINITY } else { 0.0 }).collect();
+        Tensor::from_vec(mask, (t, t), device)
+    }
+
+    /// Runs the transformer on input embeddings `[B, T, d]` (positions added here) and returns
+    /// the final hidden states after `ln_f`.
+    pub fn transform(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (_, t, _) = x.dims3()?;
+        let mut h = x.broadcast_add(&self.wpe.narrow(0, 0, t)?)?;
+        let causal = Self::causal(t, x.device())?;
+        for b in &self.blocks {
+            h = b.forward(&h, &causal)?;
+        }
+        self.ln_f.forward(&h)
+    }
+
+    /// GPT-2 on token ids `[B, T]`: the hidden states after `ln_f` (for checking against other
+    /// GPT-2 implementations).
+    pub fn forward_ids(&self, ids: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, t) = ids.dims2()?;
+        let x = self.wte.index_select(&ids.flatten_all()?, 0)?.reshape((b, t, self.cfg.n_embd))?;
+        self.transform(&x)
+    }
+
+    /// The action embeddings `[B, action_tokens, d]` of observation vectors `obs` `[B, L, d]`.
+    pub fn forward(&self, obs: &Tensor, prompts: &Prompts) -> Result<Tensor> {
+        let (b, l, d) = obs.dims3()?;
+        if l != self.obs_tokens || d != self.cfg.n_embd || prompts.lens.len() != b {
+            return Err(ModelError::Invalid(format!(
+                "the controller takes [{b}, {}, {}] observations for {} prompts, got {:?}",
+                self.obs_tokens,
+                self.cfg.n_embd,
+                prompts.lens.len(),
+                obs.dims()
+            )));
+        }
+        let q = self.action_tokens();
+        let t = l + prompts.width + q;
+        if t > self.cfg.n_positions {
+            return Err(ModelError::Invalid(format!("a sequence of {t} tokens is longer than n_positions {}", self.cfg.n_positions)));
+        }
+        let dev = obs.device();
+        let ids = Tensor::from_slice(&prompts.ids, prompts.ids.len(), dev)?;
+        let tokens = self.wte.index_select(&ids, 0)?;
+        // One table of every vector a sequence may hold, then each row's positions point into it.
+        let pad_row = (b * l + prompts.ids.len() + q) as u32;
+        let source = Tensor::cat(&[&obs.reshape((b * l, d))?, &tokens, &self.queries, &Tensor::zeros((1, d), obs.dtype(), dev)?], 0)?;
+        let mut index = vec![pad_row; b * t];
+        let mut gather = Vec::with_capacity(b * q);
+        for r in 0..b {
+            let row = &mut index[r * t..(r + 1) * t];
+            for (k, slot) in row[..l].iter_mut().enumerate() {
+                *slot = (r * l + k) as u32;
+            }
+            let n = prompts.lens[r];
+            for k in 0..n {
+                row[l + k] = (b * l + r * prompts.width + k) as u32;
+            }
+            for k in 0..q {
+                row[l + n + k] = (b * l + prompts.ids.len() + k) as u32;
+                gather.push((r * t + l + n + k) as u32);
+            }
+        }
+        let x = source.index_select(&Tensor::from_vec(index, b * t, dev)?, 0)?.reshape((b, t, d))?;
+        let hidden = self.transform(&x)?.reshape((b * t, d))?;
+        Ok(hidden.index_select(&Tensor::from_vec(gather, b * q, dev)?, 0)?.reshape((b, q, d))?)
+    }
+}

@@ -1,0 +1,398 @@
+//! The COIN agent assembled: a perception module (with adapter) per observation space, the
+//! shared controller, an action head per action space; each with its own parameter store, so
+//! each is saved, loaded, frozen and swapped alone.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+use std::str::FromStr;
+
+use candle_core::{DType, Device, Tensor, Var};
+use coin_env::{ActionSpace, ObservationSpace};
+use serde::{Deserialize, Serialize};
+
+use crate::action_head::ActionHead;
+use crate::batch::Batch;
+use crate::checkpoint::{RunDir, read_json, write_json};
+use crate::config::{Gpt2Config, ModelConfig, RunConfig};
+use crate::controller::Controller;
+use crate::error::{ModelError, Result};
+use crate::params::ParamStore;
+use crate::perception::PerceptionModule;
+
+/// A module of the agent, as named on the command line and in run folders.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum ModuleId {
+    Controller,
+    Perception(ObservationSpace),
+    ActionHead(ActionSpace),
+}
+
+impl ModuleId {
+    pub fn name(self) -> String {
+        match self {
+            ModuleId::Controller => "controller".into(),
+            ModuleId::Perception(s) => format!("perception:{s}"),
+            ModuleId::ActionHead(s) => format!("action_head:{s}"),
+        }
+    }
+}
+
+/// A part that can learn or be frozen: `controller`, `action_heads` or `action_head:SPACE`,
+/// `perception` or `perception:SPACE` (the encoders), `adapters` or `adapter:SPACE`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Part {
+    Controller,
+    ActionHeads(Option<ActionSpace>),
+    Perception(Option<ObservationSpace>),
+    Adapters(Option<ObservationSpace>),
+}
+
+impl FromStr for Part {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        let (kind, space) = match s.split_once(':') {
+            Some((k, sp)) => (k, Some(sp)),
+            None => (s, None),
+        };
+        let obs = |sp: Option<&str>| sp.map(|x| x.parse::<ObservationSpace>().map_err(|e| e.to_string())).transpose();
+        let act = |sp: Option<&str>| sp.map(|x| x.parse::<ActionSpace>().map_err(|e| e.to_string())).transpose();
+        match kind {
+            "controller" if space.is_none() => Ok(Part::Controller),
+            "action_heads" | "action_head" => Ok(Part::ActionHeads(act(space)?)),
+            "perception" => Ok(Part::Perception(obs(space)?)),
+            "adapters" | "adapter" => Ok(Part::Adapters(obs(space)?)),
+            _ => Err(format!(
+                "unknown part '{s}'; expected controller, action_heads, action_head:SPACE, perception, perception:SPACE, adapters or adapter:SPACE"
+            )),
+        }
+    }
+}
+
+impl Part {
+    fn covers(self, other: Part) -> bool {
+        match (self, other) {
+            (Part::Controller, Part::Controller) => true,
+            (Part::ActionHeads(a), Part::ActionHeads(b)) => a.is_none() || a == b,
+            (Part::Perception(a), Part::Perception(b)) => a.is_none() || a == b,
+            (Part::Adapters(a), Part::Adapters(b)) => a.is_none() || a == b,
+            _ => false,
+        }
+    }
+}
+
+/// Which parts learn: everything, only those of `--train`, or all but those of `--freeze`.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Learning {
+    pub train: Option<Vec<Part>>,
+    pub freeze: Vec<Part>,
+}
+
+impl Learning {
+    /// Nothing learns (evaluation, serving).
+    pub fn none() -> Learning {
+        Learning { train: Some(Vec::new()), freeze: Vec::new() }
+    }
+
+    pub fn learns(&self, part: Part) -> bool {
+        let listed = |parts: &[Part]| parts.iter().any(|p| p.covers(part));
+        match &self.train {
+            Some(parts) => listed(parts),
+            None => !listed(&self.freeze),
+        }
+    }
+}
+
+/// A perception module's `config.json`: enough to build it alone.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PerceptionConfig {
+    pub space: ObservationSpace,
+    pub d: usize,
+    pub vocab_size: usize,
+    pub model: ModelConfig,
+}
+
+/// An action head's `config.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActionHeadConfig {
+    pub space: ActionSpace,
+    pub input: usize,
+    pub hidden: usize,
+    pub actions: usize,
+}
+
+/// The controller's `config.json`: Hugging Face's GPT-2 fields, and COIN's beside them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ControllerConfig {
+    #[serde(flatten)]
+    pub gpt2: Gpt2Config,
+    pub coin_obs_tokens: usize,
+    pub coin_action_tokens: usize,
+}
+
+/// Loads the perception module of `space` alone from its folder.
+pub fn load_perception(dir: &Path, device: &Device, frozen: bool) -> Result<(PerceptionModule, ParamStore)> {
+    let cfg: PerceptionConfig = read_json(&dir.join("config.json"), "perception module config")?;
+    let store = ParamStore::from_safetensors(&ModuleId::Perception(cfg.space).name(), &dir.join("model.safetensors"), &[], device)?;
+    let store = if frozen { store.freezing(&[""]) } else { store };
+    let m = PerceptionModule::new(store.var_builder(), cfg.space, cfg.d, cfg.vocab_size, &cfg.model).map_err(|e| at(dir, e))?;
+    Ok((m, store))
+}
+
+/// Loads an action head alone from its folder.
+pub fn load_action_head(dir: &Path, device: &Device, frozen: bool) -> Result<(ActionHead, ParamStore)> {
+    let cfg: ActionHeadConfig = read_json(&dir.join("config.json"), "action head config")?;
+    let store = ParamStore::from_safetensors(&ModuleId::ActionHead(cfg.space).name(), &dir.join("model.safetensors"), &[], device)?;
+    let store = if frozen { store.freezing(&[""]) } else { store };
+    let h = ActionHead::new(store.var_builder(), cfg.space, cfg.input, cfg.hidden).map_err(|e| at(dir, e))?;
+    Ok((h, store))
+}
+
+/// Loads the controller alone from its folder (ours, or a Hugging Face GPT-2 one, whose
+/// `transformer.` prefix is dropped and whose action queries are drawn from `seed`).
+pub fn load_controller(dir: &Path, device: &Device, frozen: bool, action_tokens: usize, obs_tokens: usize, seed: u64) -> Result<(Controller, ParamStore)> {
+    let text = std::fs::read_to_string(dir.join("config.json")).map_err(|e| ModelError::io("read", &dir.join("config.json"), e))?;
+    let value: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| ModelError::Config { path: dir.join("config.json"), what: "controller config", reason: e.to_string() })?;
+    let gpt2 = Gpt2Config::read(&dir.join("config.json"))?;
+    let obs = value.get("coin_obs_tokens").and_then(|v| v.as_u64()).map_or(obs_tokens, |v| v as usize);
+    let act = value.get("coin_action_tokens").and_then(|v| v.as_u64()).map_or(action_tokens, |v| v as usize);
+    let store = ParamStore::from_safetensors("controller", &dir.join("model.safetensors"), &["transformer."], device)?
+        .drawing_missing(seed, &["action_queries"]);
+    let store = if frozen { store.freezing(&[""]) } else { store };
+    let c = Controller::new(store.var_builder(), &gpt2, obs, act).map_err(|e| at(dir, e))?;
+    Ok((c, store))
+}
+
+/// Names the checkpoint folder in an error from building a module out of it.
+fn at(dir: &Path, e: ModelError) -> ModelError {
+    match e {
+        ModelError::Candle(c) => ModelError::Checkpoint { path: dir.to_path_buf(), reason: c.to_string() },
+        other => other,
+    }
+}
+
+/// Where the agent's modules come from.
+pub enum Source<'a> {
+    /// All drawn fresh from the run configuration's seed.
+    Fresh,
+    /// From a run folder; modules it lacks are drawn fresh if `fill` is set, else an error.
+    Run { dir: &'a RunDir, fill: bool },
+}
+
+pub struct CoinModel {
+    pub config: RunConfig,
+    pub controller: Controller,
+    pub perception: BTreeMap<ObservationSpace, PerceptionModule>,
+    pub heads: BTreeMap<ActionSpace, ActionHead>,
+    pub stores: BTreeMap<ModuleId, ParamStore>,
+    pub device: Device,
+}
+
+impl CoinModel {
+    /// Builds the agent for the given spaces.
+    pub fn build(
+        config: &RunConfig,
+        obs: &BTreeSet<ObservationSpace>,
+        actions: &BTreeSet<ActionSpace>,
+        source: Source,
+        learning: &Learning,
+        device: &Device,
+    ) -> Result<CoinModel> {
+        let seed = config.train.seed;
+        let d = config.d();
+        let q = config.model.action_tokens;
+        let mut stores = BTreeMap::new();
+        let existing = |kind: &str, space: Option<&str>| match &source {
+            Source::Run { dir, .. } => {
+                let m = dir.module(kind, space);
+                m.join("model.safetensors").exists().then_some(m)
+            }
+            Source::Fresh => None,
+        };
+        let missing = |what: String| -> Result<()> {
+            match &source {
+                Source::Run { dir, fill: false } => {
+                    Err(ModelError::Invalid(format!("the run in {} has no {what}; train one with --init", dir.0.display())))
+                }
+                _ => Ok(()),
+            }
+        };
+
+        let frozen_all = |learns: bool| if learns { vec![] } else { vec![""] };
+        let (controller, cstore) = match existing("controller", None) {
+            Some(dir) => load_controller(&dir, device, !learning.learns(Part::Controller), q, config.model.obs_tokens, seed)?,
+            None => {
+                missing("controller".into())?;
+                let store = ParamStore::seeded("controller", seed, device).freezing(&frozen_all(learning.learns(Part::Controller)));
+                (Controller::new(store.var_builder(), &config.controller, config.model.obs_tokens, q)?, store)
+            }
+        };
+        stores.insert(ModuleId::Controller, cstore);
+
+        let mut perception = BTreeMap::new();
+        for &space in obs {
+            let id = ModuleId::Perception(space);
+            let mut frozen = Vec::new();
+            if !learning.learns(Part::Perception(Some(space))) {
+                frozen.push("encoder.");
+            }
+            if !learning.learns(Part::Adapters(Some(space))) {
+                frozen.push("adapter.");
+            }
+            let (module, store) = match existing("perception", Some(space.name())) {
+                Some(dir) => {
+                    let cfg: PerceptionConfig = read_json(&dir.join("config.json"), "perception module config")?;
+                    if cfg.d != d || cfg.space != space {
+                        return Err(ModelError::Checkpoint {
+                            path: dir.clone(),
+                            reason: format!("it is a {} module of width {}, this model needs {space} of width {d}", cfg.space, cfg.d),
+                        });
+                    }
+                    let store = ParamStore::from_safetensors(&id.name(), &dir.join("model.safetensors"), &[], device)?.freezing(&frozen);
+                    let m = PerceptionModule::new(store.var_builder(), space, d, config.controller.vocab_size, &cfg.model).map_err(|e| at(&dir, e))?;
+                    (m, store)
+                }
+                None => {
+                    missing(id.name())?;
+                    let store = ParamStore::seeded(&id.name(), seed, device).freezing(&frozen);
+                    let m = PerceptionModule::new(store.var_builder(), space, d, config.controller.vocab_size, &config.model)?;
+                    if space.is_text() {
+                        // Text and Symbol start from the controller's token embeddings.
+                        store.set("encoder.wte.weight", &controller.token_embeddings().detach())?;
+                    }
+                    (m, store)
+                }
+            };
+            perception.insert(space, module);
+            stores.insert(id, store);
+        }
+
+        let mut heads = BTreeMap::new();
+        for &space in actions {
+            let id = ModuleId::ActionHead(space);
+            let frozen = frozen_all(learning.learns(Part::ActionHeads(Some(space))));
+            let (head, store) = match existing("action_head", Some(space.name())) {
+                Some(dir) => {
+                    let store = ParamStore::from_safetensors(&id.name(), &dir.join("model.safetensors"), &[], device)?.freezing(&frozen);
+                    let h = ActionHead::new(store.var_builder(), space, q * d, config.model.head_hidden).map_err(|e| at(&dir, e))?;
+                    (h, store)
+                }
+                None => {
+                    missing(id.name())?;
+                    let store = ParamStore::seeded(&id.name(), seed, device).freezing(&frozen);
+                    (ActionHead::new(store.var_builder(), space, q * d, config.model.head_hidden)?, store)
+                }
+            };
+            heads.insert(space, head);
+            stores.insert(id, store);
+        }
+        Ok(CoinModel { config: config.clone(), controller, perception, heads, stores, device: device.clone() })
+    }
+
+    /// Every parameter that learns, named `module/tensor`.
+    pub fn trainable(&self) -> Vec<(String, Var)> {
+        self.stores
+            .iter()
+            .flat_map(|(id, s)| s.trainable().into_iter().map(move |(n, v)| (format!("{}/{n}", id.name()), v)))
+            .collect()
+    }
+
+    /// Scalars in all modules.
+    pub fn parameter_count(&self) -> usize {
+        self.stores.values().map(|s| s.count()).sum()
+    }
+
+    /// Writes every module into the run folder.
+    pub fn save(&self, run: &RunDir) -> Result<()> {
+        let d = self.config.d();
+        for (id, store) in &self.stores {
+            let (dir, config) = match *id {
+                ModuleId::Controller => {
+                    let c = ControllerConfig {
+                        gpt2: self.controller.cfg.clone(),
+                        coin_obs_tokens: self.config.model.obs_tokens,
+                        coin_action_tokens: self.config.model.action_tokens,
+                    };
+                    (run.module("controller", None), serde_json::to_value(c))
+                }
+                ModuleId::Perception(space) => {
+                    let c = PerceptionConfig { space, d, vocab_size: self.controller.cfg.vocab_size, model: self.config.model.clone() };
+                    (run.module("perception", Some(space.name())), serde_json::to_value(c))
+                }
+                ModuleId::ActionHead(space) => {
+                    let c = ActionHeadConfig {
+                        space,
+                        input: self.config.model.action_tokens * d,
+                        hidden: self.config.model.head_hidden,
+                        actions: space.num_actions(),
+                    };
+                    (run.module("action_head", Some(space.name())), serde_json::to_value(c))
+                }
+            };
+            store.save(&dir.join("model.safetensors"))?;
+            write_json(&config.expect("configs serialize"), &dir.join("config.json"))?;
+        }
+        Ok(())
+    }
+
+    /// Logits per action space for the batch's rows: `(space, rows, [rows, actions])`.
+    pub fn logits(&self, batch: &Batch) -> Result<Vec<(ActionSpace, Vec<usize>, Tensor)>> {
+        let dev = &self.device;
+        let mut parts = Vec::with_capacity(batch.groups.len());
+        for (space, input) in &batch.groups {
+            let m = self
+                .perception
+                .get(space)
+                .ok_or_else(|| ModelError::Invalid(format!("this agent has no perception module for {space}")))?;
+            parts.push(m.forward(input, dev)?);
+        }
+        let obs = Tensor::cat(&parts, 0)?;
+        let emb = self.controller.forward(&obs, &batch.prompts)?;
+        let mut out = Vec::new();
+        for (space, head) in &self.heads {
+            let rows: Vec<usize> = (0..batch.rows()).filter(|&r| batch.action_spaces[r] == *space).collect();
+            if rows.is_empty() {
+                continue;
+            }
+            let idx = Tensor::from_vec(rows.iter().map(|&r| r as u32).collect::<Vec<_>>(), rows.len(), dev)?;
+            out.push((*space, rows, head.forward(&emb.index_select(&idx, 0)?)?));
+        }
+        let covered: usize = out.iter().map(|(_, r, _)| r.len()).sum();
+        if covered != batch.rows() {
+            let missing: BTreeSet<_> = batch.action_spaces.iter().filter(|a| !self.heads.contains_key(a)).collect();
+            return Err(ModelError::Invalid(format!("this agent has no action head for {missing:?}")));
+        }
+        Ok(out)
+    }
+
+    /// The mean cross-entropy over the batch's rows, and how many rows the logits get right.
+    pub fn loss(&self, batch: &Batch) -> Result<(Tensor, usize)> {
+        let mut total: Option<Tensor> = None;
+        let mut correct = 0;
+        for (_, rows, logits) in self.logits(batch)? {
+            let targets: Vec<u32> = rows.iter().map(|&r| batch.targets[r]).collect();
+            let t = Tensor::from_vec(targets.clone(), targets.len(), &self.device)?;
+            let ce = (candle_nn::loss::cross_entropy(&logits, &t)? * (rows.len() as f64 / batch.rows() as f64))?;
+            let pred = logits.argmax(1)?.to_vec1::<u32>()?;
+            correct += pred.iter().zip(&targets).filter(|(p, t)| p == t).count();
+            total = Some(match total {
+                Some(x) => (x + ce)?,
+                None => ce,
+            });
+        }
+        let loss = total.unwrap_or(Tensor::zeros((), DType::F32, &self.device)?);
+        Ok((loss, correct))
+    }
+
+    /// The greedy action of every row, in row order.
+    pub fn act(&self, batch: &Batch) -> Result<Vec<u8>> {
+        let mut actions = vec![0u8; batch.rows()];
+        for (_, rows, logits) in self.logits(batch)? {
+            let pred = logits.argmax(1)?.to_vec1::<u32>()?;
+            for (r, p) in rows.into_iter().zip(pred) {
+                actions[r] = p as u8;
+            }
+        }
+        Ok(actions)
+    }
+}

@@ -1,0 +1,83 @@
+//! Small layers shared by the modules, written so that every parameter gets its gradient
+//! (candle's `LayerNorm::forward`, `ops::layer_norm` and `ops::softmax_last_dim` drop them).
+
+use candle_core::{D, Module, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use crate::error::Result;
+
+/// `y = x W + b` with `W` stored `[in, out]`, as Hugging Face's GPT-2 `Conv1D` stores it.
+#[derive(Debug, Clone)]
+pub struct Dense {
+    pub weight: Tensor,
+    pub bias: Tensor,
+}
+
+impl Dense {
+    /// GPT-2's initialisation: weights N(0, `std`), biases 0.
+    pub fn new(vb: VarBuilder, input: usize, output: usize, std: f64) -> Result<Dense> {
+        let weight = vb.get_with_hints((input, output), "weight", Init::Randn { mean: 0.0, stdev: std })?;
+        let bias = vb.get_with_hints(output, "bias", Init::Const(0.0))?;
+        Ok(Dense { weight, bias })
+    }
+
+    /// PyTorch's `nn.Linear` initialisation (uniform ±1/√in), for layers followed by ReLU.
+    pub fn kaiming(vb: VarBuilder, input: usize, output: usize) -> Result<Dense> {
+        let bound = 1.0 / (input as f64).sqrt();
+        let weight = vb.get_with_hints((input, output), "weight", Init::Uniform { lo: -bound, up: bound })?;
+        let bias = vb.get_with_hints(output, "bias", Init::Uniform { lo: -bound, up: bound })?;
+        Ok(Dense { weight, bias })
+    }
+}
+
+impl Module for Dense {
+    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let dims = xs.dims().to_vec();
+        let (rows, input) = (dims[..dims.len() - 1].iter().product::<usize>(), dims[dims.len() - 1]);
+        let y = xs.reshape((rows, input))?.matmul(&self.weight)?.broadcast_add(&self.bias)?;
+        let mut out = dims;
+        *out.last_mut().expect("at least one dimension") = self.weight.dim(1)?;
+        y.reshape(out)
+    }
+}
+
+/// Layer normalisation over the last dimension, from differentiable operations.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    pub weight: Tensor,
+    pub bias: Tensor,
+    pub eps: f64,
+}
+
+impl LayerNorm {
+    pub fn new(vb: VarBuilder, size: usize, eps: f64) -> Result<LayerNorm> {
+        Ok(LayerNorm {
+            weight: vb.get_with_hints(size, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(size, "bias", Init::Const(0.0))?,
+            eps,
+        })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let mean = xs.mean_keepdim(D::Minus1)?;
+        let centred = xs.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        let normed = centred.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+        normed.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+    }
+}
+
+/// Softmax along `dim`, from differentiable operations; the maximum is subtracted without a
+/// gradient of its own (it cancels out).
+pub fn softmax(xs: &Tensor, dim: usize) -> candle_core::Result<Tensor> {
+    let max = xs.max_keepdim(dim)?.detach();
+    let e = xs.broadcast_sub(&max)?.exp()?;
+    e.broadcast_div(&e.sum_keepdim(dim)?)
+}
+
+/// A 0/1 mask `[n, t]` as a tensor, 1 where a position holds something.
+pub fn mask_tensor(mask: &[f32], n: usize, t: usize, device: &candle_core::Device) -> Result<Tensor> {
+    Ok(Tensor::from_slice(mask, (n, t), device)?)
+}

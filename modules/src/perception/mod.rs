@@ -1,0 +1,151 @@
+//! Perception modules: one per observation space, each turning a batch of observations into a
+//! variable-length sequence of `d`-vectors, then its adapter pools them to `L` vectors.
+//!
+//! | space | encoder | vectors |
+//! |---|---|---|
+//! | Text, Symbol | token + position embeddings, 1-D convolutions of kernels 7, 2, 1 with ReLU, layer norm | one per token |
+//! | Grid | two 3×3 2-D convolutions with ReLU | 49 cells + 4 inventory slots |
+//! | List | two 1-D convolutions (kernel 1) with ReLU over the rows | 5 rows + 4 inventory slots |
+//! | TopView, SideView | a small CNN (three 4×4 stride-2 convolutions with ReLU) | `(size / 8)²` + 4 inventory slots |
+//!
+//! The inventory `[4, 8]` is embedded by two 1-D convolutions (kernel 1) with ReLU. Positions
+//! that hold nothing (padding, empty list rows and inventory slots) are zeroed and masked, so a
+//! row's output does not depend on the other rows of its batch.
+
+mod grid;
+mod image;
+mod list;
+mod tokens;
+
+use candle_core::{Device, Module, Tensor};
+use candle_nn::VarBuilder;
+use coin_env::ObservationSpace;
+use coin_env::observation::{INVENTORY_ROWS, INVENTORY_WIDTH};
+
+use crate::adapter::Adapter;
+use crate::config::ModelConfig;
+use crate::error::{ModelError, Result};
+use crate::nn::Dense;
+
+/// A batch of observations of one space, as plain buffers.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ObsInput {
+    /// Token ids `[n, t]` and a mask `[n, t]`.
+    Tokens { ids: Vec<u32>, mask: Vec<f32>, n: usize, t: usize },
+    /// Cells `[n, 13, 7, 7]`.
+    Grid { cells: Vec<f32>, inventory: InventoryInput },
+    /// Rows `[n, 5, 28]`, mask `[n, 5]`.
+    List { rows: Vec<f32>, mask: Vec<f32>, inventory: InventoryInput },
+    /// RGB pixels `[n, 3, size, size]`.
+    Image { pixels: Vec<u8>, size: usize, inventory: InventoryInput },
+}
+
+/// Inventories `[n, 4, 8]` and their masks `[n, 4]`.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct InventoryInput {
+    pub rows: Vec<f32>,
+    pub mask: Vec<f32>,
+}
+
+impl InventoryInput {
+    pub fn len(&self) -> usize {
+        self.mask.len() / INVENTORY_ROWS
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.mask.is_empty()
+    }
+}
+
+impl ObsInput {
+    /// Observations in the batch.
+    pub fn len(&self) -> usize {
+        match self {
+            ObsInput::Tokens { n, .. } => *n,
+            ObsInput::Grid { inventory, .. } | ObsInput::List { inventory, .. } | ObsInput::Image { inventory, .. } => {
+                inventory.len()
+            }
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// The inventory's two pointwise layers.
+#[derive(Debug, Clone)]
+struct InventoryEncoder {
+    l1: Dense,
+    l2: Dense,
+}
+
+impl InventoryEncoder {
+    fn new(vb: VarBuilder, hidden: usize, d: usize) -> Result<InventoryEncoder> {
+        Ok(InventoryEncoder { l1: Dense::kaiming(vb.pp("conv1"), INVENTORY_WIDTH, hidden)?, l2: Dense::kaiming(vb.pp("conv2"), hidden, d)? })
+    }
+
+    /// `[n, 4, d]` vectors and the `[n, 4]` mask.
+    fn forward(&self, inv: &InventoryInput, device: &Device) -> Result<(Tensor, Tensor)> {
+        let n = inv.len();
+        let x = Tensor::from_slice(&inv.rows, (n, INVENTORY_ROWS, INVENTORY_WIDTH), device)?;
+        let mask = Tensor::from_slice(&inv.mask, (n, INVENTORY_ROWS), device)?;
+        let y = self.l2.forward(&self.l1.forward(&x)?.relu()?)?.relu()?;
+        Ok((y.broadcast_mul(&mask.unsqueeze(2)?)?, mask))
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Encoder {
+    Tokens(tokens::TokenEncoder),
+    Grid(grid::GridEncoder),
+    List(list::ListEncoder),
+    Image(image::ImageEncoder),
+}
+
+/// A perception module with its adapter: observations in, `[n, L, d]` out.
+#[derive(Debug, Clone)]
+pub struct PerceptionModule {
+    pub space: ObservationSpace,
+    encoder: Encoder,
+    adapter: Adapter,
+}
+
+impl PerceptionModule {
+    /// Builds the module of `space`.
+    pub fn new(vb: VarBuilder, space: ObservationSpace, d: usize, vocab_size: usize, cfg: &ModelConfig) -> Result<PerceptionModule> {
+        let enc = vb.pp("encoder");
+        let (encoder, length) = match space {
+            ObservationSpace::Text | ObservationSpace::Symbol => {
+                let e = tokens::TokenEncoder::new(enc, vocab_size, cfg.max_obs_tokens, d)?;
+                (Encoder::Tokens(e), cfg.max_obs_tokens)
+            }
+            ObservationSpace::Grid => (Encoder::Grid(grid::GridEncoder::new(enc, cfg.hidden, d)?), grid::LENGTH),
+            ObservationSpace::List => (Encoder::List(list::ListEncoder::new(enc, cfg.hidden, d)?), list::LENGTH),
+            ObservationSpace::TopView | ObservationSpace::SideView => {
+                let e = image::ImageEncoder::new(enc, cfg.cnn_channels, cfg.hidden, d, cfg.image_size)?;
+                let len = e.length();
+                (Encoder::Image(e), len)
+            }
+        };
+        let adapter = Adapter::new(vb.pp("adapter"), length, cfg.obs_tokens, d)?;
+        Ok(PerceptionModule { space, encoder, adapter })
+    }
+
+    /// The encoder's vectors `[n, Lo, d]` and mask `[n, Lo]`, before the adapter.
+    pub fn encode(&self, input: &ObsInput, device: &Device) -> Result<(Tensor, Tensor)> {
+        match (&self.encoder, input) {
+            (Encoder::Tokens(e), ObsInput::Tokens { ids, mask, n, t }) => e.forward(ids, mask, *n, *t, device),
+            (Encoder::Grid(e), ObsInput::Grid { cells, inventory }) => e.forward(cells, inventory, device),
+            (Encoder::List(e), ObsInput::List { rows, mask, inventory }) => e.forward(rows, mask, inventory, device),
+            (Encoder::Image(e), ObsInput::Image { pixels, size, inventory }) => e.forward(pixels, *size, inventory, device),
+            _ => Err(ModelError::Invalid(format!("the {} perception module got observations of another kind", self.space))),
+        }
+    }
+
+    /// `[n, L, d]`: the observation embedding the controller reads.
+    pub fn forward(&self, input: &ObsInput, device: &Device) -> Result<Tensor> {
+        let (v, mask) = self.encode(input, device)?;
+        self.adapter.forward(&v, &mask)
+    }
+}

@@ -1,0 +1,181 @@
+//! Tests of the assembled model: gradients reach every parameter, checkpoints round-trip
+//! bit-exactly, frozen modules stay put, rows do not depend on their batch.
+
+mod gpt2_reference;
+
+use std::collections::BTreeSet;
+use std::sync::OnceLock;
+
+use candle_core::Device;
+use coin_env::{ActionSpace, Combination, Episode, ObservationSpace, Split, State};
+
+use crate::batch::{Batch, BatchEncoder, Item};
+use crate::config::{Preset, RunConfig};
+use crate::model::{CoinModel, Learning, Source};
+use crate::tokenizer::CoinTokenizer;
+
+pub fn tokenizer() -> &'static CoinTokenizer {
+    static T: OnceLock<CoinTokenizer> = OnceLock::new();
+    T.get_or_init(|| CoinTokenizer::train_world().unwrap())
+}
+
+pub fn tiny_config() -> RunConfig {
+    Preset::Tiny.config(tokenizer().vocab_size())
+}
+
+pub fn all_spaces() -> (BTreeSet<ObservationSpace>, BTreeSet<ActionSpace>) {
+    (ObservationSpace::ALL.iter().copied().collect(), ActionSpace::ALL.iter().copied().collect())
+}
+
+/// States from episodes of every combination, some with objects held, with the expert's actions.
+pub struct Rows {
+    pub states: Vec<(Combination, State, Vec<u32>, u8)>,
+}
+
+impl Rows {
+    pub fn new(per_combo: usize) -> Rows {
+        let t = tokenizer();
+        let mut states: Vec<(Combination, State, Vec<u32>, u8)> = Vec::new();
+        for (k, combo) in Combination::all().enumerate() {
+            let e = Episode::sample(combo, Split::Train.seed(k as u64));
+            let actions = e.expert_actions();
+            let mut s = e.initial;
+            let instr = t.encode(&e.instruction.text()).unwrap();
+            for (step, &a) in actions.iter().enumerate() {
+                if step % (actions.len() / per_combo.max(1)).max(1) == 0 && states.iter().filter(|(c, ..)| *c == combo).count() < per_combo {
+                    states.push((combo, s, instr.clone(), a));
+                }
+                coin_env::rules::apply(&mut s, combo.action.action(a).unwrap());
+            }
+        }
+        Rows { states }
+    }
+
+    pub fn items(&self) -> Vec<Item<'_>> {
+        self.states
+            .iter()
+            .map(|(c, s, instr, a)| Item { obs: c.obs, action: c.action, state: s, instruction: instr, obs_tokens: None, target: *a })
+            .collect()
+    }
+}
+
+pub fn encoder() -> BatchEncoder {
+    BatchEncoder::new(tokenizer().clone(), 64).unwrap()
+}
+
+fn batch(rows: &Rows) -> Batch {
+    encoder().encode(&rows.items()).unwrap()
+}
+
+#[test]
+fn every_trainable_tensor_gets_a_nonzero_gradient() {
+    let cfg = tiny_config();
+    let (obs, act) = all_spaces();
+    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+    let rows = Rows::new(2);
+    let b = batch(&rows);
+    let (loss, _) = model.loss(&b).unwrap();
+    let grads = loss.backward().unwrap();
+    let mut missing = Vec::new();
+    for (name, var) in model.trainable() {
+        match grads.get(var.as_tensor()) {
+            Some(g) => {
+                let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+                if !(norm > 0.0 && norm.is_finite()) {
+                    missing.push(format!("{name} (norm {norm})"));
+                }
+            }
+            None => missing.push(format!("{name} (none)")),
+        }
+    }
+    assert!(model.trainable().len() > 60);
+    assert!(missing.is_empty(), "no gradient for: {missing:?}");
+}
+
+#[test]
+fn frozen_modules_get_no_gradient_and_stay_out_of_the_graph() {
+    let cfg = tiny_config();
+    let (obs, act) = all_spaces();
+    let learning = Learning { train: None, freeze: vec!["controller".parse().unwrap(), "action_heads".parse().unwrap()] };
+    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &learning, &Device::Cpu).unwrap();
+    let names: Vec<String> = model.trainable().into_iter().map(|(n, _)| n).collect();
+    assert!(names.iter().all(|n| n.starts_with("perception:")), "{names:?}");
+    let only = Learning { train: Some(vec!["adapter:side_view".parse().unwrap()]), freeze: vec![] };
+    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &only, &Device::Cpu).unwrap();
+    let names: Vec<String> = model.trainable().into_iter().map(|(n, _)| n).collect();
+    assert_eq!(names, ["perception:side_view/adapter.position_bias", "perception:side_view/adapter.queries"]);
+    let rows = Rows::new(1);
+    let (loss, _) = model.loss(&batch(&rows)).unwrap();
+    let grads = loss.backward().unwrap();
+    // Only the two adapter tensors (and the activations that lead to them) are in the graph.
+    for (id, store) in &model.stores {
+        for (name, var) in store.vars() {
+            let has = grads.get(var.as_tensor()).is_some();
+            let learns = id.name() == "perception:side_view" && name.starts_with("adapter.");
+            assert_eq!(has, learns, "{} {name}", id.name());
+        }
+    }
+}
+
+#[test]
+fn the_same_seed_gives_bit_identical_weights_and_outputs() {
+    let cfg = tiny_config();
+    let (obs, act) = all_spaces();
+    let a = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+    let b = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+    for ((ia, sa), (_, sb)) in a.stores.iter().zip(&b.stores) {
+        for ((n, va), (_, vb)) in sa.vars().iter().zip(sb.vars()) {
+            let (x, y) = (va.flatten_all().unwrap().to_vec1::<f32>().unwrap(), vb.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            assert!(x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()), "{} {n}", ia.name());
+        }
+    }
+    let mut other = cfg.clone();
+    other.train.seed = 1;
+    let c = CoinModel::build(&other, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+    let w = |m: &CoinModel| m.stores.values().next().unwrap().vars().values().next().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_ne!(w(&a), w(&c));
+}
+
+#[test]
+fn save_then_load_is_bit_exact_and_modules_load_alone() {
+    let cfg = tiny_config();
+    let (obs, act) = all_spaces();
+    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let run = crate::checkpoint::RunDir(dir.path().to_path_buf());
+    model.save(&run).unwrap();
+    let back = CoinModel::build(&cfg, &obs, &act, Source::Run { dir: &run, fill: false }, &Learning::default(), &Device::Cpu).unwrap();
+    let rows = Rows::new(1);
+    let b = batch(&rows);
+    let bits = |m: &CoinModel| -> Vec<u32> {
+        m.logits(&b).unwrap().iter().flat_map(|(_, _, l)| l.flatten_all().unwrap().to_vec1::<f32>().unwrap()).map(f32::to_bits).collect()
+    };
+    assert_eq!(bits(&model), bits(&back));
+    let (head, _) = crate::model::load_action_head(&run.module("action_head", Some("rotations")), &Device::Cpu, true).unwrap();
+    assert_eq!(head.space, ActionSpace::Rotations);
+    let (p, _) = crate::model::load_perception(&run.module("perception", Some("top_view")), &Device::Cpu, true).unwrap();
+    assert_eq!(p.space, ObservationSpace::TopView);
+}
+
+#[test]
+fn a_row_does_not_depend_on_the_rest_of_its_batch() {
+    let cfg = tiny_config();
+    let (obs, act) = all_spaces();
+    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::none(), &Device::Cpu).unwrap();
+    let rows = Rows::new(2);
+    let items = rows.items();
+    let all = encoder().encode(&items).unwrap();
+    let full = model.logits(&all).unwrap();
+    // Each row alone gives the same logits as within the whole batch (within float noise).
+    for (k, item) in items.iter().enumerate().step_by(37) {
+        let alone = model.logits(&encoder().encode(std::slice::from_ref(item)).unwrap()).unwrap();
+        let row = all.order.iter().position(|&i| i == k).unwrap();
+        let (_, rs, logits) = full.iter().find(|(_, rs, _)| rs.contains(&row)).unwrap();
+        let at = rs.iter().position(|&r| r == row).unwrap();
+        let a = logits.get(at).unwrap().to_vec1::<f32>().unwrap();
+        let b = alone[0].2.get(0).unwrap().to_vec1::<f32>().unwrap();
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() <= 1e-4 * (1.0 + x.abs()), "row {k}: {a:?} vs {b:?}");
+        }
+    }
+}
