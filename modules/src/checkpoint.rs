@@ -56,7 +56,22 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path, what: &'static str
     serde_json::from_str(&text).map_err(|e| ModelError::Config { path: path.to_path_buf(), what, reason: e.to_string() })
 }
 
-/// Where each module of a run lives.
+/// A folder holding one complete set of modules.
+#[derive(Debug, Clone)]
+pub struct ModuleDir(pub PathBuf);
+
+impl ModuleDir {
+    /// The folder of one module: `controller`, or `perception/SPACE`, `action_head/SPACE`.
+    pub fn module(&self, kind: &str, space: Option<&str>) -> PathBuf {
+        match space {
+            Some(s) => self.0.join(kind).join(s),
+            None => self.0.join(kind),
+        }
+    }
+}
+
+/// A run folder: `run.json`, `tokenizer.json`, and `checkpoints/epoch-NNN/` module sets, the
+/// newest complete one named by `run.json` (a crash mid-save leaves the previous one named).
 #[derive(Debug, Clone)]
 pub struct RunDir(pub PathBuf);
 
@@ -67,13 +82,7 @@ impl RunDir {
     pub fn tokenizer(&self) -> PathBuf {
         self.0.join("tokenizer.json")
     }
-    pub fn module(&self, kind: &str, space: Option<&str>) -> PathBuf {
-        match space {
-            Some(s) => self.0.join(kind).join(s),
-            None => self.0.join(kind),
-        }
-    }
-    pub fn trainer(&self) -> PathBuf {
-        self.0.join("trainer")
+    pub fn checkpoint(&self, epoch: usize) -> ModuleDir {
+        ModuleDir(self.0.join("checkpoints").join(format!("epoch-{epoch:03}")))
     }
 }

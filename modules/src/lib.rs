@@ -9,12 +9,16 @@ pub mod batch;
 pub mod checkpoint;
 pub mod config;
 pub mod controller;
+pub mod data;
 pub mod error;
+pub mod eval;
 pub mod model;
 pub mod nn;
+pub mod optim;
 pub mod params;
 pub mod perception;
 pub mod tokenizer;
+pub mod train;
 
 pub use config::{Preset, RunConfig};
 pub use error::{ModelError, Result};

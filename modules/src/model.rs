@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::action_head::ActionHead;
 use crate::batch::Batch;
-use crate::checkpoint::{RunDir, read_json, write_json};
+use crate::checkpoint::{ModuleDir, read_json, write_json};
 use crate::config::{Gpt2Config, ModelConfig, RunConfig};
 use crate::controller::Controller;
 use crate::error::{ModelError, Result};
@@ -175,8 +175,8 @@ fn at(dir: &Path, e: ModelError) -> ModelError {
 pub enum Source<'a> {
     /// All drawn fresh from the run configuration's seed.
     Fresh,
-    /// From a run folder; modules it lacks are drawn fresh if `fill` is set, else an error.
-    Run { dir: &'a RunDir, fill: bool },
+    /// From a module folder; modules it lacks are drawn fresh if `fill` is set, else an error.
+    Run { dir: &'a ModuleDir, fill: bool },
 }
 
 pub struct CoinModel {
@@ -303,7 +303,7 @@ impl CoinModel {
     }
 
     /// Writes every module into the run folder.
-    pub fn save(&self, run: &RunDir) -> Result<()> {
+    pub fn save(&self, run: &ModuleDir) -> Result<()> {
         let d = self.config.d();
         for (id, store) in &self.stores {
             let (dir, config) = match *id {

@@ -26,6 +26,10 @@ enum Command {
     /// Look at the world: render an observation, play an episode.
     #[command(subcommand)]
     Env(cli::env::EnvCommand),
+    /// Train a COIN agent by behavioural cloning on a dataset.
+    Train(cli::train::TrainArgs),
+    /// Evaluate a trained agent greedily on evaluation seeds.
+    Eval(cli::train::EvalArgs),
     /// The main job: the world, its expert and its datasets, end to end.
     Demo(cli::demo::DemoArgs),
 }
@@ -35,6 +39,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Data(c) => cli::data::run(c),
         Command::Env(c) => cli::env::run(c),
+        Command::Train(a) => cli::train::run_train(a),
+        Command::Eval(a) => cli::train::run_eval(a),
         Command::Demo(a) => cli::demo::run(a),
     };
     match result {

@@ -142,7 +142,7 @@ fn save_then_load_is_bit_exact_and_modules_load_alone() {
     let (obs, act) = all_spaces();
     let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let run = crate::checkpoint::RunDir(dir.path().to_path_buf());
+    let run = crate::checkpoint::ModuleDir(dir.path().to_path_buf());
     model.save(&run).unwrap();
     let back = CoinModel::build(&cfg, &obs, &act, Source::Run { dir: &run, fill: false }, &Learning::default(), &Device::Cpu).unwrap();
     let rows = Rows::new(1);

@@ -4,6 +4,7 @@
 pub mod data;
 pub mod demo;
 pub mod env;
+pub mod train;
 
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -21,6 +22,9 @@ pub fn report(e: &anyhow::Error) -> ExitCode {
     eprintln!("error: {}", chain(e));
     if e.downcast_ref::<UsageError>().is_some() {
         return ExitCode::from(2);
+    }
+    if let Some(coin_modules::ModelError::Interrupted) = e.downcast_ref::<coin_modules::ModelError>() {
+        return ExitCode::from(130);
     }
     match e.downcast_ref::<DatasetError>() {
         Some(DatasetError::Interrupted) => ExitCode::from(130),

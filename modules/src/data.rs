@@ -1,0 +1,117 @@
+//! Training samples: every step of every expert episode of a dataset, replayed into the state
+//! the expert acted in, with the instruction's and (Text, Symbol) observation's tokens computed
+//! once up front so batching only encodes tensors.
+
+use std::collections::BTreeSet;
+
+use coin_env::dataset::Dataset;
+use coin_env::{Combination, ObservationSpace, State, rules::apply};
+use rayon::prelude::*;
+
+use crate::batch::{BatchEncoder, Item};
+use crate::error::{ModelError, Result};
+
+/// One step of an expert episode.
+#[derive(Debug, Clone, Copy)]
+pub struct Sample {
+    pub combo: Combination,
+    pub state: State,
+    pub action: u8,
+    /// Index of its episode in the set.
+    pub episode: u32,
+    /// Its observation's tokens in the set's token store (Text, Symbol).
+    tokens: (u32, u16),
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct SampleSet {
+    pub samples: Vec<Sample>,
+    /// Instruction tokens per episode.
+    pub instructions: Vec<Vec<u32>>,
+    tokens: Vec<u32>,
+}
+
+impl SampleSet {
+    /// Every step of the dataset's episodes of `combos`.
+    pub fn load(data: &Dataset, combos: &[Combination], encoder: &BatchEncoder) -> Result<SampleSet> {
+        let have: BTreeSet<Combination> = data.combos().into_iter().collect();
+        if let Some(c) = combos.iter().find(|c| !have.contains(c)) {
+            return Err(ModelError::Invalid(format!(
+                "the dataset in {} has no {c}; generate it with `coin data gen --out {} --combos {c} --episodes {}`",
+                data.dir.display(),
+                data.dir.display(),
+                data.manifest.episodes_per_combination
+            )));
+        }
+        let parts: Vec<Result<SampleSet>> = combos
+            .par_iter()
+            .map(|&combo| {
+                let mut part = SampleSet::default();
+                for r in data.episodes(combo)? {
+                    let episode = part.instructions.len() as u32;
+                    part.instructions.push(encoder.tokenizer.encode(&r.episode.instruction.text())?);
+                    let mut s = r.episode.initial;
+                    for &a in &r.actions {
+                        let tokens = if combo.obs.is_text() {
+                            let t = encoder.observation_tokens(combo.obs, &s)?;
+                            let at = (part.tokens.len() as u32, t.len() as u16);
+                            part.tokens.extend(t);
+                            at
+                        } else {
+                            (0, 0)
+                        };
+                        part.samples.push(Sample { combo, state: s, action: a, episode, tokens });
+                        apply(&mut s, combo.action.action(a).expect("dataset actions are checked on read"));
+                    }
+                }
+                Ok(part)
+            })
+            .collect();
+        let mut out = SampleSet::default();
+        for part in parts {
+            out.append(part?);
+        }
+        Ok(out)
+    }
+
+    fn append(&mut self, mut other: SampleSet) {
+        let (e0, t0) = (self.instructions.len() as u32, self.tokens.len() as u32);
+        for s in &mut other.samples {
+            s.episode += e0;
+            s.tokens.0 += t0;
+        }
+        self.samples.extend(other.samples);
+        self.instructions.extend(other.instructions);
+        self.tokens.extend(other.tokens);
+    }
+
+    /// Splits off a fraction of the episodes (chosen by a hash of the seed and episode) for
+    /// validation: `(training, validation)`.
+    pub fn split(&self, fraction: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
+        let held = |episode: u32| {
+            let mut x = seed ^ (episode as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+            x ^= x >> 31;
+            x = x.wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            x ^= x >> 29;
+            (x >> 11) as f64 / (1u64 << 53) as f64 <= fraction
+        };
+        (0..self.samples.len()).partition(|&i| !held(self.samples[i].episode))
+    }
+
+    pub fn item(&self, i: usize) -> Item<'_> {
+        let s = &self.samples[i];
+        let obs_tokens = s.combo.obs.is_text().then(|| &self.tokens[s.tokens.0 as usize..(s.tokens.0 as usize + s.tokens.1 as usize)]);
+        Item {
+            obs: s.combo.obs,
+            action: s.combo.action,
+            state: &s.state,
+            instruction: &self.instructions[s.episode as usize],
+            obs_tokens,
+            target: s.action,
+        }
+    }
+
+    pub fn observation_spaces(&self) -> BTreeSet<ObservationSpace> {
+        self.samples.iter().map(|s| s.combo.obs).collect()
+    }
+}

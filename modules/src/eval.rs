@@ -1,0 +1,189 @@
+//! In-process evaluation: the agent acts greedily in many environments at once (one batched
+//! forward per step for all of them, whatever their spaces), on evaluation seeds, each
+//! episode to success or the 100-step limit.
+
+use std::collections::{BTreeSet, VecDeque};
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use coin_env::{ActionSpace, Combination, Env, InstructionSpace, ObservationSpace, Split, Status};
+use serde::{Deserialize, Serialize};
+
+use crate::batch::{BatchEncoder, Item};
+use crate::error::{ModelError, Result};
+use crate::model::CoinModel;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ComboResult {
+    pub combo: String,
+    pub seen: bool,
+    pub episodes: usize,
+    pub completion: f64,
+    /// Mean steps of the successful episodes.
+    pub mean_steps: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SpaceAverage {
+    pub space: String,
+    pub seen: Option<f64>,
+    pub unseen: Option<f64>,
+}
+
+/// What `coin eval --json` writes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub combos: Vec<ComboResult>,
+    pub seen: Option<f64>,
+    pub unseen: Option<f64>,
+    pub by_observation: Vec<SpaceAverage>,
+    pub by_action: Vec<SpaceAverage>,
+    pub by_instruction: Vec<SpaceAverage>,
+}
+
+/// Mean completion of the combinations that `pick` keeps, split by seen/unseen.
+fn average(results: &[ComboResult], pick: impl Fn(&Combination) -> bool) -> (Option<f64>, Option<f64>) {
+    let mean = |seen: bool| {
+        let v: Vec<f64> = results
+            .iter()
+            .filter(|r| r.seen == seen && pick(&r.combo.parse().expect("our own names")))
+            .map(|r| r.completion)
+            .collect();
+        (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+    };
+    (mean(true), mean(false))
+}
+
+impl EvalReport {
+    pub fn new(combos: Vec<ComboResult>) -> EvalReport {
+        let (seen, unseen) = average(&combos, |_| true);
+        let by = |names: Vec<(String, Box<dyn Fn(&Combination) -> bool>)>| {
+            names
+                .into_iter()
+                .map(|(space, f)| {
+                    let (seen, unseen) = average(&combos, f);
+                    SpaceAverage { space, seen, unseen }
+                })
+                .filter(|a| a.seen.is_some() || a.unseen.is_some())
+                .collect()
+        };
+        let by_observation = by(ObservationSpace::ALL
+            .iter()
+            .map(|&s| (s.name().to_string(), Box::new(move |c: &Combination| c.obs == s) as Box<dyn Fn(&Combination) -> bool>))
+            .collect());
+        let by_action = by(ActionSpace::ALL
+            .iter()
+            .map(|&s| (s.name().to_string(), Box::new(move |c: &Combination| c.action == s) as Box<dyn Fn(&Combination) -> bool>))
+            .collect());
+        let by_instruction = by(InstructionSpace::ALL
+            .iter()
+            .map(|&s| (s.name().to_string(), Box::new(move |c: &Combination| c.instruction == s) as Box<dyn Fn(&Combination) -> bool>))
+            .collect());
+        EvalReport { combos, seen, unseen, by_observation, by_action, by_instruction }
+    }
+}
+
+/// One environment being played, with its prompt's tokens.
+struct Running {
+    combo: usize,
+    env: Env,
+    instruction: Vec<u32>,
+}
+
+/// Plays `episodes` evaluation episodes of each combination with up to `parallel`
+/// environments at once; `progress(done, total)` after each finished episode.
+pub fn evaluate(
+    model: &CoinModel,
+    encoder: &BatchEncoder,
+    combos: &[Combination],
+    episodes: usize,
+    seen: &BTreeSet<Combination>,
+    parallel: usize,
+    progress: &mut dyn FnMut(usize, usize),
+    stop: &AtomicBool,
+) -> Result<EvalReport> {
+    let mut queue: VecDeque<(usize, u64)> =
+        combos.iter().enumerate().flat_map(|(k, _)| (0..episodes as u64).map(move |i| (k, i))).collect();
+    let total = queue.len();
+    let mut running: Vec<Running> = Vec::new();
+    let mut wins = vec![0usize; combos.len()];
+    let mut win_steps = vec![0usize; combos.len()];
+    let mut finished = 0;
+    loop {
+        while running.len() < parallel.max(1) {
+            let Some((k, i)) = queue.pop_front() else { break };
+            let env = Env::new(combos[k], Split::Eval.seed(i));
+            let instruction = encoder.tokenizer.encode(&env.instruction().text())?;
+            running.push(Running { combo: k, env, instruction });
+        }
+        if running.is_empty() {
+            break;
+        }
+        if stop.load(Ordering::Relaxed) {
+            return Err(ModelError::Interrupted);
+        }
+        let items: Vec<Item> = running
+            .iter()
+            .map(|r| Item {
+                obs: combos[r.combo].obs,
+                action: combos[r.combo].action,
+                state: r.env.state(),
+                instruction: &r.instruction,
+                obs_tokens: None,
+                target: 0,
+            })
+            .collect();
+        let batch = encoder.encode(&items)?;
+        let actions = model.act(&batch)?;
+        let mut chosen = vec![0u8; running.len()];
+        for (row, &item) in batch.order.iter().enumerate() {
+            chosen[item] = actions[row];
+        }
+        let mut k = 0;
+        while k < running.len() {
+            let status = running[k].env.step(chosen[k]).map_err(|e| ModelError::Invalid(e.to_string()))?;
+            if status == Status::Running {
+                k += 1;
+                continue;
+            }
+            let r = running.swap_remove(k);
+            chosen.swap_remove(k);
+            if status == Status::Succeeded {
+                wins[r.combo] += 1;
+                win_steps[r.combo] += r.env.steps();
+            }
+            finished += 1;
+            progress(finished, total);
+        }
+    }
+    let results = combos
+        .iter()
+        .enumerate()
+        .map(|(k, c)| ComboResult {
+            combo: c.to_string(),
+            seen: seen.contains(c),
+            episodes,
+            completion: wins[k] as f64 / episodes.max(1) as f64,
+            mean_steps: if wins[k] > 0 { win_steps[k] as f64 / wins[k] as f64 } else { f64::NAN },
+        })
+        .collect();
+    Ok(EvalReport::new(results))
+}
+
+/// The report as a table: per combination, then averages per space.
+pub fn table(report: &EvalReport) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    let pct = |x: Option<f64>| x.map_or("    -".to_string(), |v| format!("{:5.1}", 100.0 * v));
+    writeln!(out, "{:<52} {:>6} {:>8} {:>11}", "combination", "seen", "episodes", "completion %").expect("string");
+    for r in &report.combos {
+        writeln!(out, "{:<52} {:>6} {:>8} {:>11}", r.combo, if r.seen { "yes" } else { "no" }, r.episodes, pct(Some(r.completion))).expect("string");
+    }
+    for (title, rows) in [("observation", &report.by_observation), ("action", &report.by_action), ("instruction", &report.by_instruction)] {
+        writeln!(out, "\n{:<20} {:>8} {:>8}   (mean completion %)", title, "seen", "unseen").expect("string");
+        for a in rows {
+            writeln!(out, "{:<20} {:>8} {:>8}", a.space, pct(a.seen), pct(a.unseen)).expect("string");
+        }
+    }
+    writeln!(out, "\n{:<20} {:>8} {:>8}", "all", pct(report.seen), pct(report.unseen)).expect("string");
+    out
+}

@@ -1,0 +1,406 @@
+//! Behavioural cloning: cross-entropy on the expert's actions, AdamW with a linear schedule
+//! and warm-up, global gradient clipping, a validation split, a checkpoint after every epoch
+//! and `--resume` from the last complete one.
+//!
+//! Batches are encoded on a second thread while the model trains on the current one.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use candle_core::Device;
+use coin_env::dataset::Dataset;
+use coin_env::{ActionSpace, Combination, ObservationSpace};
+use rand_chacha::ChaCha8Rng;
+use rand_core::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::batch::{Batch, BatchEncoder};
+use crate::checkpoint::{ModuleDir, RunDir, read_json, write_json};
+use crate::config::RunConfig;
+use crate::data::SampleSet;
+use crate::error::{ModelError, Result};
+use crate::model::{CoinModel, Learning, Part, Source};
+use crate::optim::AdamW;
+use crate::tokenizer::CoinTokenizer;
+
+/// Bumped when a run folder's layout changes meaning.
+pub const RUN_FORMAT_VERSION: u32 = 1;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochRecord {
+    pub epoch: usize,
+    pub train_loss: f64,
+    pub train_accuracy: f64,
+    pub validation_loss: f64,
+    pub validation_accuracy: f64,
+    pub seconds: f64,
+    pub samples_per_second: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetRef {
+    pub dir: String,
+    /// SHA-256 of the dataset's manifest, which holds every file's checksum.
+    pub manifest_sha256: String,
+    pub training_samples: usize,
+    pub validation_samples: usize,
+}
+
+/// `run.json`: what a run is and how far it got.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunManifest {
+    pub format_version: u32,
+    pub coin_version: String,
+    pub config: RunConfig,
+    /// The combinations trained on ("seen").
+    pub combos: Vec<String>,
+    pub observation_spaces: Vec<ObservationSpace>,
+    pub action_spaces: Vec<ActionSpace>,
+    pub dataset: DatasetRef,
+    pub init: Option<String>,
+    pub train_parts: Option<Vec<String>>,
+    pub freeze_parts: Vec<String>,
+    pub parameters: usize,
+    pub trainable_parameters: usize,
+    pub epochs_done: usize,
+    /// The newest complete checkpoint, relative to the run folder.
+    pub checkpoint: Option<String>,
+    pub history: Vec<EpochRecord>,
+}
+
+impl RunManifest {
+    pub fn read(run: &RunDir) -> Result<RunManifest> {
+        let m: RunManifest = read_json(&run.manifest(), "run manifest")?;
+        if m.format_version != RUN_FORMAT_VERSION {
+            return Err(ModelError::Config {
+                path: run.manifest(),
+                what: "run manifest",
+                reason: format!("it is run format {}, this coin reads {RUN_FORMAT_VERSION}", m.format_version),
+            });
+        }
+        Ok(m)
+    }
+
+    /// The modules of the newest complete checkpoint.
+    pub fn modules(&self, run: &RunDir) -> Result<ModuleDir> {
+        let rel = self.checkpoint.as_ref().ok_or_else(|| {
+            ModelError::Invalid(format!("the run in {} has no complete epoch yet; `coin train --resume` goes on", run.0.display()))
+        })?;
+        Ok(ModuleDir(run.0.join(rel)))
+    }
+
+    pub fn seen(&self) -> BTreeSet<Combination> {
+        self.combos.iter().filter_map(|c| c.parse().ok()).collect()
+    }
+}
+
+/// What to train.
+pub struct TrainSpec {
+    pub data: PathBuf,
+    pub combos: Vec<Combination>,
+    pub config: RunConfig,
+    pub out: PathBuf,
+    pub resume: bool,
+    /// Start from this run's modules, adding fresh ones for spaces it lacks.
+    pub init: Option<PathBuf>,
+    pub learning: Learning,
+    /// A local `tokenizer.json` (GPT-2's) instead of the world's own.
+    pub tokenizer: Option<PathBuf>,
+    /// A local Hugging Face GPT-2 folder (`config.json`, `model.safetensors`) for the controller.
+    pub controller_weights: Option<PathBuf>,
+    pub device: Device,
+}
+
+/// What training reports as it goes.
+#[derive(Debug, Clone)]
+pub enum Event {
+    Started { epochs: usize, steps_per_epoch: usize, first_epoch: usize, samples: usize, parameters: usize, trainable: usize },
+    Step { epoch: usize, step: usize, loss: f64, accuracy: f64, learning_rate: f64 },
+    Epoch(EpochRecord),
+}
+
+fn sha256_file(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).map_err(|e| ModelError::io("read", path, e))?;
+    Ok(Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// The learning rate at `step` of `total`: linear warm-up, then linear decay to 0.
+pub fn learning_rate(cfg: &crate::config::TrainConfig, step: usize, total: usize) -> f64 {
+    let warm = (cfg.warmup * total as f64).round() as usize;
+    if step < warm {
+        cfg.learning_rate * (step + 1) as f64 / warm as f64
+    } else {
+        cfg.learning_rate * (total - step) as f64 / (total - warm).max(1) as f64
+    }
+}
+
+/// The samples of an epoch in a seeded random order, cut into batches.
+pub fn epoch_batches(indices: &[usize], batch_size: usize, seed: u64, epoch: usize) -> Vec<Vec<usize>> {
+    let mut order = indices.to_vec();
+    let mut key = [0u8; 32];
+    key[..8].copy_from_slice(&seed.to_le_bytes());
+    key[8..16].copy_from_slice(&(epoch as u64).to_le_bytes());
+    key[16..24].copy_from_slice(b"SHUFFLE1");
+    let mut rng = ChaCha8Rng::from_seed(key);
+    for i in (1..order.len()).rev() {
+        let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+        order.swap(i, j);
+    }
+    order.chunks(batch_size).map(|c| c.to_vec()).collect()
+}
+
+fn parts_of(l: &Learning) -> (Option<Vec<String>>, Vec<String>) {
+    let name = |p: &Part| match p {
+        Part::Controller => "controller".to_string(),
+        Part::ActionHeads(None) => "action_heads".into(),
+        Part::ActionHeads(Some(s)) => format!("action_head:{s}"),
+        Part::Perception(None) => "perception".into(),
+        Part::Perception(Some(s)) => format!("perception:{s}"),
+        Part::Adapters(None) => "adapters".into(),
+        Part::Adapters(Some(s)) => format!("adapter:{s}"),
+    };
+    (l.train.as_ref().map(|t| t.iter().map(name).collect()), l.freeze.iter().map(name).collect())
+}
+
+fn learning_of(train: &Option<Vec<String>>, freeze: &[String]) -> Result<Learning> {
+    let parse = |s: &String| s.parse::<Part>().map_err(ModelError::Invalid);
+    Ok(Learning {
+        train: train.as_ref().map(|t| t.iter().map(parse).collect::<Result<Vec<_>>>()).transpose()?,
+        freeze: freeze.iter().map(parse).collect::<Result<Vec<_>>>()?,
+    })
+}
+
+/// Mean loss and accuracy of `model` on `batches` (no update).
+fn measure(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, batches: &[Vec<usize>]) -> Result<(f64, f64)> {
+    let (mut loss, mut correct, mut rows) = (0f64, 0usize, 0usize);
+    for b in batches {
+        let items: Vec<_> = b.iter().map(|&i| set.item(i)).collect();
+        let batch = encoder.encode(&items)?;
+        let (l, c) = model.loss(&batch)?;
+        loss += l.to_scalar::<f32>()? as f64 * batch.rows() as f64;
+        correct += c;
+        rows += batch.rows();
+    }
+    Ok((loss / rows.max(1) as f64, correct as f64 / rows.max(1) as f64))
+}
+
+/// Trains as `spec` says, calling `on_event` as it goes; stops between steps when `stop` is
+/// set, keeping the last complete epoch.
+pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBool) -> Result<RunManifest> {
+    let data = Dataset::open(&spec.data)?;
+    let data_sha = sha256_file(&data.dir.join(coin_env::dataset::MANIFEST))?;
+    let run = RunDir(spec.out.clone());
+    let existing = run.manifest().exists();
+
+    let (mut manifest, tokenizer, source_dir, learning) = if spec.resume {
+        if !existing {
+            return Err(ModelError::Invalid(format!("there is no run to resume in {}; drop --resume to start one", run.0.display())));
+        }
+        let m = RunManifest::read(&run)?;
+        if m.dataset.manifest_sha256 != data_sha {
+            return Err(ModelError::Invalid(format!(
+                "the run in {} was trained on another dataset than {} (its manifest differs); resume with the same --data",
+                run.0.display(),
+                data.dir.display()
+            )));
+        }
+        let tok = CoinTokenizer::from_file(&run.tokenizer())?;
+        let learning = learning_of(&m.train_parts, &m.freeze_parts)?;
+        let dir = m.checkpoint.as_ref().map(|_| m.modules(&run)).transpose()?;
+        (m, tok, dir, learning)
+    } else {
+        if existing {
+            return Err(ModelError::Invalid(format!(
+                "{} already holds a run; add --resume to go on with it, or choose another --out",
+                run.0.display()
+            )));
+        }
+        let (tok, dir) = match &spec.init {
+            Some(init) => {
+                let init_run = RunDir(init.clone());
+                let m = RunManifest::read(&init_run)?;
+                (CoinTokenizer::from_file(&init_run.tokenizer())?, Some(m.modules(&init_run)?))
+            }
+            None => match &spec.tokenizer {
+                Some(t) => (CoinTokenizer::from_file(t)?, None),
+                None => (CoinTokenizer::train_world()?, None),
+            },
+        };
+        let mut config = spec.config.clone();
+        config.controller.vocab_size = tok.vocab_size();
+        if let Some(hf) = &spec.controller_weights {
+            config.controller = crate::config::Gpt2Config::read(&hf.join("config.json"))?;
+            if config.controller.vocab_size < tok.vocab_size() {
+                return Err(ModelError::Invalid(format!(
+                    "the controller in {} has {} token embeddings, fewer than the tokenizer's {}; give its tokenizer with --tokenizer",
+                    hf.display(),
+                    config.controller.vocab_size,
+                    tok.vocab_size()
+                )));
+            }
+        }
+        let (train_parts, freeze_parts) = parts_of(&spec.learning);
+        let m = RunManifest {
+            format_version: RUN_FORMAT_VERSION,
+            coin_version: env!("CARGO_PKG_VERSION").into(),
+            config,
+            combos: spec.combos.iter().map(|c| c.to_string()).collect(),
+            observation_spaces: vec![],
+            action_spaces: vec![],
+            dataset: DatasetRef { dir: data.dir.display().to_string(), manifest_sha256: data_sha, training_samples: 0, validation_samples: 0 },
+            init: spec.init.as_ref().map(|p| p.display().to_string()),
+            train_parts,
+            freeze_parts,
+            parameters: 0,
+            trainable_parameters: 0,
+            epochs_done: 0,
+            checkpoint: None,
+            history: vec![],
+        };
+        (m, tok, dir, spec.learning.clone())
+    };
+    let cfg = manifest.config.clone();
+    let combos: Vec<Combination> = manifest.combos.iter().map(|c| c.parse().map_err(|e: coin_env::spaces::SpecError| ModelError::Invalid(e.to_string()))).collect::<Result<_>>()?;
+    let mut obs: BTreeSet<ObservationSpace> = combos.iter().map(|c| c.obs).collect();
+    let mut actions: BTreeSet<ActionSpace> = combos.iter().map(|c| c.action).collect();
+    if let Some(dir) = &source_dir {
+        // Keep every module the starting point has.
+        for &s in ObservationSpace::ALL {
+            if dir.module("perception", Some(s.name())).exists() {
+                obs.insert(s);
+            }
+        }
+        for &s in ActionSpace::ALL {
+            if dir.module("action_head", Some(s.name())).exists() {
+                actions.insert(s);
+            }
+        }
+    }
+
+    let model = match (&source_dir, &spec.controller_weights) {
+        (Some(dir), _) => CoinModel::build(&cfg, &obs, &actions, Source::Run { dir, fill: !spec.resume }, &learning, &spec.device)?,
+        (None, Some(hf)) => {
+            // Write the Hugging Face controller into a module folder and start from it.
+            let staging = ModuleDir(run.0.join("checkpoints").join("initial"));
+            let target = staging.module("controller", None);
+            std::fs::create_dir_all(&target).map_err(|e| ModelError::io("create", &target, e))?;
+            for f in ["config.json", "model.safetensors"] {
+                std::fs::copy(hf.join(f), target.join(f)).map_err(|e| ModelError::io("copy", &hf.join(f), e))?;
+            }
+            CoinModel::build(&cfg, &obs, &actions, Source::Run { dir: &staging, fill: true }, &learning, &spec.device)?
+        }
+        (None, None) => CoinModel::build(&cfg, &obs, &actions, Source::Fresh, &learning, &spec.device)?,
+    };
+
+    let encoder = BatchEncoder::new(tokenizer.clone(), cfg.model.image_size)?;
+    let set = SampleSet::load(&data, &combos, &encoder)?;
+    let (train_idx, val_idx) = set.split(cfg.train.validation, cfg.train.seed);
+    if train_idx.is_empty() {
+        return Err(ModelError::Invalid("no training samples: every episode went to validation".into()));
+    }
+    let trainable = model.trainable();
+    let trainable_count: usize = trainable.iter().map(|(_, v)| v.elem_count()).sum();
+    if trainable.is_empty() {
+        return Err(ModelError::Invalid("nothing to train: --train/--freeze leave no parameter learning".into()));
+    }
+    let mut opt = AdamW::new(trainable, cfg.train.weight_decay)?;
+    if spec.resume && manifest.epochs_done > 0 {
+        opt.load(&run.0.join(manifest.checkpoint.as_ref().expect("a checkpoint")).join("optimizer.safetensors"))?;
+    }
+    std::fs::create_dir_all(&run.0).map_err(|e| ModelError::io("create", &run.0, e))?;
+    if !spec.resume {
+        tokenizer.save(&run.tokenizer())?;
+    }
+    manifest.observation_spaces = obs.iter().copied().collect();
+    manifest.action_spaces = actions.iter().copied().collect();
+    manifest.dataset.training_samples = train_idx.len();
+    manifest.dataset.validation_samples = val_idx.len();
+    manifest.parameters = model.parameter_count();
+    manifest.trainable_parameters = trainable_count;
+    write_json(&manifest, &run.manifest())?;
+
+    let bs = cfg.train.batch_size;
+    let steps_per_epoch = train_idx.len().div_ceil(bs);
+    let total = steps_per_epoch * cfg.train.epochs;
+    let val_batches: Vec<Vec<usize>> = val_idx.chunks(256).map(|c| c.to_vec()).collect();
+    on_event(Event::Started {
+        epochs: cfg.train.epochs,
+        steps_per_epoch,
+        first_epoch: manifest.epochs_done + 1,
+        samples: train_idx.len(),
+        parameters: manifest.parameters,
+        trainable: trainable_count,
+    });
+
+    for epoch in manifest.epochs_done + 1..=cfg.train.epochs {
+        let started = Instant::now();
+        let batches = epoch_batches(&train_idx, bs, cfg.train.seed, epoch);
+        let (mut loss_sum, mut correct, mut rows) = (0f64, 0usize, 0usize);
+        let outcome: Result<()> = std::thread::scope(|scope| {
+            let (tx, rx) = crossbeam_channel::bounded::<Result<Batch>>(4);
+            let encoder = &encoder;
+            let set = &set;
+            let batches = &batches;
+            scope.spawn(move || {
+                for b in batches {
+                    let items: Vec<_> = b.iter().map(|&i| set.item(i)).collect();
+                    if tx.send(encoder.encode(&items)).is_err() {
+                        return; // training stopped
+                    }
+                }
+            });
+            for (k, batch) in rx.iter().enumerate() {
+                if stop.load(Ordering::Relaxed) {
+                    return Err(ModelError::Interrupted);
+                }
+                let batch = batch?;
+                let step = (epoch - 1) * steps_per_epoch + k;
+                let lr = learning_rate(&cfg.train, step, total);
+                let (loss, c) = model.loss(&batch)?;
+                let grads = loss.backward()?;
+                let norm = opt.grad_norm(&grads)?;
+                let scale = if norm > cfg.train.clip_norm { cfg.train.clip_norm / norm } else { 1.0 };
+                opt.update(&grads, lr, scale)?;
+                let l = loss.to_scalar::<f32>()? as f64;
+                if !l.is_finite() {
+                    return Err(ModelError::Invalid(format!("the loss became {l} at epoch {epoch}, step {k}; lower the learning rate")));
+                }
+                loss_sum += l * batch.rows() as f64;
+                correct += c;
+                rows += batch.rows();
+                on_event(Event::Step { epoch, step: k + 1, loss: l, accuracy: c as f64 / batch.rows() as f64, learning_rate: lr });
+            }
+            Ok(())
+        });
+        outcome?;
+        let seconds = started.elapsed().as_secs_f64();
+        let (validation_loss, validation_accuracy) =
+            if val_batches.is_empty() { (f64::NAN, f64::NAN) } else { measure(&model, &encoder, &set, &val_batches)? };
+        let record = EpochRecord {
+            epoch,
+            train_loss: loss_sum / rows as f64,
+            train_accuracy: correct as f64 / rows as f64,
+            validation_loss,
+            validation_accuracy,
+            seconds,
+            samples_per_second: rows as f64 / seconds,
+        };
+        // The checkpoint is complete before run.json names it.
+        let dir = run.checkpoint(epoch);
+        model.save(&dir)?;
+        opt.save(&dir.0.join("optimizer.safetensors"))?;
+        let previous = manifest.checkpoint.replace(format!("checkpoints/epoch-{epoch:03}"));
+        manifest.epochs_done = epoch;
+        manifest.history.push(record.clone());
+        write_json(&manifest, &run.manifest())?;
+        if let Some(old) = previous {
+            let _ = std::fs::remove_dir_all(run.0.join(old));
+        }
+        on_event(Event::Epoch(record));
+    }
+    let _ = std::fs::remove_dir_all(run.0.join("checkpoints").join("initial"));
+    Ok(manifest)
+}

@@ -1,0 +1,206 @@
+//! `coin train` and `coin eval`.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Args;
+use coin_modules::checkpoint::RunDir;
+use coin_modules::eval::{evaluate, table};
+use coin_modules::model::{CoinModel, Learning, Part, Source};
+use coin_modules::train::{Event, RunManifest, TrainSpec, train};
+use coin_modules::{CoinTokenizer, Preset};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::{Combos, UsageError, combos_arg};
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Dataset folder (from `coin data gen`).
+    #[arg(long)]
+    data: PathBuf,
+    /// Combinations to train on: `all`, or a comma list of OBS:ACT:INSTR with * wildcards.
+    #[arg(long, value_parser = combos_arg)]
+    combos: Option<Combos>,
+    #[arg(long)]
+    preset: Option<Preset>,
+    /// JSON overriding any of the preset's `controller`, `model` and `train` settings.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Run folder to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Go on with the run in --out from its last complete epoch.
+    #[arg(long)]
+    resume: bool,
+    /// Start from this run's modules; spaces it lacks get fresh modules.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Only these parts learn, e.g. `perception:side_view,adapter:side_view`.
+    #[arg(long, value_delimiter = ',')]
+    train: Option<Vec<Part>>,
+    /// These parts do not learn, e.g. `controller,action_heads`.
+    #[arg(long, value_delimiter = ',')]
+    freeze: Vec<Part>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    #[arg(long)]
+    batch_size: Option<usize>,
+    #[arg(long)]
+    learning_rate: Option<f64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// A local GPT-2 `tokenizer.json` instead of the world's own.
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
+    /// A local Hugging Face GPT-2 folder (`config.json`, `model.safetensors`) for the controller.
+    #[arg(long)]
+    controller_weights: Option<PathBuf>,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Run folder (from `coin train`).
+    #[arg(long)]
+    run: PathBuf,
+    #[arg(long, value_parser = combos_arg)]
+    combos: Combos,
+    /// Episodes per combination, on evaluation seeds.
+    #[arg(long)]
+    episodes: usize,
+    /// Write the results as JSON here too.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Environments played at once.
+    #[arg(long, default_value_t = 256)]
+    parallel: usize,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+}
+
+pub fn device(name: &str) -> anyhow::Result<candle_core::Device> {
+    match name {
+        "cpu" => Ok(candle_core::Device::Cpu),
+        #[cfg(feature = "cuda")]
+        "cuda" => Ok(candle_core::Device::new_cuda(0)?),
+        #[cfg(not(feature = "cuda"))]
+        "cuda" => Err(UsageError("this coin was built without CUDA; rebuild with `--features cuda`".into()).into()),
+        other => Err(UsageError(format!("unknown device '{other}'; expected cpu or cuda")).into()),
+    }
+}
+
+pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
+    let dev = device(&a.device)?;
+    if a.resume && (a.init.is_some() || a.config.is_some()) {
+        return Err(UsageError("--resume takes its settings from the run; drop --init and --config".into()).into());
+    }
+    let combos = match (&a.combos, a.resume) {
+        (Some(c), _) => c.0.clone(),
+        (None, true) => Vec::new(),
+        (None, false) => return Err(UsageError("--combos is needed to start a run".into()).into()),
+    };
+    let preset = a.preset.unwrap_or(Preset::Tiny);
+    if a.preset.is_none() && !a.resume {
+        return Err(UsageError("--preset is needed to start a run: tiny, cpu or paper".into()).into());
+    }
+    let mut config = preset.config(0);
+    if let Some(path) = &a.config {
+        config = config.with_overrides(path).map_err(|e| UsageError(e.to_string()))?;
+    }
+    if let Some(e) = a.epochs {
+        config.train.epochs = e;
+    }
+    if let Some(b) = a.batch_size {
+        config.train.batch_size = b;
+    }
+    if let Some(lr) = a.learning_rate {
+        config.train.learning_rate = lr;
+    }
+    if let Some(s) = a.seed {
+        config.train.seed = s;
+    }
+    config.check().map_err(UsageError)?;
+    let spec = TrainSpec {
+        data: a.data,
+        combos,
+        config,
+        out: a.out.clone(),
+        resume: a.resume,
+        init: a.init,
+        learning: Learning { train: a.train, freeze: a.freeze },
+        tokenizer: a.tokenizer,
+        controller_weights: a.controller_weights,
+        device: dev,
+    };
+    let stop = super::stop_on_ctrl_c();
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template("epoch {prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} steps ({per_sec}) {msg}")
+            .expect("a valid template"),
+    );
+    let mut smooth: Option<(f64, f64)> = None;
+    let mut on_event = |e: Event| match e {
+        Event::Started { epochs, steps_per_epoch, first_epoch, samples, parameters, trainable } => {
+            eprintln!(
+                "{} training samples, {parameters} parameters ({trainable} learning), epochs {first_epoch}..={epochs} of {steps_per_epoch} steps",
+                samples
+            );
+            bar.set_length(steps_per_epoch as u64);
+        }
+        Event::Step { epoch, step, loss, accuracy, learning_rate } => {
+            let (l, acc) = smooth.map_or((loss, accuracy), |(l, a)| (0.95 * l + 0.05 * loss, 0.95 * a + 0.05 * accuracy));
+            smooth = Some((l, acc));
+            bar.set_prefix(epoch.to_string());
+            bar.set_position(step as u64);
+            bar.set_message(format!("loss {l:.3} acc {:.1}% lr {learning_rate:.1e}", 100.0 * acc));
+        }
+        Event::Epoch(r) => {
+            bar.println(format!(
+                "epoch {}: train loss {:.4} acc {:.1}%, validation loss {:.4} acc {:.1}%, {:.0} s ({:.0} samples/s)",
+                r.epoch,
+                r.train_loss,
+                100.0 * r.train_accuracy,
+                r.validation_loss,
+                100.0 * r.validation_accuracy,
+                r.seconds,
+                r.samples_per_second
+            ));
+            bar.reset();
+        }
+    };
+    let result = train(&spec, &mut on_event, &stop);
+    bar.finish_and_clear();
+    let m = result.with_context(|| format!("training into {}", a.out.display()))?;
+    eprintln!("{}: {} epochs done", a.out.display(), m.epochs_done);
+    Ok(())
+}
+
+pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
+    let dev = device(&a.device)?;
+    if a.episodes == 0 {
+        return Err(UsageError("--episodes 0 asks for nothing; give at least 1".into()).into());
+    }
+    let run = RunDir(a.run.clone());
+    let manifest = RunManifest::read(&run).with_context(|| format!("reading the run in {}", a.run.display()))?;
+    let modules = manifest.modules(&run)?;
+    let tokenizer = CoinTokenizer::from_file(&run.tokenizer())?;
+    let obs = a.combos.0.iter().map(|c| c.obs).collect();
+    let actions = a.combos.0.iter().map(|c| c.action).collect();
+    let model = CoinModel::build(&manifest.config, &obs, &actions, Source::Run { dir: &modules, fill: false }, &Learning::none(), &dev)
+        .with_context(|| format!("loading the agent of {}", a.run.display()))?;
+    let encoder = coin_modules::batch::BatchEncoder::new(tokenizer, manifest.config.model.image_size)?;
+    let bar = ProgressBar::new((a.combos.0.len() * a.episodes) as u64).with_style(
+        ProgressStyle::with_template("[{elapsed_precise}] {wide_bar} {pos}/{len} episodes ({per_sec}, eta {eta})").expect("template"),
+    );
+    let stop = super::stop_on_ctrl_c();
+    let report = evaluate(&model, &encoder, &a.combos.0, a.episodes, &manifest.seen(), a.parallel, &mut |d, _| bar.set_position(d as u64), &stop);
+    bar.finish_and_clear();
+    let report = report?;
+    print!("{}", table(&report));
+    if let Some(path) = &a.json {
+        let text = serde_json::to_string_pretty(&report)?;
+        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
