@@ -2,6 +2,7 @@
 //! ratio to it measured in the same run.
 
 mod env;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -16,10 +17,13 @@ struct Cli {
 enum Command {
     /// The world: steps/s per observation space, expert episodes/s, frames/s; MiniGrid beside it.
     Env(env::EnvArgs),
+    /// Training and inference of the COIN model; PyTorch beside it.
+    Train(train::TrainArgs),
 }
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Env(a) => env::run(a),
+        Command::Train(a) => train::run(a),
     }
 }

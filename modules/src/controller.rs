@@ -8,12 +8,12 @@
 //! looks at padding and a row's output does not depend on the rest of the batch. Output: the
 //! vectors at the query positions, `[B, action_tokens, d]`.
 
-use candle_core::{D, Device, Module, Tensor};
+use candle_core::{D, Module, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::config::Gpt2Config;
 use crate::error::{ModelError, Result};
-use crate::nn::{Dense, LayerNorm, softmax};
+use crate::nn::{Dense, LayerNorm};
 
 #[derive(Debug, Clone)]
 struct Attention {
@@ -49,22 +49,21 @@ impl Block {
         })
     }
 
-    fn forward(&self, x: &Tensor, causal: &Tensor) -> candle_core::Result<Tensor> {
-        let a = self.attention(&self.ln_1.forward(x)?, causal)?;
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let a = self.attention(&self.ln_1.forward(x)?)?;
         let x = (x + a)?;
-        let m = self.mlp_proj.forward(&self.c_fc.forward(&self.ln_2.forward(&x)?)?.gelu()?)?;
+        let m = self.mlp_proj.forward(&crate::fused::gelu(&self.c_fc.forward(&self.ln_2.forward(&x)?)?)?)?;
         x + m
     }
 
-    fn attention(&self, x: &Tensor, causal: &Tensor) -> candle_core::Result<Tensor> {
+    fn attention(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let (b, t, d) = x.dims3()?;
         let h = self.attn.heads;
         let dh = d / h;
         let qkv = self.attn.c_attn.forward(x)?;
         let split = |k: usize| qkv.narrow(D::Minus1, k * d, d)?.reshape((b, t, h, dh))?.transpose(1, 2)?.contiguous();
         let (q, k, v) = (split(0)?, split(1)?, split(2)?);
-        let scores = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?.broadcast_add(causal)?;
-        let att = softmax(&scores, 3)?;
+        let att = crate::fused::attention_softmax(&q.matmul(&k.t()?)?, 1.0 / (dh as f64).sqrt(), true)?;
         let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))?;
         self.attn.c_proj.forward(&y)
     }
@@ -125,19 +124,13 @@ impl Controller {
         &self.wte
     }
 
-    fn causal(t: usize, device: &Device) -> candle_core::Result<Tensor> {
-        let mask: Vec<f32> = (0..t * t).map(|k| if k % t > k / t { f32::NEG_INFINITY } else { 0.0 }).collect();
-        Tensor::from_vec(mask, (t, t), device)
-    }
-
     /// Runs the transformer on input embeddings `[B, T, d]` (positions added here) and returns
     /// the final hidden states after `ln_f`.
     pub fn transform(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let (_, t, _) = x.dims3()?;
         let mut h = x.broadcast_add(&self.wpe.narrow(0, 0, t)?)?;
-        let causal = Self::causal(t, x.device())?;
         for b in &self.blocks {
-            h = b.forward(&h, &causal)?;
+            h = b.forward(&h)?;
         }
         self.ln_f.forward(&h)
     }

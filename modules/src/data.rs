@@ -4,7 +4,7 @@
 
 use std::collections::BTreeSet;
 
-use coin_env::dataset::Dataset;
+use coin_env::dataset::{Dataset, EpisodeRecord};
 use coin_env::{Combination, ObservationSpace, State, rules::apply};
 use rayon::prelude::*;
 
@@ -43,35 +43,37 @@ impl SampleSet {
                 data.manifest.episodes_per_combination
             )));
         }
-        let parts: Vec<Result<SampleSet>> = combos
-            .par_iter()
-            .map(|&combo| {
-                let mut part = SampleSet::default();
-                for r in data.episodes(combo)? {
-                    let episode = part.instructions.len() as u32;
-                    part.instructions.push(encoder.tokenizer.encode(&r.episode.instruction.text())?);
-                    let mut s = r.episode.initial;
-                    for &a in &r.actions {
-                        let tokens = if combo.obs.is_text() {
-                            let t = encoder.observation_tokens(combo.obs, &s)?;
-                            let at = (part.tokens.len() as u32, t.len() as u16);
-                            part.tokens.extend(t);
-                            at
-                        } else {
-                            (0, 0)
-                        };
-                        part.samples.push(Sample { combo, state: s, action: a, episode, tokens });
-                        apply(&mut s, combo.action.action(a).expect("dataset actions are checked on read"));
-                    }
-                }
-                Ok(part)
-            })
-            .collect();
+        let parts: Vec<Result<SampleSet>> =
+            combos.par_iter().map(|&combo| SampleSet::from_records(&data.episodes(combo)?, encoder)).collect();
         let mut out = SampleSet::default();
         for part in parts {
             out.append(part?);
         }
         Ok(out)
+    }
+
+    /// Every step of these expert episodes.
+    pub fn from_records(records: &[EpisodeRecord], encoder: &BatchEncoder) -> Result<SampleSet> {
+        let mut part = SampleSet::default();
+        for r in records {
+            let combo = r.episode.combo;
+            let episode = part.instructions.len() as u32;
+            part.instructions.push(encoder.tokenizer.encode(&r.episode.instruction.text())?);
+            let mut s = r.episode.initial;
+            for &a in &r.actions {
+                let tokens = if combo.obs.is_text() {
+                    let t = encoder.observation_tokens(combo.obs, &s)?;
+                    let at = (part.tokens.len() as u32, t.len() as u16);
+                    part.tokens.extend(t);
+                    at
+                } else {
+                    (0, 0)
+                };
+                part.samples.push(Sample { combo, state: s, action: a, episode, tokens });
+                apply(&mut s, combo.action.action(a).expect("dataset actions are checked on read"));
+            }
+        }
+        Ok(part)
     }
 
     fn append(&mut self, mut other: SampleSet) {

@@ -12,6 +12,7 @@ pub mod controller;
 pub mod data;
 pub mod error;
 pub mod eval;
+pub mod fused;
 pub mod model;
 pub mod nn;
 pub mod optim;

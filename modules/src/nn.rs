@@ -34,14 +34,15 @@ impl Module for Dense {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let dims = xs.dims().to_vec();
         let (rows, input) = (dims[..dims.len() - 1].iter().product::<usize>(), dims[dims.len() - 1]);
-        let y = xs.reshape((rows, input))?.matmul(&self.weight)?.broadcast_add(&self.bias)?;
+        let y = crate::fused::add_bias(&xs.reshape((rows, input))?.matmul(&self.weight)?, &self.bias)?;
         let mut out = dims;
         *out.last_mut().expect("at least one dimension") = self.weight.dim(1)?;
         y.reshape(out)
     }
 }
 
-/// Layer normalisation over the last dimension, from differentiable operations.
+/// Layer normalisation over the last dimension (the fused operation; [`LayerNorm::composed`]
+/// is the same from candle's operations, for checking it).
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
     pub weight: Tensor,
@@ -61,6 +62,12 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        crate::fused::layer_norm(xs, &self.weight, &self.bias, self.eps)
+    }
+}
+
+impl LayerNorm {
+    pub fn composed(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let mean = xs.mean_keepdim(D::Minus1)?;
         let centred = xs.broadcast_sub(&mean)?;
         let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
@@ -80,4 +87,69 @@ pub fn softmax(xs: &Tensor, dim: usize) -> candle_core::Result<Tensor> {
 /// A 0/1 mask `[n, t]` as a tensor, 1 where a position holds something.
 pub fn mask_tensor(mask: &[f32], n: usize, t: usize, device: &candle_core::Device) -> Result<Tensor> {
     Ok(Tensor::from_slice(mask, (n, t), device)?)
+}
+
+/// A convolution over channels-last input (`[n, t, c]` or `[n, h, w, c]`) as one matrix
+/// product: the input's windows are laid side by side (unfolded), then multiplied by the
+/// kernel stored `[k · c_in, c_out]` (kernel offset major). candle's own convolutions take
+/// channels-first input and their backward on the CPU is slow; this is one copy and one GEMM
+/// each way.
+#[derive(Debug, Clone)]
+pub struct Conv {
+    dense: Dense,
+    kernel: usize,
+    stride: usize,
+    /// Zeros before and after along each spatial dimension.
+    pad: (usize, usize),
+}
+
+impl Conv {
+    /// `spatial` is 1 or 2; weights as PyTorch initialises convolutions (uniform ±1/√fan-in).
+    pub fn new(vb: VarBuilder, spatial: usize, input: usize, output: usize, kernel: usize, stride: usize, pad: (usize, usize)) -> Result<Conv> {
+        let dense = Dense::kaiming(vb, kernel.pow(spatial as u32) * input, output)?;
+        Ok(Conv { dense, kernel, stride, pad })
+    }
+
+    /// `[n, t, c]` → `[n, t_out, c_out]`, stride 1.
+    pub fn forward_1d(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (_, t, _) = x.dims3()?;
+        let xp = x.pad_with_zeros(1, self.pad.0, self.pad.1)?;
+        let out = t + self.pad.0 + self.pad.1 + 1 - self.kernel;
+        let windows: Vec<Tensor> = (0..self.kernel).map(|j| xp.narrow(1, j, out)).collect::<candle_core::Result<_>>()?;
+        self.dense.forward(&Tensor::cat(&windows, 2)?)
+    }
+
+    /// `[n, h, w, c]` → `[n, h_out, w_out, c_out]`, stride 1 or 2.
+    pub fn forward_2d(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (n, _, _, c) = x.dims4()?;
+        let xp = x.pad_with_zeros(1, self.pad.0, self.pad.1)?.pad_with_zeros(2, self.pad.0, self.pad.1)?;
+        let (_, hp, wp, _) = xp.dims4()?;
+        let (k, s) = (self.kernel, self.stride);
+        let (ho, wo) = ((hp - k) / s + 1, (wp - k) / s + 1);
+        let mut windows = Vec::with_capacity(k * k);
+        match s {
+            1 => {
+                for dy in 0..k {
+                    for dx in 0..k {
+                        windows.push(xp.narrow(1, dy, ho)?.narrow(2, dx, wo)?);
+                    }
+                }
+            }
+            2 => {
+                // Rows and columns split by parity: element (2i + dy, 2j + dx) is at
+                // (i + dy / 2, dy % 2, j + dx / 2, dx % 2).
+                let xp = if hp % 2 == 1 || wp % 2 == 1 { xp.pad_with_zeros(1, 0, hp % 2)?.pad_with_zeros(2, 0, wp % 2)? } else { xp };
+                let (_, hp, wp, _) = xp.dims4()?;
+                let split = xp.reshape((n, hp / 2, 2, wp / 2, 2, c))?;
+                for dy in 0..k {
+                    for dx in 0..k {
+                        let w = split.narrow(1, dy / 2, ho)?.narrow(2, dy % 2, 1)?.narrow(3, dx / 2, wo)?.narrow(4, dx % 2, 1)?;
+                        windows.push(w.reshape((n, ho, wo, c))?);
+                    }
+                }
+            }
+            _ => return Err(candle_core::Error::Msg(format!("stride {s} is not supported"))),
+        }
+        self.dense.forward(&Tensor::cat(&windows, 3)?)
+    }
 }

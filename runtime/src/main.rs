@@ -3,6 +3,11 @@
 
 mod cli;
 
+// candle allocates a fresh buffer for every operation; glibc returns them to the kernel and
+// pays page faults to get them back, mimalloc keeps them (measured: see the README).
+//#[global_allocator]
+//static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};

@@ -156,7 +156,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
             bar.set_message(format!("loss {l:.3} acc {:.1}% lr {learning_rate:.1e}", 100.0 * acc));
         }
         Event::Epoch(r) => {
-            bar.println(format!(
+            let line = format!(
                 "epoch {}: train loss {:.4} acc {:.1}%, validation loss {:.4} acc {:.1}%, {:.0} s ({:.0} samples/s)",
                 r.epoch,
                 r.train_loss,
@@ -165,7 +165,9 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
                 100.0 * r.validation_accuracy,
                 r.seconds,
                 r.samples_per_second
-            ));
+            );
+            // A hidden bar (no terminal) prints nothing, so say it plainly then.
+            if bar.is_hidden() { eprintln!("{line}") } else { bar.println(line) }
             bar.reset();
         }
     };

@@ -1,0 +1,256 @@
+//! The training benchmark: the COIN model of a preset trained on mixed batches of all 240
+//! combinations, forward / backward / optimizer milliseconds per step and samples per second
+//! for batch sizes 8, 64 and 256; the controller's batched inference; the batch encoder's
+//! throughput; and, in the same run, the same model, batches and steps in PyTorch
+//! (`bench/torch_coin.py`, PyTorch installed into `bench/.venv-torch` from PyPI).
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use candle_core::{Device, Tensor};
+use clap::Args;
+use coin_env::dataset::expert_episode;
+use coin_env::{ActionSpace, Combination, ObservationSpace, Split};
+use coin_modules::batch::{Batch, BatchEncoder};
+use coin_modules::data::SampleSet;
+use coin_modules::model::{CoinModel, Learning, Source};
+use coin_modules::optim::AdamW;
+use coin_modules::perception::ObsInput;
+use coin_modules::{CoinTokenizer, Preset};
+use serde_json::{Value, json};
+
+#[derive(Args)]
+pub struct TrainArgs {
+    #[arg(long, default_value = "cpu")]
+    preset: Preset,
+    /// Batch sizes to measure.
+    #[arg(long, value_delimiter = ',', default_value = "8,64,256")]
+    batches: Vec<usize>,
+    /// Timed steps per batch size (after two warm-up steps).
+    #[arg(long, default_value_t = 6)]
+    steps: usize,
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Skip PyTorch.
+    #[arg(long)]
+    no_peer: bool,
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).expect("finite"));
+    v[v.len() / 2]
+}
+
+/// Writes a batch's buffers as safetensors for the PyTorch peer.
+fn export(batch: &Batch, path: &Path) -> anyhow::Result<()> {
+    let dev = Device::Cpu;
+    let mut t: Vec<(String, Tensor)> = Vec::new();
+    for (k, (space, input)) in batch.groups.iter().enumerate() {
+        let p = format!("g{k}.{space}");
+        match input {
+            ObsInput::Tokens { ids, mask, n, t: len } => {
+                t.push((format!("{p}.ids"), Tensor::from_slice(ids, (*n, *len), &dev)?));
+                t.push((format!("{p}.mask"), Tensor::from_slice(mask, (*n, *len), &dev)?));
+            }
+            ObsInput::Grid { cells, inventory } => {
+                let n = inventory.len();
+                t.push((format!("{p}.cells"), Tensor::from_slice(cells, (n, 13, 7, 7), &dev)?));
+                t.push((format!("{p}.inv"), Tensor::from_slice(&inventory.rows, (n, 4, 8), &dev)?));
+                t.push((format!("{p}.inv_mask"), Tensor::from_slice(&inventory.mask, (n, 4), &dev)?));
+            }
+            ObsInput::List { rows, mask, inventory } => {
+                let n = inventory.len();
+                t.push((format!("{p}.rows"), Tensor::from_slice(rows, (n, 5, 28), &dev)?));
+                t.push((format!("{p}.mask"), Tensor::from_slice(mask, (n, 5), &dev)?));
+                t.push((format!("{p}.inv"), Tensor::from_slice(&inventory.rows, (n, 4, 8), &dev)?));
+                t.push((format!("{p}.inv_mask"), Tensor::from_slice(&inventory.mask, (n, 4), &dev)?));
+            }
+            ObsInput::Image { pixels, size, inventory } => {
+                let n = inventory.len();
+                let px: Vec<f32> = pixels.iter().map(|&p| p as f32).collect();
+                t.push((format!("{p}.pixels"), Tensor::from_vec(px, (n, 3, *size, *size), &dev)?));
+                t.push((format!("{p}.inv"), Tensor::from_slice(&inventory.rows, (n, 4, 8), &dev)?));
+                t.push((format!("{p}.inv_mask"), Tensor::from_slice(&inventory.mask, (n, 4), &dev)?));
+            }
+        }
+    }
+    let rows = batch.rows();
+    t.push(("prompt.ids".into(), Tensor::from_slice(&batch.prompts.ids, (rows, batch.prompts.width), &dev)?));
+    let lens: Vec<u32> = batch.prompts.lens.iter().map(|&l| l as u32).collect();
+    t.push(("prompt.lens".into(), Tensor::from_vec(lens, rows, &dev)?));
+    let acts: Vec<u32> = batch.action_spaces.iter().map(|a| a.index() as u32).collect();
+    t.push(("action_space".into(), Tensor::from_vec(acts, rows, &dev)?));
+    t.push(("targets".into(), Tensor::from_slice(&batch.targets, rows, &dev)?));
+    let map: std::collections::HashMap<String, Tensor> = t.into_iter().collect();
+    coin_modules::checkpoint::write_safetensors(&map, path)?;
+    Ok(())
+}
+
+fn peer(dir: &Path, config: &Value, batches: &[usize], steps: usize) -> anyhow::Result<Value> {
+    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let venv = here.join(".venv-torch");
+    let python = venv.join("bin/python");
+    if !python.exists() {
+        eprintln!("setting up {} with PyTorch from PyPI (large download)...", venv.display());
+        let ok = Command::new("python3").args(["-m", "venv"]).arg(&venv).status().context("python3 -m venv")?;
+        if !ok.success() {
+            bail!("python3 -m venv failed");
+        }
+    }
+    let has = Command::new(&python).args(["-c", "import torch, numpy"]).output().map(|o| o.status.success()).unwrap_or(false);
+    if !has {
+        let ok = Command::new(venv.join("bin/pip")).args(["install", "-q", "torch", "numpy"]).status().context("pip")?;
+        if !ok.success() {
+            bail!("pip install torch numpy failed");
+        }
+    }
+    std::fs::write(dir.join("config.json"), config.to_string())?;
+    let out = Command::new(&python)
+        .arg(here.join("torch_coin.py"))
+        .arg(dir)
+        .arg(batches.iter().map(|b| b.to_string()).collect::<Vec<_>>().join(","))
+        .arg(steps.to_string())
+        .env("OMP_NUM_THREADS", "2")
+        .output()
+        .context("running the PyTorch benchmark")?;
+    if !out.status.success() {
+        bail!("the PyTorch benchmark failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    Ok(serde_json::from_slice(&out.stdout)?)
+}
+
+pub fn run(args: TrainArgs) -> anyhow::Result<()> {
+    let tokenizer = CoinTokenizer::train_world()?;
+    let cfg = args.preset.config(tokenizer.vocab_size());
+    let encoder = BatchEncoder::new(tokenizer, cfg.model.image_size)?;
+    // Mixed batches: two expert episodes of each of the 240 combinations.
+    let records: Vec<_> = Combination::all().flat_map(|c| (0..2).map(move |i| expert_episode(c, Split::Train, i))).collect();
+    let set = SampleSet::from_records(&records, &encoder)?;
+    let order = coin_modules::train::epoch_batches(&(0..set.samples.len()).collect::<Vec<_>>(), 1, 7, 1);
+    let order: Vec<usize> = order.into_iter().flatten().collect();
+    let obs: BTreeSet<ObservationSpace> = ObservationSpace::ALL.iter().copied().collect();
+    let acts: BTreeSet<ActionSpace> = ActionSpace::ALL.iter().copied().collect();
+    let tmp = tempfile::tempdir()?;
+
+    let mut rows = Vec::new();
+    for &bs in &args.batches {
+        let model = CoinModel::build(&cfg, &obs, &acts, Source::Fresh, &Learning::default(), &Device::Cpu)?;
+        let mut opt = AdamW::new(model.trainable(), cfg.train.weight_decay)?;
+        let n = args.steps + 2;
+        let t = Instant::now();
+        let batches: Vec<Batch> = (0..n)
+            .map(|k| {
+                let items: Vec<_> = (0..bs).map(|i| set.item(order[(k * bs + i) % order.len()])).collect();
+                encoder.encode(&items)
+            })
+            .collect::<Result<_, _>>()?;
+        let encode_ms = ms(t) / n as f64;
+        let dir = tmp.path().join(format!("b{bs}"));
+        std::fs::create_dir_all(&dir)?;
+        for (k, b) in batches.iter().enumerate() {
+            export(b, &dir.join(format!("batch{k}.safetensors")))?;
+        }
+        if std::env::var("COIN_BENCH_PARTS").is_ok() {
+            parts(&model, &batches[0])?;
+        }
+        let (mut fwd, mut bwd, mut upd) = (vec![], vec![], vec![]);
+        for (k, b) in batches.iter().enumerate() {
+            let t0 = Instant::now();
+            let (loss, _) = model.loss(b)?;
+            let _ = loss.to_scalar::<f32>()?;
+            let t1 = Instant::now();
+            let grads = loss.backward()?;
+            let t2 = Instant::now();
+            let norm = opt.grad_norm(&grads)?;
+            opt.update(&grads, 1e-3, if norm > 1.0 { 1.0 / norm } else { 1.0 })?;
+            let t3 = Instant::now();
+            if k >= 2 {
+                fwd.push((t1 - t0).as_secs_f64() * 1e3);
+                bwd.push((t2 - t1).as_secs_f64() * 1e3);
+                upd.push((t3 - t2).as_secs_f64() * 1e3);
+            }
+        }
+        let (f, b, u) = (median(fwd), median(bwd), median(upd));
+        let sps = bs as f64 / ((f + b + u) / 1e3);
+        eprintln!("batch {bs:>4}: forward {f:8.1} ms, backward {b:8.1} ms, optimizer {u:6.1} ms, {sps:8.1} samples/s (encoding {encode_ms:.1} ms/batch)");
+        rows.push(json!({"batch": bs, "ours": {"samples_per_sec": sps, "forward_ms": f, "backward_ms": b, "optimizer_ms": u, "encode_ms": encode_ms}}));
+    }
+
+    // Inference: the whole model's greedy forward, no gradients.
+    let frozen = CoinModel::build(&cfg, &obs, &acts, Source::Fresh, &Learning::none(), &Device::Cpu)?;
+    let mut inference = Vec::new();
+    for envs in [1usize, 8, 64, 256] {
+        let items: Vec<_> = (0..envs).map(|i| set.item(order[i % order.len()])).collect();
+        let b = encoder.encode(&items)?;
+        let mut times = vec![];
+        for _ in 0..5 {
+            let t = Instant::now();
+            let _ = frozen.act(&b)?;
+            times.push(ms(t));
+        }
+        let m = median(times);
+        eprintln!("inference {envs:>4} environments: {m:8.2} ms ({:.0} steps/s)", envs as f64 / (m / 1e3));
+        inference.push(json!({"environments": envs, "ms": m, "steps_per_sec": envs as f64 / (m / 1e3)}));
+    }
+
+    let config = serde_json::to_value(&cfg)?;
+    let mut result = json!({"preset": args.preset.to_string(), "parameters": frozen.parameter_count(), "batches": rows, "inference": inference});
+    if !args.no_peer {
+        match peer(tmp.path(), &config, &args.batches, args.steps) {
+            Ok(p) => {
+                for row in result["batches"].as_array_mut().expect("array") {
+                    let bs = row["batch"].as_u64().unwrap_or(0);
+                    if let Some(t) = p["batches"].as_array().and_then(|a| a.iter().find(|x| x["batch"].as_u64() == Some(bs))) {
+                        let ratio = row["ours"]["samples_per_sec"].as_f64().unwrap_or(0.0) / t["samples_per_sec"].as_f64().unwrap_or(f64::NAN);
+                        eprintln!(
+                            "batch {bs:>4}: torch forward {:.1} ms, backward {:.1} ms, optimizer {:.1} ms, {:.1} samples/s; ratio {ratio:.2}",
+                            t["forward_ms"].as_f64().unwrap_or(0.0),
+                            t["backward_ms"].as_f64().unwrap_or(0.0),
+                            t["optimizer_ms"].as_f64().unwrap_or(0.0),
+                            t["samples_per_sec"].as_f64().unwrap_or(0.0)
+                        );
+                        row["torch"] = t.clone();
+                        row["ratio"] = json!(ratio);
+                    }
+                }
+                result["torch_version"] = p["torch_version"].clone();
+            }
+            Err(e) => {
+                eprintln!("PyTorch skipped: {e:#}");
+                result["torch_error"] = json!(format!("{e:#}"));
+            }
+        }
+    }
+    let text = serde_json::to_string_pretty(&result)?;
+    println!("{text}");
+    if let Some(p) = args.json {
+        std::fs::write(&p, &text)?;
+    }
+    Ok(())
+}
+
+/// Forward milliseconds of each part on one batch (for finding the slow one).
+pub fn parts(model: &CoinModel, batch: &Batch) -> anyhow::Result<()> {
+    let dev = Device::Cpu;
+    let mut outs = vec![];
+    for (space, input) in &batch.groups {
+        let t = Instant::now();
+        let y = model.perception[space].forward(input, &dev)?;
+        let _ = y.sum_all()?.to_scalar::<f32>()?;
+        eprintln!("  {space:<10} {:>4} rows {:8.2} ms", input.len(), ms(t));
+        outs.push(y);
+    }
+    let obs = Tensor::cat(&outs, 0)?;
+    let t = Instant::now();
+    let e = model.controller.forward(&obs, &batch.prompts)?;
+    let _ = e.sum_all()?.to_scalar::<f32>()?;
+    eprintln!("  controller {:>4} rows {:8.2} ms (prompt width {})", batch.rows(), ms(t), batch.prompts.width);
+    Ok(())
+}
