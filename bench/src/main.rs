@@ -22,6 +22,7 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
+    coin_modules::runtime_setup();
     match Cli::parse().command {
         Command::Env(a) => env::run(a),
         Command::Train(a) => train::run(a),

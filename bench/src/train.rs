@@ -157,9 +157,6 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         for (k, b) in batches.iter().enumerate() {
             export(b, &dir.join(format!("batch{k}.safetensors")))?;
         }
-        if std::env::var("COIN_BENCH_PARTS").is_ok() {
-            parts(&model, &batches[0])?;
-        }
         let (mut fwd, mut bwd, mut upd) = (vec![], vec![], vec![]);
         for (k, b) in batches.iter().enumerate() {
             let t0 = Instant::now();
@@ -176,6 +173,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
                 bwd.push((t2 - t1).as_secs_f64() * 1e3);
                 upd.push((t3 - t2).as_secs_f64() * 1e3);
             }
+        }
+        if std::env::var("COIN_BENCH_PARTS").is_ok() {
+            parts(&model, &batches[2])?;
         }
         let (f, b, u) = (median(fwd), median(bwd), median(upd));
         let sps = bs as f64 / ((f + b + u) / 1e3);

@@ -3,10 +3,11 @@
 //! of candle operations whose backward allocates and reduces one step at a time; each is
 //! tested against that chain (`tests` below).
 //!
-//! Inputs are made contiguous first; rows are split across threads with rayon.
+//! Inputs are made contiguous first. The loops run on the calling thread: handing them to a
+//! second pool next to candle's own (whose workers spin between operations) measured slower
+//! on two cores.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
 fn slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
@@ -54,7 +55,7 @@ impl CustomOp1 for Gelu {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = slice(s, l, self.name())?;
         let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(16_384).zip(x.par_chunks(16_384)).for_each(|(y, x)| {
+        y.chunks_mut(16_384).zip(x.chunks(16_384)).for_each(|(y, x)| {
             for (y, &x) in y.iter_mut().zip(x) {
                 *y = 0.5 * x * (1.0 + fast_tanh(GELU_C * (x + GELU_A * x * x * x)));
             }
@@ -76,7 +77,7 @@ impl CustomOp2 for GeluGrad {
         let x = slice(s1, l1, self.name())?;
         let g = slice(s2, l2, self.name())?;
         let mut dx = vec![0f32; x.len()];
-        dx.par_chunks_mut(16_384).zip(x.par_chunks(16_384).zip(g.par_chunks(16_384))).for_each(|(dx, (x, g))| {
+        dx.chunks_mut(16_384).zip(x.chunks(16_384).zip(g.chunks(16_384))).for_each(|(dx, (x, g))| {
             for ((d, &x), &g) in dx.iter_mut().zip(x).zip(g) {
                 let t = fast_tanh(GELU_C * (x + GELU_A * x * x * x));
                 let du = GELU_C * (1.0 + 3.0 * GELU_A * x * x);
@@ -121,7 +122,7 @@ impl CustomOp3 for LayerNormOp {
         let d = w.len();
         let mut y = vec![0f32; x.len()];
         let rows = chunk_rows(d) * d;
-        y.par_chunks_mut(rows).zip(x.par_chunks(rows)).for_each(|(y, x)| {
+        y.chunks_mut(rows).zip(x.chunks(rows)).for_each(|(y, x)| {
             for (y, x) in y.chunks_exact_mut(d).zip(x.chunks_exact(d)) {
                 let (mean, rstd) = moments(x, self.eps);
                 for k in 0..d {
@@ -160,8 +161,8 @@ impl CustomOp3 for LayerNormGrad {
         let rows = chunk_rows(d) * d;
         // Per chunk of rows: dx, and partial sums of dw and db, added up at the end.
         let partial: Vec<Vec<f32>> = dx
-            .par_chunks_mut(rows)
-            .zip(x.par_chunks(rows).zip(g.par_chunks(rows)))
+            .chunks_mut(rows)
+            .zip(x.chunks(rows).zip(g.chunks(rows)))
             .map(|(dx, (x, g))| {
                 let mut acc = vec![0f32; 2 * d];
                 let mut gw = vec![0f32; d];
@@ -212,7 +213,7 @@ impl CustomOp2 for AddBias {
         let b = slice(s2, l2, self.name())?;
         let d = b.len();
         let mut y = x.to_vec();
-        y.par_chunks_mut(chunk_rows(d) * d).for_each(|y| {
+        y.chunks_mut(chunk_rows(d) * d).for_each(|y| {
             for row in y.chunks_exact_mut(d) {
                 for (v, b) in row.iter_mut().zip(b) {
                     *v += b;
@@ -238,7 +239,7 @@ impl CustomOp1 for ColumnSums {
         let g = slice(s, l, self.name())?;
         let d = *l.dims().last().unwrap_or(&1);
         let partial: Vec<Vec<f32>> = g
-            .par_chunks(chunk_rows(d) * d)
+            .chunks(chunk_rows(d) * d)
             .map(|g| {
                 let mut acc = vec![0f32; d];
                 for row in g.chunks_exact(d) {
@@ -284,7 +285,7 @@ impl CustomOp1 for AttentionSoftmax {
         let t = dims[dims.len() - 1];
         let q = dims[dims.len() - 2];
         let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(q * t).zip(x.par_chunks(q * t)).for_each(|(y, x)| {
+        y.chunks_mut(q * t).zip(x.chunks(q * t)).for_each(|(y, x)| {
             for i in 0..q {
                 let (yr, xr) = (&mut y[i * t..(i + 1) * t], &x[i * t..(i + 1) * t]);
                 // Causal: query i sees keys 0..=i (queries and keys are the same positions).
@@ -320,7 +321,7 @@ impl CustomOp2 for AttentionSoftmaxGrad {
         let g = slice(s2, l2, self.name())?;
         let t = *l1.dims().last().unwrap_or(&1);
         let mut dx = vec![0f32; y.len()];
-        dx.par_chunks_mut(chunk_rows(t) * t).zip(y.par_chunks(chunk_rows(t) * t).zip(g.par_chunks(chunk_rows(t) * t))).for_each(
+        dx.chunks_mut(chunk_rows(t) * t).zip(y.chunks(chunk_rows(t) * t).zip(g.chunks(chunk_rows(t) * t))).for_each(
             |(dx, (y, g))| {
                 for ((dx, y), g) in dx.chunks_exact_mut(t).zip(y.chunks_exact(t)).zip(g.chunks_exact(t)) {
                     let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
@@ -444,5 +445,151 @@ mod tests {
             assert!(e < 1e-5, "causal {causal}: gradient {e}");
         }
         let _ = D::Minus1;
+    }
+}
+
+/// The windows of a convolution laid side by side: `[n, h, w, c]` to
+/// `[n, h_out, w_out, kh · kw · c]` (window offsets major, channels minor), zeros outside.
+#[derive(Debug, Clone, Copy)]
+struct Unfold {
+    kh: usize,
+    kw: usize,
+    stride: usize,
+    /// Zeros before the first row and column.
+    pad_top: usize,
+    pad_left: usize,
+    h_out: usize,
+    w_out: usize,
+}
+
+impl Unfold {
+    /// Calls `f(input offset, output offset)` for every in-grid element of sample `n`'s windows.
+    #[inline]
+    fn each(&self, h: usize, w: usize, c: usize, mut f: impl FnMut(usize, usize)) {
+        let window = self.kh * self.kw * c;
+        for oy in 0..self.h_out {
+            for ox in 0..self.w_out {
+                let out = (oy * self.w_out + ox) * window;
+                for dy in 0..self.kh {
+                    let iy = (oy * self.stride + dy) as isize - self.pad_top as isize;
+                    if iy < 0 || iy >= h as isize {
+                        continue;
+                    }
+                    for dx in 0..self.kw {
+                        let ix = (ox * self.stride + dx) as isize - self.pad_left as isize;
+                        if ix < 0 || ix >= w as isize {
+                            continue;
+                        }
+                        f((iy as usize * w + ix as usize) * c, out + (dy * self.kw + dx) * c);
+                    }
+                }
+            }
+        }
+    }
+}
+
+struct UnfoldGrad {
+    unfold: Unfold,
+    dims: [usize; 4],
+}
+
+impl CustomOp1 for Unfold {
+    fn name(&self) -> &'static str {
+        "fused-unfold"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s, l, self.name())?;
+        let &[n, h, w, c] = l.dims() else {
+            return Err(candle_core::Error::Msg("unfold takes [n, h, w, c]".into()));
+        };
+        let out_len = self.h_out * self.w_out * self.kh * self.kw * c;
+        let mut y = vec![0f32; n * out_len];
+        y.chunks_mut(out_len).zip(x.chunks(h * w * c)).for_each(|(y, x)| {
+            self.each(h, w, c, |i, o| y[o..o + c].copy_from_slice(&x[i..i + c]));
+        });
+        Ok((CpuStorage::F32(y), Shape::from((n, self.h_out, self.w_out, self.kh * self.kw * c))))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (n, h, w, c) = arg.dims4()?;
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&UnfoldGrad { unfold: *self, dims: [n, h, w, c] })?))
+    }
+}
+
+impl CustomOp1 for UnfoldGrad {
+    fn name(&self) -> &'static str {
+        "fused-unfold-grad"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = slice(s, l, self.name())?;
+        let [n, h, w, c] = self.dims;
+        let u = &self.unfold;
+        let out_len = u.h_out * u.w_out * u.kh * u.kw * c;
+        let mut dx = vec![0f32; n * h * w * c];
+        // Each sample scatters into its own slice: no two threads write one element.
+        dx.chunks_mut(h * w * c).zip(g.chunks(out_len)).for_each(|(dx, g)| {
+            u.each(h, w, c, |i, o| {
+                for (d, v) in dx[i..i + c].iter_mut().zip(&g[o..o + c]) {
+                    *d += v;
+                }
+            });
+        });
+        Ok((CpuStorage::F32(dx), Shape::from((n, h, w, c))))
+    }
+}
+
+/// A convolution's windows of `x` `[n, h, w, c]` side by side: `kh × kw` windows moved by
+/// `stride`, with `pad` zeros (before, after) around each spatial dimension.
+pub fn unfold(x: &Tensor, kh: usize, kw: usize, stride: usize, pad_h: (usize, usize), pad_w: (usize, usize)) -> Result<Tensor> {
+    let (_, h, w, _) = x.dims4()?;
+    let h_out = (h + pad_h.0 + pad_h.1 - kh) / stride + 1;
+    let w_out = (w + pad_w.0 + pad_w.1 - kw) / stride + 1;
+    x.contiguous()?.apply_op1(Unfold { kh, kw, stride, pad_top: pad_h.0, pad_left: pad_w.0, h_out, w_out })
+}
+
+#[cfg(test)]
+mod unfold_tests {
+    use candle_core::{Device, Tensor, Var};
+
+    use super::unfold;
+
+    /// The unfold by narrowing a padded tensor, window by window (candle's own operations).
+    fn reference(x: &Tensor, k: usize, stride: usize, pad: usize) -> Tensor {
+        let xp = x.pad_with_zeros(1, pad, pad).unwrap().pad_with_zeros(2, pad, pad).unwrap();
+        let (_, hp, wp, _) = xp.dims4().unwrap();
+        let (ho, wo) = ((hp - k) / stride + 1, (wp - k) / stride + 1);
+        let mut windows = Vec::new();
+        for dy in 0..k {
+            for dx in 0..k {
+                // Rows dy, dy + stride, ...: gather them one by one.
+                let rows: Vec<Tensor> = (0..ho).map(|i| xp.narrow(1, dy + i * stride, 1).unwrap()).collect();
+                let r = Tensor::cat(&rows, 1).unwrap();
+                let cols: Vec<Tensor> = (0..wo).map(|j| r.narrow(2, dx + j * stride, 1).unwrap()).collect();
+                windows.push(Tensor::cat(&cols, 2).unwrap());
+            }
+        }
+        Tensor::cat(&windows, 3).unwrap()
+    }
+
+    #[test]
+    fn unfold_matches_narrowing_and_its_gradient() {
+        for (k, stride, pad, size) in [(3, 1, 1, 7), (4, 2, 1, 8), (7, 1, 3, 5)] {
+            let n = 2 * 4 * size * size;
+            let v: Vec<f32> = (0..n).map(|i| (i as f32 * 0.61).sin()).collect();
+            let x = Var::from_tensor(&Tensor::from_vec(v, (2, size, size, 4), &Device::Cpu).unwrap()).unwrap();
+            let y = unfold(x.as_tensor(), k, k, stride, (pad, pad), (pad, pad)).unwrap();
+            let r = reference(x.as_tensor(), k, stride, pad);
+            assert_eq!(y.dims(), r.dims());
+            assert_eq!(y.flatten_all().unwrap().to_vec1::<f32>().unwrap(), r.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            let g: Vec<f32> = (0..y.elem_count()).map(|i| (i as f32 * 0.37).cos()).collect();
+            let g = Tensor::from_vec(g, y.shape(), &Device::Cpu).unwrap();
+            let a = (y * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            let b = (r * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            let (ga, gb) = (a.get(x.as_tensor()).unwrap(), b.get(x.as_tensor()).unwrap());
+            let diff = (ga - gb).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(diff < 1e-5, "k {k} stride {stride}: {diff}");
+        }
     }
 }

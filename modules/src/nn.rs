@@ -112,44 +112,15 @@ impl Conv {
 
     /// `[n, t, c]` → `[n, t_out, c_out]`, stride 1.
     pub fn forward_1d(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (_, t, _) = x.dims3()?;
-        let xp = x.pad_with_zeros(1, self.pad.0, self.pad.1)?;
-        let out = t + self.pad.0 + self.pad.1 + 1 - self.kernel;
-        let windows: Vec<Tensor> = (0..self.kernel).map(|j| xp.narrow(1, j, out)).collect::<candle_core::Result<_>>()?;
-        self.dense.forward(&Tensor::cat(&windows, 2)?)
+        let (n, t, c) = x.dims3()?;
+        let cols = crate::fused::unfold(&x.reshape((n, 1, t, c))?, 1, self.kernel, 1, (0, 0), self.pad)?;
+        let (_, _, t_out, width) = cols.dims4()?;
+        self.dense.forward(&cols.reshape((n, t_out, width))?)
     }
 
-    /// `[n, h, w, c]` → `[n, h_out, w_out, c_out]`, stride 1 or 2.
+    /// `[n, h, w, c]` → `[n, h_out, w_out, c_out]`.
     pub fn forward_2d(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (n, _, _, c) = x.dims4()?;
-        let xp = x.pad_with_zeros(1, self.pad.0, self.pad.1)?.pad_with_zeros(2, self.pad.0, self.pad.1)?;
-        let (_, hp, wp, _) = xp.dims4()?;
-        let (k, s) = (self.kernel, self.stride);
-        let (ho, wo) = ((hp - k) / s + 1, (wp - k) / s + 1);
-        let mut windows = Vec::with_capacity(k * k);
-        match s {
-            1 => {
-                for dy in 0..k {
-                    for dx in 0..k {
-                        windows.push(xp.narrow(1, dy, ho)?.narrow(2, dx, wo)?);
-                    }
-                }
-            }
-            2 => {
-                // Rows and columns split by parity: element (2i + dy, 2j + dx) is at
-                // (i + dy / 2, dy % 2, j + dx / 2, dx % 2).
-                let xp = if hp % 2 == 1 || wp % 2 == 1 { xp.pad_with_zeros(1, 0, hp % 2)?.pad_with_zeros(2, 0, wp % 2)? } else { xp };
-                let (_, hp, wp, _) = xp.dims4()?;
-                let split = xp.reshape((n, hp / 2, 2, wp / 2, 2, c))?;
-                for dy in 0..k {
-                    for dx in 0..k {
-                        let w = split.narrow(1, dy / 2, ho)?.narrow(2, dy % 2, 1)?.narrow(3, dx / 2, wo)?.narrow(4, dx % 2, 1)?;
-                        windows.push(w.reshape((n, ho, wo, c))?);
-                    }
-                }
-            }
-            _ => return Err(candle_core::Error::Msg(format!("stride {s} is not supported"))),
-        }
-        self.dense.forward(&Tensor::cat(&windows, 3)?)
+        let k = self.kernel;
+        self.dense.forward(&crate::fused::unfold(x, k, k, self.stride, self.pad, self.pad)?)
     }
 }

@@ -3,11 +3,6 @@
 
 mod cli;
 
-// candle allocates a fresh buffer for every operation; glibc returns them to the kernel and
-// pays page faults to get them back, mimalloc keeps them (measured: see the README).
-//#[global_allocator]
-//static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
@@ -40,6 +35,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    coin_modules::runtime_setup();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Data(c) => cli::data::run(c),
