@@ -63,11 +63,14 @@ impl AdamW {
         let bias2 = 1.0 - b2.powi(self.step as i32);
         for p in &mut self.params {
             let Some(g) = grads.get(p.var.as_tensor()) else { continue };
-            let g = (g * grad_scale)?;
-            p.m = ((&p.m * b1)? + (&g * (1.0 - b1))?)?;
-            p.v = ((&p.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            // Gradients carry the graph they came from; the moments must not, or each step
+            // would keep every earlier step's graph alive.
+            let g = (g.detach() * grad_scale)?;
+            p.m = ((&p.m * b1)? + (&g * (1.0 - b1))?)?.detach();
+            p.v = ((&p.v * b2)? + (g.sqr()? * (1.0 - b2))?)?.detach();
             let update = ((&p.m / bias1)? / ((&p.v / bias2)?.sqrt()? + self.eps)?)?;
-            let decayed = if p.decay { (p.var.as_tensor() * (1.0 - lr * self.weight_decay))? } else { p.var.as_tensor().clone() };
+            let theta = p.var.as_tensor().detach();
+            let decayed = if p.decay { (theta * (1.0 - lr * self.weight_decay))? } else { theta };
             p.var.set(&(decayed - (update * lr)?)?)?;
         }
         Ok(())
