@@ -379,3 +379,65 @@ mod tests {
         );
     }
 }
+
+/// A random hold-out as in the paper's §5.1: `train` of the given combinations are kept for
+/// training, chosen by chance (from `seed`) so that every observation, action and instruction
+/// space appears in at least `min_per_space` of them; the rest are held out. Returns
+/// `(train, held_out)`, each in index order, or `None` if no draw within 10,000 tries meets the
+/// constraint (only when `train` is tiny).
+pub fn random_split(
+    from: &[Combination],
+    train: usize,
+    min_per_space: usize,
+    seed: u64,
+) -> Option<(Vec<Combination>, Vec<Combination>)> {
+    use rand_chacha::ChaCha8Rng;
+    use rand_core::{Rng, SeedableRng};
+    let mut key = [0u8; 32];
+    key[..8].copy_from_slice(b"COINSPLT");
+    key[8..16].copy_from_slice(&seed.to_le_bytes());
+    let mut rng = ChaCha8Rng::from_seed(key);
+    let train = train.min(from.len());
+    for _ in 0..10_000 {
+        let mut pool = from.to_vec();
+        for i in 0..train {
+            let j = i + (rng.next_u64() % (pool.len() - i) as u64) as usize;
+            pool.swap(i, j);
+        }
+        let (mut chosen, mut rest) = (pool[..train].to_vec(), pool[train..].to_vec());
+        let enough = |count: &dyn Fn(&Combination) -> bool| chosen.iter().filter(|c| count(c)).count() >= min_per_space;
+        // Only spaces that `from` has at all must be covered.
+        let ok = ObservationSpace::ALL.iter().all(|&o| !from.iter().any(|c| c.obs == o) || enough(&|c| c.obs == o))
+            && ActionSpace::ALL.iter().all(|&a| !from.iter().any(|c| c.action == a) || enough(&|c| c.action == a))
+            && InstructionSpace::ALL.iter().all(|&i| !from.iter().any(|c| c.instruction == i) || enough(&|c| c.instruction == i));
+        if ok {
+            chosen.sort();
+            rest.sort();
+            return Some((chosen, rest));
+        }
+    }
+    None
+}
+
+#[cfg(test)]
+mod split_tests {
+    use super::*;
+
+    #[test]
+    fn random_splits_cover_every_space_and_are_seeded() {
+        let all: Vec<Combination> = Combination::all().collect();
+        for (train, seed) in [(180, 0), (120, 1), (60, 2)] {
+            let (t, h) = random_split(&all, train, 4, seed).unwrap();
+            assert_eq!((t.len(), h.len()), (train, 240 - train));
+            for &o in ObservationSpace::ALL {
+                assert!(t.iter().filter(|c| c.obs == o).count() >= 4);
+            }
+            for &i in InstructionSpace::ALL {
+                assert!(t.iter().filter(|c| c.instruction == i).count() >= 4);
+            }
+            assert!(t.iter().all(|c| !h.contains(c)));
+            assert_eq!(random_split(&all, train, 4, seed).unwrap().0, t);
+        }
+        assert_ne!(random_split(&all, 180, 4, 0).unwrap().0, random_split(&all, 180, 4, 1).unwrap().0);
+    }
+}

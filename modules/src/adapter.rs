@@ -24,7 +24,7 @@ impl Adapter {
     pub fn new(vb: VarBuilder, inputs: usize, outputs: usize, d: usize) -> Result<Adapter> {
         Ok(Adapter {
             queries: vb.get_with_hints((outputs, d), "queries", Init::Randn { mean: 0.0, stdev: 0.02 })?,
-            bias: vb.get_with_hints((inputs, d), "position_bias", Init::Randn { mean: 0.0, stdev: 0.02 })?,
+            bias: vb.get_with_hints((inputs, d), "position_bias", Init::Randn { mean: 0.0, stdev: 0.5 })?,
         })
     }
 

@@ -179,9 +179,9 @@ impl Preset {
         };
         let train = match self {
             Preset::Tiny => TrainConfig {
-                learning_rate: 1e-3,
+                learning_rate: 2e-3,
                 batch_size: 32,
-                epochs: 8,
+                epochs: 12,
                 warmup: 0.05,
                 weight_decay: 0.01,
                 clip_norm: 1.0,

@@ -66,6 +66,21 @@ pub enum DataCommand {
         #[command(flatten)]
         which: EpisodeArgs,
     },
+    /// Choose a random hold-out of the combinations (every space in at least four training
+    /// ones) and print the training combinations as a spec for --combos.
+    Split {
+        /// Fraction of the combinations kept for training.
+        #[arg(long)]
+        train_fraction: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Choose among these only (default: all 240).
+        #[arg(long, value_parser = combos_arg)]
+        combos: Option<Combos>,
+        /// Print the held-out combinations instead.
+        #[arg(long)]
+        held_out: bool,
+    },
     /// Print a dataset's counts and expert plan lengths per instruction × action space.
     Stats {
         /// Dataset folder.
@@ -81,6 +96,17 @@ pub fn run(command: DataCommand) -> anyhow::Result<()> {
             threads,
         } => generate(&out, &which.spec()?, threads),
         DataCommand::Export { which } => export(&which.spec()?),
+        DataCommand::Split { train_fraction, seed, combos, held_out } => {
+            if !(train_fraction > 0.0 && train_fraction <= 1.0) {
+                return Err(UsageError(format!("--train-fraction {train_fraction} must be in (0, 1]")).into());
+            }
+            let from = combos.map_or_else(|| coin_env::Combination::all().collect(), |c| c.0);
+            let n = (train_fraction * from.len() as f64).round() as usize;
+            let (train, rest) = coin_env::spaces::random_split(&from, n, 4, seed)
+                .ok_or_else(|| UsageError(format!("{n} training combinations cannot cover every space four times")))?;
+            println!("{}", coin_env::spaces::format_spec(if held_out { &rest } else { &train }));
+            Ok(())
+        }
         DataCommand::Stats { dir } => stats(&dir),
     }
 }

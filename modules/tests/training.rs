@@ -1,0 +1,132 @@
+//! Training end to end, in process: a `tiny` agent learns GoTo; an interrupted run resumed
+//! ends bit-identical to one never interrupted; frozen modules do not move.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use candle_core::Device;
+use coin_env::dataset::{DatasetSpec, generate};
+use coin_env::{Combination, Split, parse_spec};
+use coin_modules::batch::BatchEncoder;
+use coin_modules::checkpoint::RunDir;
+use coin_modules::eval::evaluate;
+use coin_modules::model::{CoinModel, Learning, Source};
+use coin_modules::train::{Event, RunManifest, TrainSpec, train};
+use coin_modules::{CoinTokenizer, ModelError, Preset};
+
+fn dataset(dir: &Path, spec: &str, episodes: u64) -> Vec<Combination> {
+    let combos = parse_spec(spec).unwrap();
+    let s = DatasetSpec { combos: combos.clone(), episodes, split: Split::Train };
+    generate(dir, &s, 0, &|_| {}, &AtomicBool::new(false)).unwrap();
+    combos
+}
+
+fn spec(data: &Path, combos: &[Combination], out: &Path, epochs: usize) -> TrainSpec {
+    let mut config = Preset::Tiny.config(0);
+    config.train.epochs = epochs;
+    TrainSpec {
+        data: data.to_path_buf(),
+        combos: combos.to_vec(),
+        config,
+        out: out.to_path_buf(),
+        resume: false,
+        init: None,
+        learning: Learning::default(),
+        tokenizer: None,
+        controller_weights: None,
+        device: Device::Cpu,
+    }
+}
+
+fn load(run: &Path, combos: &[Combination]) -> (CoinModel, BatchEncoder, RunManifest) {
+    let run = RunDir(run.to_path_buf());
+    let m = RunManifest::read(&run).unwrap();
+    let obs: BTreeSet<_> = combos.iter().map(|c| c.obs).collect();
+    let acts: BTreeSet<_> = combos.iter().map(|c| c.action).collect();
+    let dir = m.modules(&run).unwrap();
+    let model = CoinModel::build(&m.config, &obs, &acts, Source::Run { dir: &dir, fill: false }, &Learning::none(), &Device::Cpu).unwrap();
+    let encoder = BatchEncoder::new(CoinTokenizer::from_file(&run.tokenizer()).unwrap(), m.config.model.image_size).unwrap();
+    (model, encoder, m)
+}
+
+/// Every parameter of every module, as bits.
+fn weights(model: &CoinModel) -> Vec<(String, Vec<u32>)> {
+    model
+        .stores
+        .iter()
+        .flat_map(|(id, s)| {
+            s.vars().into_iter().map(move |(n, v)| {
+                (format!("{}/{n}", id.name()), v.flatten_all().unwrap().to_vec1::<f32>().unwrap().into_iter().map(f32::to_bits).collect())
+            })
+        })
+        .collect()
+}
+
+#[test]
+fn a_tiny_agent_learns_go_to_and_completes_its_episodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let combos = dataset(&dir.path().join("data"), "grid:cardinals:go_to,text:cardinals:go_to,list:cardinals:go_to", 500);
+    let run = dir.path().join("run");
+    let m = train(&spec(&dir.path().join("data"), &combos, &run, 12), &mut |_| {}, &AtomicBool::new(false)).unwrap();
+    let first = &m.history[0];
+    let last = m.history.last().unwrap();
+    assert!(last.train_loss < 0.5 * first.train_loss, "the loss fell from {} to {}", first.train_loss, last.train_loss);
+    let (model, encoder, manifest) = load(&run, &combos);
+    let report = evaluate(&model, &encoder, &combos, 60, &manifest.seen(), 64, &mut |_, _| {}, &AtomicBool::new(false)).unwrap();
+    for r in &report.combos {
+        assert!(r.seen);
+        assert!(r.completion >= 0.9, "{} completed {:.0}%", r.combo, 100.0 * r.completion);
+    }
+}
+
+#[test]
+fn an_interrupted_run_resumed_ends_where_an_uninterrupted_one_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let combos = dataset(&data, "grid:rotations:pickup_color", 60);
+    let whole = dir.path().join("whole");
+    train(&spec(&data, &combos, &whole, 3), &mut |_| {}, &AtomicBool::new(false)).unwrap();
+
+    let cut = dir.path().join("cut");
+    let stop = AtomicBool::new(false);
+    let mut on_event = |e: Event| {
+        if let Event::Step { epoch: 2, step: 3, .. } = e {
+            stop.store(true, Ordering::Relaxed);
+        }
+    };
+    let e = train(&spec(&data, &combos, &cut, 3), &mut on_event, &stop).unwrap_err();
+    assert!(matches!(e, ModelError::Interrupted), "{e}");
+    assert_eq!(RunManifest::read(&RunDir(cut.clone())).unwrap().epochs_done, 1, "the complete epoch is kept");
+    // Starting again over it is refused; resuming goes on.
+    assert!(train(&spec(&data, &combos, &cut, 3), &mut |_| {}, &AtomicBool::new(false)).unwrap_err().to_string().contains("--resume"));
+    let mut resume = spec(&data, &combos, &cut, 3);
+    resume.resume = true;
+    let m = train(&resume, &mut |_| {}, &AtomicBool::new(false)).unwrap();
+    assert_eq!(m.epochs_done, 3);
+    assert_eq!(weights(&load(&cut, &combos).0), weights(&load(&whole, &combos).0));
+}
+
+#[test]
+fn frozen_modules_are_bit_identical_after_training_and_new_spaces_get_fresh_modules() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let base = dataset(&data, "grid:cardinals:go_to", 40);
+    let first = dir.path().join("first");
+    train(&spec(&data, &base, &first, 1), &mut |_| {}, &AtomicBool::new(false)).unwrap();
+    let more = dataset(&data, "symbol:cardinals:go_to", 40);
+    let second = dir.path().join("second");
+    let mut s = spec(&data, &more, &second, 1);
+    s.init = Some(first.clone());
+    s.learning = Learning { train: None, freeze: vec!["controller".parse().unwrap(), "action_heads".parse().unwrap()] };
+    let m = train(&s, &mut |_| {}, &AtomicBool::new(false)).unwrap();
+    assert!(m.observation_spaces.contains(&coin_env::ObservationSpace::Grid), "the starting run's modules are kept");
+    let all: Vec<Combination> = base.iter().chain(&more).copied().collect();
+    let (before, after) = (weights(&load(&first, &base).0), weights(&load(&second, &all).0));
+    let frozen = |n: &str| n.starts_with("controller/") || n.starts_with("action_head:");
+    let before: Vec<_> = before.into_iter().filter(|(n, _)| frozen(n)).collect();
+    let after_frozen: Vec<_> = after.iter().filter(|(n, _)| frozen(n)).cloned().collect();
+    assert!(!before.is_empty());
+    assert_eq!(before, after_frozen);
+    assert!(after.iter().any(|(n, _)| n.starts_with("perception:symbol/")), "a fresh symbol module");
+}
