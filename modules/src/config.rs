@@ -83,6 +83,16 @@ pub struct ModelConfig {
     pub max_obs_tokens: usize,
     /// Hidden width of the action heads.
     pub head_hidden: usize,
+    /// Local torchvision ResNet-18 weights (safetensors) for a frozen image trunk; without
+    /// them TopView and SideView use the small trainable CNN.
+    #[serde(default)]
+    pub resnet18_weights: Option<String>,
+}
+
+impl ModelConfig {
+    pub fn resnet18(&self) -> bool {
+        self.resnet18_weights.is_some()
+    }
 }
 
 /// How training goes.
@@ -146,7 +156,7 @@ impl Preset {
     pub fn config(self, vocab_size: usize) -> RunConfig {
         let (d, layers, heads, positions) = match self {
             Preset::Tiny => (32, 2, 2, 64),
-            Preset::Cpu => (96, 3, 4, 64),
+            Preset::Cpu => (64, 3, 4, 64),
             Preset::Paper => (768, 6, 12, 1024),
         };
         let controller = Gpt2Config {
@@ -176,6 +186,7 @@ impl Preset {
             },
             max_obs_tokens: 96,
             head_hidden: d,
+            resnet18_weights: None,
         };
         let train = match self {
             Preset::Tiny => TrainConfig {
@@ -189,9 +200,9 @@ impl Preset {
                 seed: 0,
             },
             Preset::Cpu => TrainConfig {
-                learning_rate: 1e-3,
-                batch_size: 64,
-                epochs: 10,
+                learning_rate: 2e-3,
+                batch_size: 32,
+                epochs: 8,
                 warmup: 0.03,
                 weight_decay: 0.01,
                 clip_norm: 1.0,

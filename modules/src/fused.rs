@@ -5,7 +5,7 @@
 //!
 //! Inputs are made contiguous first. The loops run on the calling thread: handing them to a
 //! second pool next to candle's own (whose workers spin between operations) measured slower
-//! on two cores.
+//! on two cores. On other devices (CUDA) each function falls back to candle's operations.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
@@ -90,6 +90,9 @@ impl CustomOp2 for GeluGrad {
 
 /// GELU, tanh form (GPT-2's `gelu_new`).
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    if !x.device().is_cpu() {
+        return x.gelu();
+    }
     x.contiguous()?.apply_op1(Gelu)
 }
 
@@ -197,7 +200,18 @@ impl CustomOp3 for LayerNormGrad {
 
 /// Layer normalisation over the last dimension.
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    if !x.device().is_cpu() {
+        return layer_norm_composed(x, w, b, eps);
+    }
     x.contiguous()?.apply_op3(w, b, LayerNormOp { eps: eps as f32 })
+}
+
+/// The same from candle's (differentiable) operations.
+pub fn layer_norm_composed(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    let mean = x.mean_keepdim(candle_core::D::Minus1)?;
+    let centred = x.broadcast_sub(&mean)?;
+    let var = centred.sqr()?.mean_keepdim(candle_core::D::Minus1)?;
+    centred.broadcast_div(&(var + eps)?.sqrt()?)?.broadcast_mul(w)?.broadcast_add(b)
 }
 
 struct AddBias;
@@ -262,6 +276,9 @@ impl CustomOp1 for ColumnSums {
 
 /// `x + b` with `b` broadcast over every dimension but the last.
 pub fn add_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if !x.device().is_cpu() {
+        return x.broadcast_add(b);
+    }
     x.contiguous()?.apply_op2(&b.contiguous()?, AddBias)
 }
 
@@ -338,6 +355,15 @@ impl CustomOp2 for AttentionSoftmaxGrad {
 /// `softmax(scale · x)` over the last dimension of attention scores `[..., T, T]`, with keys
 /// after the query masked out when `causal`.
 pub fn attention_softmax(x: &Tensor, scale: f64, causal: bool) -> Result<Tensor> {
+    if !x.device().is_cpu() {
+        let t = x.dim(candle_core::D::Minus1)?;
+        let mut y = (x * scale)?;
+        if causal {
+            let mask: Vec<f32> = (0..t * t).map(|k| if k % t > k / t { f32::NEG_INFINITY } else { 0.0 }).collect();
+            y = y.broadcast_add(&Tensor::from_vec(mask, (t, t), x.device())?)?;
+        }
+        return crate::nn::softmax(&y, y.rank() - 1);
+    }
     x.contiguous()?.apply_op1(AttentionSoftmax { scale: scale as f32, causal })
 }
 

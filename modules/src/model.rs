@@ -239,6 +239,8 @@ impl CoinModel {
             if !learning.learns(Part::Adapters(Some(space))) {
                 frozen.push("adapter.");
             }
+            // A pretrained image trunk never learns.
+            frozen.push(crate::perception::image::BACKBONE_PREFIX);
             let (module, store) = match existing("perception", Some(space.name())) {
                 Some(dir) => {
                     let cfg: PerceptionConfig = read_json(&dir.join("config.json"), "perception module config")?;
@@ -254,7 +256,13 @@ impl CoinModel {
                 }
                 None => {
                     missing(id.name())?;
-                    let store = ParamStore::seeded(&id.name(), seed, device).freezing(&frozen);
+                    let store = match (&config.model.resnet18_weights, space.is_image()) {
+                        (Some(path), true) => ParamStore::from_safetensors(&id.name(), Path::new(path), &[], device)?
+                            .renamed(crate::perception::image::BACKBONE_PREFIX)
+                            .drawing_missing(seed, &[""]),
+                        _ => ParamStore::seeded(&id.name(), seed, device),
+                    }
+                    .freezing(&frozen);
                     let m = PerceptionModule::new(store.var_builder(), space, d, config.controller.vocab_size, &config.model)?;
                     if space.is_text() {
                         // Text and Symbol start from the controller's token embeddings.

@@ -1,7 +1,7 @@
 //! Small layers shared by the modules, written so that every parameter gets its gradient
 //! (candle's `LayerNorm::forward`, `ops::layer_norm` and `ops::softmax_last_dim` drop them).
 
-use candle_core::{D, Module, Tensor};
+use candle_core::{Module, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::error::Result;
@@ -68,11 +68,7 @@ impl Module for LayerNorm {
 
 impl LayerNorm {
     pub fn composed(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        let mean = xs.mean_keepdim(D::Minus1)?;
-        let centred = xs.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        let normed = centred.broadcast_div(&(var + self.eps)?.sqrt()?)?;
-        normed.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+        crate::fused::layer_norm_composed(xs, &self.weight, &self.bias, self.eps)
     }
 }
 
@@ -113,6 +109,9 @@ impl Conv {
     /// `[n, t, c]` → `[n, t_out, c_out]`, stride 1.
     pub fn forward_1d(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let (n, t, c) = x.dims3()?;
+        if !x.device().is_cpu() {
+            return self.candle_conv(&x.reshape((n, 1, t, c))?, (0, 0))?.squeeze(1);
+        }
         let cols = crate::fused::unfold(&x.reshape((n, 1, t, c))?, 1, self.kernel, 1, (0, 0), self.pad)?;
         let (_, _, t_out, width) = cols.dims4()?;
         self.dense.forward(&cols.reshape((n, t_out, width))?)
@@ -121,6 +120,22 @@ impl Conv {
     /// `[n, h, w, c]` → `[n, h_out, w_out, c_out]`.
     pub fn forward_2d(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let k = self.kernel;
+        if !x.device().is_cpu() {
+            return self.candle_conv(x, self.pad);
+        }
         self.dense.forward(&crate::fused::unfold(x, k, k, self.stride, self.pad, self.pad)?)
+    }
+
+    /// The same through candle's channels-first convolution (for devices without the fused
+    /// unfold): the kernel `[kh · kw · c_in, c_out]` viewed as `[c_out, c_in, kh, kw]`.
+    fn candle_conv(&self, x: &Tensor, pad_h: (usize, usize)) -> candle_core::Result<Tensor> {
+        let (_, h, _, c) = x.dims4()?;
+        let out = self.dense.weight.dim(1)?;
+        let kh = if h == 1 && pad_h == (0, 0) { 1 } else { self.kernel };
+        let w = self.dense.weight.reshape((kh, self.kernel, c, out))?.permute((3, 2, 0, 1))?.contiguous()?;
+        let xp = x.pad_with_zeros(1, pad_h.0, pad_h.1)?.pad_with_zeros(2, self.pad.0, self.pad.1)?;
+        let y = xp.permute((0, 3, 1, 2))?.contiguous()?.conv2d(&w, 0, self.stride, 1, 1)?;
+        let y = y.broadcast_add(&self.dense.bias.reshape((1, out, 1, 1))?)?;
+        y.permute((0, 2, 3, 1))?.contiguous()
     }
 }

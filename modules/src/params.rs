@@ -75,6 +75,14 @@ impl ParamStore {
         })))
     }
 
+    /// The checkpoint's tensors under `prefix` (a whole model's weights becoming one part of a
+    /// module, such as a ResNet trunk).
+    pub fn renamed(self, prefix: &str) -> ParamStore {
+        let inner = Arc::try_unwrap(self.0).expect("no layer was built from the store yet");
+        let loaded = inner.loaded.map(|l| l.into_iter().map(|(k, v)| (format!("{prefix}{k}"), v)).collect());
+        ParamStore(Arc::new(Inner { loaded, ..inner }))
+    }
+
     /// This checkpoint's tensors, with those under `prefixes` that it lacks drawn from `seed`.
     pub fn drawing_missing(self, seed: u64, prefixes: &[&str]) -> ParamStore {
         let inner = Arc::try_unwrap(self.0).expect("no layer was built from the store yet");

@@ -6,15 +6,16 @@
 //! | Text, Symbol | token + position embeddings, 1-D convolutions of kernels 7, 2, 1 with ReLU, layer norm | one per token |
 //! | Grid | two 3×3 2-D convolutions with ReLU | 49 cells + 4 inventory slots |
 //! | List | two 1-D convolutions (kernel 1) with ReLU over the rows | 5 rows + 4 inventory slots |
-//! | TopView, SideView | a small CNN (three 4×4 stride-2 convolutions with ReLU) | `(size / 8)²` + 4 inventory slots |
+//! | TopView, SideView | a small CNN (three 4×4 stride-2 convolutions with ReLU), or a frozen ResNet-18 trunk and a projection | `(size / 8)²` or `(size / 16)²` + 4 inventory slots |
 //!
 //! The inventory `[4, 8]` is embedded by two 1-D convolutions (kernel 1) with ReLU. Positions
 //! that hold nothing (padding, empty list rows and inventory slots) are zeroed and masked, so a
 //! row's output does not depend on the other rows of its batch.
 
 mod grid;
-mod image;
+pub mod image;
 mod list;
+pub mod resnet;
 mod tokens;
 
 use candle_core::{Device, Module, Tensor};
@@ -123,7 +124,7 @@ impl PerceptionModule {
             ObservationSpace::Grid => (Encoder::Grid(grid::GridEncoder::new(enc, cfg.hidden, d)?), grid::LENGTH),
             ObservationSpace::List => (Encoder::List(list::ListEncoder::new(enc, cfg.hidden, d)?), list::LENGTH),
             ObservationSpace::TopView | ObservationSpace::SideView => {
-                let e = image::ImageEncoder::new(enc, cfg.cnn_channels, cfg.hidden, d, cfg.image_size)?;
+                let e = image::ImageEncoder::new(enc, cfg.cnn_channels, cfg.hidden, d, cfg.image_size, cfg.resnet18())?;
                 let len = e.length();
                 (Encoder::Image(e), len)
             }

@@ -179,3 +179,72 @@ fn a_row_does_not_depend_on_the_rest_of_its_batch() {
         }
     }
 }
+
+#[test]
+fn image_modules_take_a_frozen_resnet18_trunk_from_torchvision_weights() {
+    use std::collections::HashMap;
+    // A ResNet-18 checkpoint with torchvision's names and shapes (random values), as a user
+    // would convert one: the trunk up to layer3 plus what the module does not use.
+    let dev = Device::Cpu;
+    let mut t: HashMap<String, candle_core::Tensor> = HashMap::new();
+    let mut add = |name: String, shape: &[usize]| {
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|i| ((i as f32) * 0.13).sin() * 0.05).collect();
+        t.insert(name, candle_core::Tensor::from_vec(v, shape, &dev).unwrap());
+    };
+    let bn = |add: &mut dyn FnMut(String, &[usize]), p: &str, c: usize| {
+        for f in ["weight", "bias", "running_mean"] {
+            add(format!("{p}.{f}"), &[c]);
+        }
+        add(format!("{p}.running_var"), &[c]);
+    };
+    add("conv1.weight".into(), &[64, 3, 7, 7]);
+    bn(&mut add, "bn1", 64);
+    for (l, (ci, co)) in [(64, 64), (64, 128), (128, 256), (256, 512)].into_iter().enumerate() {
+        for b in 0..2 {
+            let p = format!("layer{}.{b}", l + 1);
+            let cin = if b == 0 { ci } else { co };
+            add(format!("{p}.conv1.weight"), &[co, cin, 3, 3]);
+            bn(&mut add, &format!("{p}.bn1"), co);
+            add(format!("{p}.conv2.weight"), &[co, co, 3, 3]);
+            bn(&mut add, &format!("{p}.bn2"), co);
+            if b == 0 && ci != co {
+                add(format!("{p}.downsample.0.weight"), &[co, ci, 1, 1]);
+                bn(&mut add, &format!("{p}.downsample.1"), co);
+            }
+        }
+    }
+    add("fc.weight".into(), &[1000, 512]);
+    // Running variances must be positive.
+    for (k, v) in t.iter_mut() {
+        if k.ends_with("running_var") {
+            *v = (v.abs().unwrap() + 1.0).unwrap();
+        }
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("resnet18.safetensors");
+    crate::checkpoint::write_safetensors(&t, &path).unwrap();
+
+    let mut cfg = tiny_config();
+    cfg.model.resnet18_weights = Some(path.display().to_string());
+    let obs: BTreeSet<_> = [ObservationSpace::TopView].into_iter().collect();
+    let act: BTreeSet<_> = [ActionSpace::Cardinals].into_iter().collect();
+    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+    let names: Vec<String> = model.trainable().into_iter().map(|(n, _)| n).collect();
+    assert!(names.iter().all(|n| !n.contains("backbone")), "the trunk does not learn");
+    assert!(names.iter().any(|n| n.contains("encoder.proj")), "its projection does");
+    let rows = Rows::new(1);
+    let items: Vec<_> = rows.items().into_iter().filter(|i| i.obs == ObservationSpace::TopView && i.action == ActionSpace::Cardinals).collect();
+    let b = encoder().encode(&items).unwrap();
+    let (loss, _) = model.loss(&b).unwrap();
+    let grads = loss.backward().unwrap();
+    for (n, v) in model.trainable() {
+        assert!(grads.get(v.as_tensor()).is_some(), "{n}");
+    }
+    // Saved and loaded alone, the module brings its trunk along.
+    let out = tempfile::tempdir().unwrap();
+    model.save(&crate::checkpoint::ModuleDir(out.path().to_path_buf())).unwrap();
+    let (m, store) = crate::model::load_perception(&out.path().join("perception/top_view"), &Device::Cpu, true).unwrap();
+    assert_eq!(m.space, ObservationSpace::TopView);
+    assert!(store.vars().keys().any(|k| k == "encoder.backbone.layer3.1.bn2.running_var"));
+}

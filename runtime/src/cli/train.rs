@@ -55,6 +55,10 @@ pub struct TrainArgs {
     /// A local Hugging Face GPT-2 folder (`config.json`, `model.safetensors`) for the controller.
     #[arg(long)]
     controller_weights: Option<PathBuf>,
+    /// Local torchvision ResNet-18 weights (safetensors): TopView and SideView then use its
+    /// frozen trunk instead of the small CNN.
+    #[arg(long)]
+    resnet18: Option<PathBuf>,
     #[arg(long, default_value = "cpu")]
     device: String,
 }
@@ -119,6 +123,12 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     }
     if let Some(s) = a.seed {
         config.train.seed = s;
+    }
+    if let Some(p) = &a.resnet18 {
+        if !p.is_file() {
+            return Err(UsageError(format!("--resnet18 {}: no such file", p.display())).into());
+        }
+        config.model.resnet18_weights = Some(p.display().to_string());
     }
     config.check().map_err(UsageError)?;
     let spec = TrainSpec {
