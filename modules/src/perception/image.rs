@@ -68,7 +68,7 @@ impl ImageEncoder {
                     }
                 }
                 let x = Tensor::from_vec(x, (n, size, size, 3), dev)?;
-                let y = conv3.forward_2d(&conv2.forward_2d(&conv1.forward_2d(&x)?.relu()?)?.relu()?)?.relu()?;
+                let y = conv3.forward_2d(&conv2.forward_2d(&conv1.forward_2d(&x)?.relu()?)?.relu()?)?;
                 let (_, h, w, d) = y.dims4()?;
                 y.reshape((n, h * w, d))?
             }
@@ -76,7 +76,7 @@ impl ImageEncoder {
                 let x: Vec<f32> = pixels.iter().map(|&p| p as f32 * (1.0 / 255.0)).collect();
                 let y = trunk.forward(&Tensor::from_vec(x, (n, 3, size, size), dev)?)?;
                 let (_, c, h, w) = y.dims4()?;
-                proj.forward(&y.reshape((n, c, h * w))?.transpose(1, 2)?.contiguous()?)?.relu()?
+                proj.forward(&y.reshape((n, c, h * w))?.transpose(1, 2)?.contiguous()?)?
             }
         };
         let (iv, im) = self.inventory.forward(inv, dev)?;

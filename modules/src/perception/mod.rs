@@ -8,7 +8,10 @@
 //! | List | two 1-D convolutions (kernel 1) with ReLU over the rows | 5 rows + 4 inventory slots |
 //! | TopView, SideView | a small CNN (three 4×4 stride-2 convolutions with ReLU), or a frozen ResNet-18 trunk and a projection | `(size / 8)²` or `(size / 16)²` + 4 inventory slots |
 //!
-//! The inventory `[4, 8]` is embedded by two 1-D convolutions (kernel 1) with ReLU. Positions
+//! The inventory `[4, 8]` is embedded by two 1-D convolutions (kernel 1). The last layer of
+//! the Grid, List, image and inventory encoders is linear: behind a ReLU it could die and cut
+//! the module off from learning (seen on the 75 % split: the perception modules' gradients fell
+//! to zero within 400 steps while the controller learned to ignore them). Positions
 //! that hold nothing (padding, empty list rows and inventory slots) are zeroed and masked, so a
 //! row's output does not depend on the other rows of its batch.
 
@@ -91,7 +94,7 @@ impl InventoryEncoder {
         let n = inv.len();
         let x = Tensor::from_slice(&inv.rows, (n, INVENTORY_ROWS, INVENTORY_WIDTH), device)?;
         let mask = Tensor::from_slice(&inv.mask, (n, INVENTORY_ROWS), device)?;
-        let y = self.l2.forward(&self.l1.forward(&x)?.relu()?)?.relu()?;
+        let y = self.l2.forward(&self.l1.forward(&x)?.relu()?)?;
         Ok((y.broadcast_mul(&mask.unsqueeze(2)?)?, mask))
     }
 }
