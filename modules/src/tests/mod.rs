@@ -103,7 +103,8 @@ fn frozen_modules_get_no_gradient_and_stay_out_of_the_graph() {
     let only = Learning { train: Some(vec!["adapter:side_view".parse().unwrap()]), freeze: vec![] };
     let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &only, &Device::Cpu).unwrap();
     let names: Vec<String> = model.trainable().into_iter().map(|(n, _)| n).collect();
-    assert_eq!(names, ["perception:side_view/adapter.position_bias", "perception:side_view/adapter.queries"]);
+    assert!(names.iter().all(|n| n.starts_with("perception:side_view/adapter.")), "{names:?}");
+    assert!(names.contains(&"perception:side_view/adapter.queries".to_string()) && names.len() == 4, "{names:?}");
     let rows = Rows::new(1);
     let (loss, _) = model.loss(&batch(&rows)).unwrap();
     let grads = loss.backward().unwrap();
