@@ -4,10 +4,13 @@
 //!
 //! Eq. (2) as printed normalises the scores `w_jᵀ v_i` by their sum before the softmax; that
 //! sum can be zero or negative, which makes the weights blow up or flip. We use the usual
-//! scaled form `α_ij = softmax_i(w_jᵀ v_i / √d)`, over the positions that hold something.
-//! The pooled vectors then go through a layer norm, so every observation space hands the
-//! controller vectors of one scale (measured on Grid + Text, two epochs of the `cpu` preset:
-//! validation loss 1.46 without it, 1.28 with it).
+//! scaled form `α_ij = softmax_i(w_jᵀ (v_i + b_i) / √d)`, over the positions that hold
+//! something. The position bias enters the scores too, so a query can pick a place and not
+//! only a content (a Grid's convolutions carry almost no position: the tiny GoTo test went
+//! from 80 % to 98 % on Grid with it), and the queries start at unit scale so the `L` outputs
+//! differ from the first step. The pooled vectors then go through a layer norm, so every
+//! observation space hands the controller vectors of one scale (measured on Grid + Text, two
+//! epochs of the `cpu` preset: validation loss 1.46 without it, 1.28 with it).
 
 use candle_core::Tensor;
 use candle_nn::{Init, VarBuilder};
@@ -27,7 +30,7 @@ pub struct Adapter {
 impl Adapter {
     pub fn new(vb: VarBuilder, inputs: usize, outputs: usize, d: usize) -> Result<Adapter> {
         Ok(Adapter {
-            queries: vb.get_with_hints((outputs, d), "queries", Init::Randn { mean: 0.0, stdev: 0.02 })?,
+            queries: vb.get_with_hints((outputs, d), "queries", Init::Randn { mean: 0.0, stdev: 1.0 })?,
             bias: vb.get_with_hints((inputs, d), "position_bias", Init::Randn { mean: 0.0, stdev: 0.5 })?,
             ln: crate::nn::LayerNorm::new(vb.pp("ln"), d, 1e-5)?,
         })
@@ -37,12 +40,12 @@ impl Adapter {
     pub fn forward(&self, v: &Tensor, mask: &Tensor) -> Result<Tensor> {
         let (n, lo, d) = v.dims3()?;
         // [n, Lo, d] × [d, L] → [n, Lo, L]
-        let scores = v.reshape((n * lo, d))?.matmul(&self.queries.t()?)?.reshape((n, lo, ()))?;
+        let values = v.broadcast_add(&self.bias.narrow(0, 0, lo)?)?;
+        let scores = values.reshape((n * lo, d))?.matmul(&self.queries.t()?)?.reshape((n, lo, ()))?;
         let scores = (scores / (d as f64).sqrt())?;
         // Empty positions get -1e9: exp underflows to exactly 0, and no NaN arises.
         let hole = ((mask.ones_like()? - mask)? * -1e9)?.unsqueeze(2)?;
         let alpha = softmax(&scores.broadcast_add(&hole)?, 1)?;
-        let values = v.broadcast_add(&self.bias.narrow(0, 0, lo)?)?;
         let h = alpha.transpose(1, 2)?.contiguous()?.matmul(&values)?;
         Ok(candle_core::Module::forward(&self.ln, &h)?)
     }

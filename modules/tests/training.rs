@@ -75,6 +75,7 @@ fn a_tiny_agent_learns_go_to_and_completes_its_episodes() {
     let (model, encoder, manifest) = load(&run, &combos);
     let report = evaluate(&model, &encoder, &combos, 60, &manifest.seen(), 64, &mut |_, _| {}, &AtomicBool::new(false)).unwrap();
     for r in &report.combos {
+        eprintln!("{} completed {:.0}%", r.combo, 100.0 * r.completion);
         assert!(r.seen);
         assert!(r.completion >= 0.9, "{} completed {:.0}%", r.combo, 100.0 * r.completion);
     }
