@@ -82,11 +82,50 @@ impl EvalReport {
     }
 }
 
+/// How one episode went: enough to compare two evaluators episode by episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EpisodeRecord {
+    /// Index of the combination in the evaluated list.
+    pub combo: usize,
+    pub episode: u64,
+    pub success: bool,
+    pub steps: usize,
+    /// [`digest`] of the actions taken, in order.
+    pub actions: u64,
+}
+
+/// Writes `records` as JSON Lines sorted by combination and episode, so that two evaluators
+/// that played the same episodes write the same bytes.
+pub fn write_episodes(path: &std::path::Path, combos: &[Combination], records: &[EpisodeRecord]) -> Result<()> {
+    let mut sorted = records.to_vec();
+    sorted.sort_by_key(|r| (r.combo, r.episode));
+    let mut out = String::new();
+    for r in sorted {
+        let line = serde_json::json!({
+            "combo": combos[r.combo].to_string(),
+            "episode": r.episode,
+            "success": r.success,
+            "steps": r.steps,
+            "actions": format!("{:016x}", r.actions),
+        });
+        out.push_str(&line.to_string());
+        out.push('\n');
+    }
+    std::fs::write(path, out).map_err(|e| ModelError::io("write", path, e))
+}
+
+/// FNV-1a of an action sequence: equal digests mean (all but surely) equal sequences.
+pub fn digest(actions: &[u8]) -> u64 {
+    actions.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
 /// One environment being played, with its prompt's tokens.
 struct Running {
     combo: usize,
+    episode: u64,
     env: Env,
     instruction: Vec<u32>,
+    actions: Vec<u8>,
 }
 
 /// Plays `episodes` evaluation episodes of each combination with up to `parallel`
@@ -101,6 +140,22 @@ pub fn evaluate(
     progress: &mut dyn FnMut(usize, usize),
     stop: &AtomicBool,
 ) -> Result<EvalReport> {
+    Ok(evaluate_episodes(model, encoder, combos, episodes, seen, parallel, progress, stop)?.0)
+}
+
+/// [`evaluate`], with the record of every episode in the order they finished.
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate_episodes(
+    model: &CoinModel,
+    encoder: &BatchEncoder,
+    combos: &[Combination],
+    episodes: usize,
+    seen: &BTreeSet<Combination>,
+    parallel: usize,
+    progress: &mut dyn FnMut(usize, usize),
+    stop: &AtomicBool,
+) -> Result<(EvalReport, Vec<EpisodeRecord>)> {
+    let mut records = Vec::new();
     let mut queue: VecDeque<(usize, u64)> =
         combos.iter().enumerate().flat_map(|(k, _)| (0..episodes as u64).map(move |i| (k, i))).collect();
     let total = queue.len();
@@ -113,7 +168,7 @@ pub fn evaluate(
             let Some((k, i)) = queue.pop_front() else { break };
             let env = Env::new(combos[k], Split::Eval.seed(i));
             let instruction = encoder.tokenizer.encode(&env.instruction().text())?;
-            running.push(Running { combo: k, env, instruction });
+            running.push(Running { combo: k, episode: i, env, instruction, actions: Vec::new() });
         }
         if running.is_empty() {
             break;
@@ -141,6 +196,7 @@ pub fn evaluate(
         let mut k = 0;
         while k < running.len() {
             let status = running[k].env.step(chosen[k]).map_err(|e| ModelError::Invalid(e.to_string()))?;
+            running[k].actions.push(chosen[k]);
             if status == Status::Running {
                 k += 1;
                 continue;
@@ -151,6 +207,13 @@ pub fn evaluate(
                 wins[r.combo] += 1;
                 win_steps[r.combo] += r.env.steps();
             }
+            records.push(EpisodeRecord {
+                combo: r.combo,
+                episode: r.episode,
+                success: status == Status::Succeeded,
+                steps: r.env.steps(),
+                actions: digest(&r.actions),
+            });
             finished += 1;
             progress(finished, total);
         }
@@ -166,7 +229,7 @@ pub fn evaluate(
             mean_steps: if wins[k] > 0 { win_steps[k] as f64 / wins[k] as f64 } else { f64::NAN },
         })
         .collect();
-    Ok(EvalReport::new(results))
+    Ok((EvalReport::new(results), records))
 }
 
 /// The report as a table: per combination, then averages per space.

@@ -55,8 +55,11 @@ pub struct RunManifest {
     pub format_version: u32,
     pub coin_version: String,
     pub config: RunConfig,
-    /// The combinations trained on ("seen").
+    /// The combinations trained on in this run.
     pub combos: Vec<String>,
+    /// Those the run it started from (`--init`) had seen.
+    #[serde(default)]
+    pub inherited: Vec<String>,
     pub observation_spaces: Vec<ObservationSpace>,
     pub action_spaces: Vec<ActionSpace>,
     pub dataset: DatasetRef,
@@ -92,8 +95,9 @@ impl RunManifest {
         Ok(ModuleDir(run.0.join(rel)))
     }
 
+    /// Every combination the agent was trained on, here or in the runs it started from.
     pub fn seen(&self) -> BTreeSet<Combination> {
-        self.combos.iter().filter_map(|c| c.parse().ok()).collect()
+        self.combos.iter().chain(&self.inherited).filter_map(|c| c.parse().ok()).collect()
     }
 }
 
@@ -218,10 +222,13 @@ pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBoo
                 run.0.display()
             )));
         }
+        // A run started from another has also seen what that one saw.
+        let mut inherited: Vec<String> = Vec::new();
         let (tok, dir) = match &spec.init {
             Some(init) => {
                 let init_run = RunDir(init.clone());
                 let m = RunManifest::read(&init_run)?;
+                inherited = m.seen().iter().map(|c| c.to_string()).collect();
                 (CoinTokenizer::from_file(&init_run.tokenizer())?, Some(m.modules(&init_run)?))
             }
             None => match &spec.tokenizer {
@@ -229,6 +236,7 @@ pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBoo
                 None => (CoinTokenizer::train_world()?, None),
             },
         };
+
         let mut config = spec.config.clone();
         config.controller.vocab_size = tok.vocab_size();
         if let Some(hf) = &spec.controller_weights {
@@ -248,6 +256,7 @@ pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBoo
             coin_version: env!("CARGO_PKG_VERSION").into(),
             config,
             combos: spec.combos.iter().map(|c| c.to_string()).collect(),
+            inherited,
             observation_spaces: vec![],
             action_spaces: vec![],
             dataset: DatasetRef { dir: data.dir.display().to_string(), manifest_sha256: data_sha, training_samples: 0, validation_samples: 0 },

@@ -30,6 +30,11 @@ enum Command {
     Train(cli::train::TrainArgs),
     /// Evaluate a trained agent greedily on evaluation seeds.
     Eval(cli::train::EvalArgs),
+    /// Run one process of a graph (the launcher starts these).
+    #[command(subcommand)]
+    Serve(cli::serve::ServeCommand),
+    /// Start a graph of processes, play its episodes and stop it cleanly.
+    Launch(cli::launch::LaunchArgs),
     /// The main job: the world, its expert and its datasets, end to end.
     Demo(cli::demo::DemoArgs),
 }
@@ -42,6 +47,8 @@ fn main() -> ExitCode {
         Command::Env(c) => cli::env::run(c),
         Command::Train(a) => cli::train::run_train(a),
         Command::Eval(a) => cli::train::run_eval(a),
+        Command::Serve(c) => cli::serve::run(c),
+        Command::Launch(a) => cli::launch::run(a),
         Command::Demo(a) => cli::demo::run(a),
     };
     match result {

@@ -1,7 +1,8 @@
 //! Helpers for the end-to-end tests: find the real `coin` binary and run it.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::OnceLock;
 
 /// The `coin` binary that `cargo test` built beside this test binary.
 pub fn coin_binary() -> PathBuf {
@@ -32,4 +33,86 @@ pub fn signal(pid: u32, signal: &str) {
         .status()
         .expect("kill runs");
     assert!(status.success(), "kill -{signal} {pid}");
+}
+
+/// The GoTo combinations [`tiny_run`] learned well.
+pub const TRAINED: &str = "grid:cardinals:go_to,text:cardinals:go_to,list:cardinals:go_to";
+
+/// One combination per observation × action space pair (30), instructions taking turns.
+pub fn every_space() -> String {
+    use coin_env::{ActionSpace, InstructionSpace, ObservationSpace};
+    let mut combos = Vec::new();
+    for (i, o) in ObservationSpace::ALL.iter().enumerate() {
+        for (j, a) in ActionSpace::ALL.iter().enumerate() {
+            let instr = InstructionSpace::ALL[(i + j) % InstructionSpace::ALL.len()];
+            combos.push(format!("{}:{}:{}", o.name(), a.name(), instr.name()));
+        }
+    }
+    combos.join(",")
+}
+
+/// A `tiny` agent made once per test binary, the way a user extends one: trained on the
+/// [`TRAINED`] GoTo combinations (it completes nearly all of their episodes, and its actions
+/// differ from episode to episode), then given modules for every other space by a short run
+/// `--init` from it with the trained modules frozen.
+pub fn tiny_run() -> &'static Path {
+    static RUN: OnceLock<tempfile::TempDir> = OnceLock::new();
+    static PATH: OnceLock<PathBuf> = OnceLock::new();
+    let dir = RUN.get_or_init(|| {
+        let dir = tempfile::tempdir().expect("a temporary folder");
+        let p = |name: &str| dir.path().join(name);
+        let ok = |c: &mut Command| {
+            let out = c.output().expect("coin runs");
+            assert!(out.status.success(), "{c:?}: {}", String::from_utf8_lossy(&out.stderr));
+        };
+        ok(coin().args(["data", "gen", "--combos", TRAINED, "--episodes", "300", "--out"]).arg(p("goto")));
+        ok(coin().args(["train", "--combos", TRAINED, "--preset", "tiny", "--epochs", "10", "--data"]).arg(p("goto")).arg("--out").arg(p("goto-run")));
+        ok(coin().args(["data", "gen", "--combos", &every_space(), "--episodes", "2", "--out"]).arg(p("all")));
+        ok(coin()
+            .args(["train", "--combos", &every_space(), "--preset", "tiny", "--epochs", "1"])
+            .args(["--freeze", "controller,perception:grid,perception:text,perception:list,adapter:grid,adapter:text,adapter:list,action_head:cardinals"])
+            .arg("--init")
+            .arg(p("goto-run"))
+            .arg("--data")
+            .arg(p("all"))
+            .arg("--out")
+            .arg(p("run")));
+        dir
+    });
+    PATH.get_or_init(|| dir.path().join("run"))
+}
+
+/// Processes whose command line names `--graph graph`: `(pid, command line)`.
+pub fn graph_processes(graph: &str) -> Vec<(u32, String)> {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir("/proc").expect("/proc").flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else { continue };
+        let Ok(raw) = std::fs::read(entry.path().join("cmdline")) else { continue };
+        let args: Vec<String> = raw.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        if args.windows(2).any(|w| w[0] == "--graph" && w[1] == graph) && args.iter().any(|a| a == "serve") {
+            // A zombie is gone but for its entry; it does not count as left running.
+            let state = std::fs::read_to_string(entry.path().join("stat")).unwrap_or_default();
+            if state.rsplit(')').next().is_some_and(|s| s.trim_start().starts_with('Z')) {
+                continue;
+            }
+            found.push((pid, args.join(" ")));
+        }
+    }
+    found
+}
+
+/// The pid of the graph's process whose command line holds every one of `words`.
+pub fn graph_process(graph: &str, words: &[&str]) -> Option<u32> {
+    graph_processes(graph)
+        .into_iter()
+        .find(|(_, cmd)| words.iter().all(|w| cmd.split(' ').any(|a| a == *w)))
+        .map(|(pid, _)| pid)
+}
+
+/// Asserts that nothing of `graph` is left: no process, no iceoryx2 service.
+pub fn assert_graph_gone(graph: &str) {
+    let procs = graph_processes(graph);
+    assert!(procs.is_empty(), "processes of graph {graph} left running: {procs:?}");
+    let services = coin_runtime::launcher::services_of(graph);
+    assert!(services.is_empty(), "iceoryx2 services of graph {graph} left: {services:?}");
 }

@@ -4,6 +4,8 @@
 pub mod data;
 pub mod demo;
 pub mod env;
+pub mod launch;
+pub mod serve;
 pub mod train;
 
 use std::process::ExitCode;

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 use coin_modules::checkpoint::RunDir;
-use coin_modules::eval::{evaluate, table};
+use coin_modules::eval::{evaluate_episodes, table, write_episodes};
 use coin_modules::model::{CoinModel, Learning, Part, Source};
 use coin_modules::train::{Event, RunManifest, TrainSpec, train};
 use coin_modules::{CoinTokenizer, Preset};
@@ -76,6 +76,10 @@ pub struct EvalArgs {
     /// Write the results as JSON here too.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Write one JSON line per episode here (combination, episode, success, steps, a digest
+    /// of its actions): `coin launch --episodes-out` writes the same lines for the same agent.
+    #[arg(long)]
+    episodes_out: Option<PathBuf>,
     /// Environments played at once.
     #[arg(long, default_value_t = 256)]
     parallel: usize,
@@ -206,9 +210,13 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
         ProgressStyle::with_template("[{elapsed_precise}] {wide_bar} {pos}/{len} episodes ({per_sec}, eta {eta})").expect("template"),
     );
     let stop = super::stop_on_ctrl_c();
-    let report = evaluate(&model, &encoder, &a.combos.0, a.episodes, &manifest.seen(), a.parallel, &mut |d, _| bar.set_position(d as u64), &stop);
+    let result =
+        evaluate_episodes(&model, &encoder, &a.combos.0, a.episodes, &manifest.seen(), a.parallel, &mut |d, _| bar.set_position(d as u64), &stop);
     bar.finish_and_clear();
-    let report = report?;
+    let (report, episodes) = result?;
+    if let Some(path) = &a.episodes_out {
+        write_episodes(path, &a.combos.0, &episodes)?;
+    }
     print!("{}", table(&report));
     if let Some(path) = &a.json {
         let text = serde_json::to_string_pretty(&report)?;

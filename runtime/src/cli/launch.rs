@@ -1,0 +1,85 @@
+//! `coin launch`: start a graph of processes, play its episodes, report, stop it cleanly.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use coin_modules::eval::{EpisodeRecord, table, write_episodes};
+use coin_runtime::graph::Graph;
+use coin_runtime::launcher::{LaunchOptions, launch};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::{Combos, UsageError, combos_arg};
+
+#[derive(Args)]
+pub struct LaunchArgs {
+    /// A graph file; or give --run, --combos and --episodes to have one built.
+    graph_file: Option<PathBuf>,
+    #[arg(long)]
+    run: Option<PathBuf>,
+    #[arg(long, value_parser = combos_arg)]
+    combos: Option<Combos>,
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Environments played at once.
+    #[arg(long, default_value_t = 64)]
+    envs: usize,
+    /// The graph's id; two graphs of different ids never see each other.
+    #[arg(long, default_value = "coin")]
+    graph: String,
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write one JSON line per episode here, as `coin eval --episodes-out` does.
+    #[arg(long)]
+    episodes_out: Option<PathBuf>,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+}
+
+pub fn run(a: LaunchArgs) -> anyhow::Result<()> {
+    let graph = match (&a.graph_file, &a.run, &a.combos, a.episodes) {
+        (Some(f), None, None, None) => Graph::read(f).map_err(UsageError)?,
+        (None, Some(run), Some(c), Some(n)) => Graph::new(&a.graph, run, c.0.clone(), n, a.envs, a.json.clone()).map_err(UsageError)?,
+        _ => return Err(UsageError("give a graph file, or --run, --combos and --episodes".into()).into()),
+    };
+    crate::cli::train::device(&a.device)?;
+    let opts = LaunchOptions { binary: std::env::current_exe()?, device: a.device.clone(), ready_timeout: Duration::from_secs(120) };
+    let names: Vec<&str> = graph.processes.iter().map(|p| p.name.as_str()).collect();
+    eprintln!("graph '{}': {} processes ({})", graph.name, names.len(), names.join(", "));
+    let total = (graph.combos.len() * graph.episodes) as u64;
+    let bar = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template("[{elapsed_precise}] {wide_bar} {pos}/{len} episodes {msg}").expect("a valid template"),
+    );
+    let stop = super::stop_on_ctrl_c();
+    let t0 = Instant::now();
+    let mut last_print = Instant::now();
+    let mut on_progress = |c: &coin_runtime::launcher::Counters| {
+        let rate = c.steps as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+        let completion = 100.0 * c.succeeded as f64 / (c.finished as f64).max(1.0);
+        let msg = format!("{rate:.0} steps/s, completion so far {completion:.1}%");
+        bar.set_position(c.finished as u64);
+        bar.set_message(msg.clone());
+        if bar.is_hidden() && last_print.elapsed() > Duration::from_secs(2) {
+            eprintln!("{}/{} episodes, {msg}", c.finished, c.total);
+            last_print = Instant::now();
+        }
+    };
+    let result = launch(&graph, &opts, &mut on_progress, &stop);
+    bar.finish_and_clear();
+    let r = result.with_context(|| format!("running graph '{}'", graph.name))?;
+    print!("{}", table(&r.report));
+    eprintln!("{} episodes, {} steps in {:.1} s ({:.0} steps/s) through the process graph", r.episodes.len(), r.steps, r.seconds, r.steps as f64 / r.seconds);
+    if let Some(path) = &a.episodes_out {
+        let records: Vec<EpisodeRecord> = r
+            .episodes
+            .iter()
+            .map(|e| EpisodeRecord { combo: e.combo as usize, episode: e.episode as u64, success: e.success, steps: e.steps as usize, actions: e.actions })
+            .collect();
+        write_episodes(path, &graph.combos, &records)?;
+    }
+    if let Some(path) = graph.json.as_ref().or(a.json.as_ref()) {
+        std::fs::write(path, serde_json::to_string_pretty(&r.report)?).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,89 @@
+//! `coin serve ROLE`: run one process of a graph (the launcher starts these).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::Subcommand;
+use coin_env::{ActionSpace, ObservationSpace};
+use coin_runtime::roles::{action_head, controller, env_worker, perception};
+
+use super::{Combos, combos_arg};
+use crate::cli::train::device;
+
+#[derive(Subcommand)]
+pub enum ServeCommand {
+    /// Host environments: publish observations, take actions.
+    Env {
+        #[arg(long)]
+        graph: String,
+        #[arg(long, value_parser = combos_arg)]
+        combos: Combos,
+        /// Episodes per combination, on evaluation seeds.
+        #[arg(long)]
+        episodes: usize,
+        /// Environments played at once.
+        #[arg(long, default_value_t = 64)]
+        envs: usize,
+        #[arg(long, default_value_t = 64)]
+        image_size: usize,
+    },
+    /// One observation space's perception module.
+    Perception {
+        #[arg(long)]
+        graph: String,
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long)]
+        space: ObservationSpace,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
+    /// The controller, for every stream of the graph.
+    Controller {
+        #[arg(long)]
+        graph: String,
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long, value_delimiter = ',')]
+        obs_spaces: Vec<ObservationSpace>,
+        #[arg(long, value_delimiter = ',')]
+        action_spaces: Vec<ActionSpace>,
+        #[arg(long, default_value_t = 512)]
+        max_batch: usize,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
+    /// One action space's head.
+    ActionHead {
+        #[arg(long)]
+        graph: String,
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long)]
+        space: ActionSpace,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
+}
+
+pub fn run(c: ServeCommand) -> anyhow::Result<()> {
+    match c {
+        ServeCommand::Env { graph, combos, episodes, envs, image_size } => env_worker::run(env_worker::EnvConfig {
+            graph,
+            combos: combos.0,
+            episodes,
+            envs,
+            image_size,
+            resend_after: Duration::from_secs(5),
+        }),
+        ServeCommand::Perception { graph, run, space, device: d } => {
+            perception::run(perception::PerceptionConfig { graph, run, space, device: device(&d)? })
+        }
+        ServeCommand::Controller { graph, run, obs_spaces, action_spaces, max_batch, device: d } => {
+            controller::run(controller::ControllerConfig { graph, run, obs_spaces, action_spaces, device: device(&d)?, max_batch })
+        }
+        ServeCommand::ActionHead { graph, run, space, device: d } => {
+            action_head::run(action_head::HeadConfig { graph, run, space, device: device(&d)? })
+        }
+    }
+}

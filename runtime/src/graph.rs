@@ -1,0 +1,245 @@
+//! The graph file of `coin launch GRAPH.toml`: the graph's id, what it plays, and each process
+//! with its role, module checkpoint, streams and restart policy.
+//!
+//! ```toml
+//! graph = "demo"
+//! run = "runs/tiny"               # the modules' run folder
+//! combos = "grid:cardinals:go_to,text:rotations:go_to"
+//! episodes = 20                   # per combination, on evaluation seeds
+//! envs = 64                       # played at once
+//!
+//! [[process]]
+//! name = "perception-grid"
+//! role = "perception"
+//! space = "grid"
+//! restart = "on-failure"          # or "never" (the default)
+//! ```
+//!
+//! Processes not listed are added with the defaults: the env worker, a perception process per
+//! observation space of `combos`, the controller, an action head per action space.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use coin_env::{ActionSpace, Combination, ObservationSpace, parse_spec};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    Env,
+    Perception,
+    Controller,
+    ActionHead,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Restart {
+    #[default]
+    Never,
+    OnFailure,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessSpec {
+    pub name: String,
+    pub role: Role,
+    /// The observation space (perception) or action space (action head).
+    #[serde(default)]
+    pub space: Option<String>,
+    /// A run folder for this process's module instead of the graph's.
+    #[serde(default)]
+    pub run: Option<PathBuf>,
+    #[serde(default)]
+    pub restart: Restart,
+    /// The streams it reads and writes (derived from the role; listed for people).
+    #[serde(default)]
+    pub inputs: Vec<String>,
+    #[serde(default)]
+    pub outputs: Vec<String>,
+}
+
+fn default_envs() -> usize {
+    64
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GraphFile {
+    pub graph: String,
+    pub run: PathBuf,
+    pub combos: String,
+    pub episodes: usize,
+    #[serde(default = "default_envs")]
+    pub envs: usize,
+    #[serde(default)]
+    pub json: Option<PathBuf>,
+    #[serde(default, rename = "process")]
+    pub processes: Vec<ProcessSpec>,
+}
+
+/// A graph ready to launch: every process, checked.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Graph {
+    pub name: String,
+    pub run: PathBuf,
+    pub combos: Vec<Combination>,
+    pub episodes: usize,
+    pub envs: usize,
+    pub json: Option<PathBuf>,
+    pub processes: Vec<ProcessSpec>,
+}
+
+impl Graph {
+    pub fn obs_spaces(&self) -> Vec<ObservationSpace> {
+        self.combos.iter().map(|c| c.obs).collect::<BTreeSet<_>>().into_iter().collect()
+    }
+
+    pub fn action_spaces(&self) -> Vec<ActionSpace> {
+        self.combos.iter().map(|c| c.action).collect::<BTreeSet<_>>().into_iter().collect()
+    }
+
+    /// The graph a `--run --combos ...` launch builds: every process with its defaults.
+    pub fn new(name: &str, run: &Path, combos: Vec<Combination>, episodes: usize, envs: usize, json: Option<PathBuf>) -> Result<Graph, String> {
+        GraphFile { graph: name.into(), run: run.into(), combos: coin_env::spaces::format_spec(&combos), episodes, envs, json, processes: vec![] }
+            .resolve()
+    }
+
+    pub fn read(path: &Path) -> Result<Graph, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+        let file: GraphFile = toml::from_str(&text).map_err(|e| format!("{} is not a valid graph file: {e}", path.display()))?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        let mut g = file.resolve().map_err(|e| format!("{}: {e}", path.display()))?;
+        // Paths in the file are relative to it.
+        if g.run.is_relative() {
+            g.run = base.join(&g.run);
+        }
+        for p in &mut g.processes {
+            if let Some(r) = &p.run
+                && r.is_relative()
+            {
+                p.run = Some(base.join(r));
+            }
+        }
+        if let Some(j) = &g.json
+            && j.is_relative()
+        {
+            g.json = Some(base.join(j));
+        }
+        Ok(g)
+    }
+}
+
+fn spec(name: &str, role: Role, space: Option<&str>) -> ProcessSpec {
+    ProcessSpec { name: name.into(), role, space: space.map(Into::into), run: None, restart: Restart::Never, inputs: vec![], outputs: vec![] }
+}
+
+impl GraphFile {
+    /// Checks the file and adds the processes it leaves out.
+    pub fn resolve(self) -> Result<Graph, String> {
+        if self.graph.is_empty() || !self.graph.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+            return Err(format!("graph id '{}' must be letters, digits, - and _", self.graph));
+        }
+        let combos = parse_spec(&self.combos).map_err(|e| format!("combos: {e}"))?;
+        if self.episodes == 0 || self.envs == 0 {
+            return Err(format!("episodes {} and envs {} must be positive", self.episodes, self.envs));
+        }
+        let obs: BTreeSet<ObservationSpace> = combos.iter().map(|c| c.obs).collect();
+        let acts: BTreeSet<ActionSpace> = combos.iter().map(|c| c.action).collect();
+        let mut names = BTreeSet::new();
+        for p in &self.processes {
+            if !names.insert(p.name.clone()) {
+                return Err(format!("process name '{}' appears twice", p.name));
+            }
+            match p.role {
+                Role::Perception => {
+                    let s = p.space.as_deref().ok_or(format!("process '{}' (perception) needs a space", p.name))?;
+                    let s: ObservationSpace = s.parse().map_err(|e| format!("process '{}': {e}", p.name))?;
+                    if !obs.contains(&s) {
+                        return Err(format!("process '{}' perceives {s}, which no combination of the graph uses", p.name));
+                    }
+                }
+                Role::ActionHead => {
+                    let s = p.space.as_deref().ok_or(format!("process '{}' (action head) needs a space", p.name))?;
+                    let s: ActionSpace = s.parse().map_err(|e| format!("process '{}': {e}", p.name))?;
+                    if !acts.contains(&s) {
+                        return Err(format!("process '{}' acts in {s}, which no combination of the graph uses", p.name));
+                    }
+                }
+                Role::Env | Role::Controller if p.space.is_some() => {
+                    return Err(format!("process '{}' ({:?}) takes no space", p.name, p.role));
+                }
+                _ => {}
+            }
+        }
+        let mut processes = self.processes.clone();
+        let has = |role: Role, space: Option<&str>| {
+            self.processes.iter().any(|p| p.role == role && (space.is_none() || p.space.as_deref() == space))
+        };
+        for role in [Role::Env, Role::Controller] {
+            let n = self.processes.iter().filter(|p| p.role == role).count();
+            if n > 1 {
+                return Err(format!("a graph has one {role:?} process, this one has {n}"));
+            }
+        }
+        if !has(Role::Env, None) {
+            processes.push(spec("env", Role::Env, None));
+        }
+        for s in &obs {
+            if !has(Role::Perception, Some(s.name())) {
+                processes.push(spec(&format!("perception-{s}"), Role::Perception, Some(s.name())));
+            }
+        }
+        if !has(Role::Controller, None) {
+            processes.push(spec("controller", Role::Controller, None));
+        }
+        for a in &acts {
+            if !has(Role::ActionHead, Some(a.name())) {
+                processes.push(spec(&format!("action-head-{a}"), Role::ActionHead, Some(a.name())));
+            }
+        }
+        for p in &mut processes {
+            let (i, o) = streams(p.role, p.space.as_deref(), &obs, &acts);
+            p.inputs = i;
+            p.outputs = o;
+        }
+        Ok(Graph { name: self.graph, run: self.run, combos, episodes: self.episodes, envs: self.envs, json: self.json, processes })
+    }
+}
+
+/// The streams a role reads and writes.
+fn streams(role: Role, space: Option<&str>, obs: &BTreeSet<ObservationSpace>, acts: &BTreeSet<ActionSpace>) -> (Vec<String>, Vec<String>) {
+    let list = |stream: &str, names: Vec<&str>| names.into_iter().map(|s| format!("{stream}/{s}")).collect::<Vec<_>>();
+    let obs: Vec<&str> = obs.iter().map(|s| s.name()).collect();
+    let acts: Vec<&str> = acts.iter().map(|s| s.name()).collect();
+    match role {
+        Role::Env => (list("action", acts), list("obs", obs)),
+        Role::Perception => (list("obs", vec![space.unwrap_or("")]), list("emb", vec![space.unwrap_or("")])),
+        Role::Controller => (list("emb", obs), list("actemb", acts)),
+        Role::ActionHead => (list("actemb", vec![space.unwrap_or("")]), list("action", vec![space.unwrap_or("")])),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn missing_processes_are_added_and_bad_ones_refused_by_name() {
+        let g = Graph::new("g1", Path::new("runs/x"), parse_spec("grid:cardinals:go_to,text:rotations:go_to").unwrap(), 3, 8, None).unwrap();
+        let names: Vec<&str> = g.processes.iter().map(|p| p.name.as_str()).collect();
+        assert_eq!(names, ["env", "perception-text", "perception-grid", "controller", "action-head-cardinals", "action-head-rotations"]);
+        assert_eq!(g.processes[3].inputs, ["emb/text", "emb/grid"]);
+        let bad = |toml: &str| GraphFile::resolve(toml::from_str(toml).unwrap()).unwrap_err();
+        let base = "graph = \"g\"\nrun = \"r\"\ncombos = \"grid:cardinals:go_to\"\nepisodes = 1\n";
+        assert!(bad(&format!("{base}[[process]]\nname = \"p\"\nrole = \"perception\"\nspace = \"text\"\n")).contains("no combination"));
+        assert!(bad(&format!("{base}[[process]]\nname = \"p\"\nrole = \"perception\"\n")).contains("needs a space"));
+        assert!(bad(&format!("{base}[[process]]\nname = \"p\"\nrole = \"perception\"\nspace = \"smell\"\n")).contains("'smell'"));
+        let two = format!("{base}[[process]]\nname = \"a\"\nrole = \"controller\"\n[[process]]\nname = \"b\"\nrole = \"controller\"\n");
+        assert!(bad(&two).contains("one Controller"));
+        assert!(toml::from_str::<GraphFile>(&format!("{base}colour = 1\n")).unwrap_err().to_string().contains("colour"));
+        assert!(bad(&base.replace("\"g\"", "\"a b\"")).contains("'a b'"));
+    }
+}

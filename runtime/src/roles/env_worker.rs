@@ -1,0 +1,358 @@
+//! The env worker: hosts many environment instances of any combinations, publishes each
+//! environment's observation on its observation space's stream, and steps it when its action
+//! comes back. Episodes run on evaluation seeds, the same as `coin eval`'s.
+
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::time::{Duration, Instant};
+
+use coin_env::observation::{
+    GRID_LEN, INVENTORY_LEN, INVENTORY_ROWS, LIST_LEN, LIST_ROWS, Observer, symbol, text, write_grid, write_inventory, write_list,
+};
+use coin_env::render::View as Camera;
+use coin_env::{ActionSpace, Combination, Env, ObservationSpace, Split, Status};
+use iceoryx2::prelude::*;
+
+use super::{Control, read_errors, reject, wait};
+use crate::schema::{DType, Header, Invalid, Kind, Row};
+use crate::transport::{Inbox, Ipc, Outbox, Ports, view};
+
+/// Most environments in one observation message.
+pub const MAX_ROWS: usize = 256;
+
+pub struct EnvConfig {
+    pub graph: String,
+    pub combos: Vec<Combination>,
+    pub episodes: usize,
+    /// Environments played at once.
+    pub envs: usize,
+    pub image_size: usize,
+    /// Re-send an observation whose action has not come back after this long.
+    pub resend_after: Duration,
+}
+
+/// How one episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EpisodeResult {
+    pub env: u32,
+    pub combo: u32,
+    pub episode: u32,
+    pub success: bool,
+    pub steps: u32,
+    /// `coin_modules::eval::digest` of the actions taken.
+    pub actions: u64,
+}
+
+/// u32 per episode in a Done message.
+pub const DONE_WIDTH: usize = 7;
+
+impl EpisodeResult {
+    pub fn encode(&self) -> [u32; DONE_WIDTH] {
+        [self.env, self.combo, self.episode, self.success as u32, self.steps, self.actions as u32, (self.actions >> 32) as u32]
+    }
+
+    pub fn decode(e: &[u32]) -> EpisodeResult {
+        EpisodeResult { env: e[0], combo: e[1], episode: e[2], success: e[3] == 1, steps: e[4], actions: e[5] as u64 | (e[6] as u64) << 32 }
+    }
+}
+
+/// Data elements per row of an observation message, and aux f32 per row.
+pub fn obs_shape(space: ObservationSpace, image_size: usize, text_len: usize) -> (DType, Vec<u32>, usize) {
+    let inv = INVENTORY_LEN + INVENTORY_ROWS;
+    match space {
+        ObservationSpace::Text | ObservationSpace::Symbol => (DType::U8, vec![text_len as u32], 0),
+        ObservationSpace::List => (DType::F32, vec![LIST_ROWS as u32, (LIST_LEN / LIST_ROWS) as u32], LIST_ROWS + inv),
+        ObservationSpace::Grid => (DType::F32, vec![13, 7, 7], inv),
+        ObservationSpace::TopView | ObservationSpace::SideView => (DType::U8, vec![3, image_size as u32, image_size as u32], inv),
+    }
+}
+
+struct Live {
+    env: Env,
+    actions: Vec<u8>,
+    combo: u32,
+    episode: u32,
+    sent: Instant,
+}
+
+struct Worker<'a> {
+    cfg: &'a EnvConfig,
+    ports: &'a Ports,
+    observer: Observer,
+    obs_out: BTreeMap<ObservationSpace, Outbox>,
+    live: HashMap<u32, Live>,
+}
+
+impl Worker<'_> {
+    /// Publishes the observations of `envs`, one message per observation space and up to
+    /// [`MAX_ROWS`] environments.
+    fn publish(&mut self, envs: &[u32]) -> anyhow::Result<()> {
+        let mut by_space: BTreeMap<ObservationSpace, Vec<u32>> = BTreeMap::new();
+        for &e in envs {
+            by_space.entry(self.live[&e].env.combo().obs).or_default().push(e);
+        }
+        for (space, ids) in by_space {
+            for chunk in ids.chunks(MAX_ROWS) {
+                self.publish_space(space, chunk)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn publish_space(&mut self, space: ObservationSpace, ids: &[u32]) -> anyhow::Result<()> {
+        let texts: Vec<String> = match space {
+            ObservationSpace::Text => ids.iter().map(|e| text(self.live[e].env.state())).collect(),
+            ObservationSpace::Symbol => ids.iter().map(|e| symbol(self.live[e].env.state())).collect(),
+            _ => Vec::new(),
+        };
+        let prompts: Vec<String> = ids.iter().map(|e| self.live[e].env.instruction().text()).collect();
+        let text_len = texts.iter().map(|t| t.len()).max().unwrap_or(0);
+        let (dtype, shape, aux) = obs_shape(space, self.observer.renderer().size(), text_len);
+        let mut h = Header::new(Kind::Observation, self.ports.graph, self.ports.sender, space.index() as u32);
+        h.rows = ids.len() as u32;
+        h.prompt_width = prompts.iter().map(|p| p.len()).max().unwrap_or(0) as u32;
+        h.prompt_dtype = DType::U8 as u32;
+        h.dtype = dtype as u32;
+        h.rank = shape.len() as u32;
+        h.shape[..shape.len()].copy_from_slice(&shape);
+        h.aux_len = aux as u32;
+        let per = h.row_elems();
+        let live = &self.live;
+        let renderer = self.observer.renderer();
+        let out = &self.obs_out[&space];
+        out.send(h, |w| {
+            for (r, &e) in ids.iter().enumerate() {
+                let l = &live[&e];
+                w.rows_mut()[r] = Row {
+                    env: e,
+                    step: l.env.steps() as u32,
+                    obs_space: space.index() as u16,
+                    action_space: l.env.combo().action.index() as u16,
+                    prompt_len: prompts[r].len() as u16,
+                    data_len: texts.get(r).map_or(per, |t| t.len()) as u16,
+                };
+            }
+            let pw = h.prompt_width as usize;
+            for (r, p) in prompts.iter().enumerate() {
+                w.prompt_u8_mut()[r * pw..r * pw + p.len()].copy_from_slice(p.as_bytes());
+            }
+            for (r, &e) in ids.iter().enumerate() {
+                let s = live[&e].env.state();
+                match space {
+                    ObservationSpace::Text | ObservationSpace::Symbol => {
+                        w.data_u8_mut()[r * per..r * per + texts[r].len()].copy_from_slice(texts[r].as_bytes());
+                    }
+                    ObservationSpace::List => {
+                        let mut mask = [0f32; LIST_ROWS];
+                        write_list(s, &mut w.data_f32_mut()[r * per..(r + 1) * per], &mut mask);
+                        let aux_row = &mut w.aux_f32_mut()[r * aux..(r + 1) * aux];
+                        let (m, inv) = aux_row.split_at_mut(LIST_ROWS);
+                        m.copy_from_slice(&mask);
+                        let (inv_rows, inv_mask) = inv.split_at_mut(INVENTORY_LEN);
+                        write_inventory(s, inv_rows, inv_mask);
+                    }
+                    ObservationSpace::Grid => {
+                        write_grid(s, &mut w.data_f32_mut()[r * GRID_LEN..(r + 1) * GRID_LEN]);
+                        let aux_row = &mut w.aux_f32_mut()[r * aux..(r + 1) * aux];
+                        let (inv_rows, inv_mask) = aux_row.split_at_mut(INVENTORY_LEN);
+                        write_inventory(s, inv_rows, inv_mask);
+                    }
+                    ObservationSpace::TopView | ObservationSpace::SideView => {
+                        let cam = if space == ObservationSpace::TopView { Camera::Top } else { Camera::Side };
+                        renderer.render(cam, s, &mut w.data_u8_mut()[r * per..(r + 1) * per]);
+                        let aux_row = &mut w.aux_f32_mut()[r * aux..(r + 1) * aux];
+                        let (inv_rows, inv_mask) = aux_row.split_at_mut(INVENTORY_LEN);
+                        write_inventory(s, inv_rows, inv_mask);
+                    }
+                }
+            }
+        })?;
+        let now = Instant::now();
+        for e in ids {
+            if let Some(l) = self.live.get_mut(e) {
+                l.sent = now;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Runs the env worker until every episode is played and the launcher says stop.
+pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
+    let ports = Ports::new(&cfg.graph, "env")?;
+    let role = "env";
+    let patience = Duration::from_secs(30);
+    let control = Control::open(&ports)?;
+    let obs_spaces: Vec<ObservationSpace> = {
+        let mut v: Vec<_> = cfg.combos.iter().map(|c| c.obs).collect();
+        v.sort();
+        v.dedup();
+        v
+    };
+    let act_spaces: Vec<ActionSpace> = {
+        let mut v: Vec<_> = cfg.combos.iter().map(|c| c.action).collect();
+        v.sort();
+        v.dedup();
+        v
+    };
+    let max_obs = MAX_ROWS * (3 * cfg.image_size * cfg.image_size + 4096);
+    let mut obs_out = BTreeMap::new();
+    let mut obs_errors = Vec::new();
+    for &s in &obs_spaces {
+        obs_out.insert(s, ports.outbox(&ports.open("obs", s.name(), patience)?, max_obs)?);
+        obs_errors.push(ports.inbox(&ports.open("error", &format!("obs-{}", s.name()), patience)?)?);
+    }
+    let mut actions: Vec<(ActionSpace, Inbox, Outbox)> = Vec::new();
+    for &a in &act_spaces {
+        let inbox = ports.inbox(&ports.open("action", a.name(), patience)?)?;
+        let errors = ports.outbox(&ports.open("error", &format!("action-{}", a.name()), patience)?, 4096)?;
+        actions.push((a, inbox, errors));
+    }
+    let observer = Observer::new(cfg.image_size).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut w = Worker { cfg: &cfg, ports: &ports, observer, obs_out, live: HashMap::new() };
+
+    let waitset = WaitSetBuilder::new().create::<Ipc>().map_err(|e| anyhow::anyhow!("a wait set: {e:?}"))?;
+    let mut guards = Vec::new();
+    for (_, inbox, _) in &actions {
+        guards.push(waitset.attach_notification(&inbox.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?);
+    }
+    guards.push(waitset.attach_notification(&control.down.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?);
+    let mut inboxes: Vec<&Inbox> = actions.iter().map(|(_, i, _)| i).collect();
+    inboxes.push(&control.down);
+
+    control.ready(&ports, role)?;
+    // Wait for the launcher's go.
+    loop {
+        if control.poll(ports.graph)? {
+            break;
+        }
+        if control.is_stopped() {
+            return Ok(());
+        }
+        wait(&waitset, &inboxes, Duration::from_millis(100))?;
+    }
+    let mut queue: VecDeque<(u32, u32)> =
+        (0..cfg.combos.len() as u32).flat_map(|c| (0..cfg.episodes as u32).map(move |i| (c, i))).collect();
+    let total = queue.len();
+    let mut next_id = 0u32;
+    let mut results: Vec<EpisodeResult> = Vec::with_capacity(total);
+    let mut steps = 0u64;
+    let mut rejected = 0u64;
+    let start_env = |w: &mut Worker, combo: u32, episode: u32, id: u32| {
+        let env = Env::new(w.cfg.combos[combo as usize], Split::Eval.seed(episode as u64));
+        w.live.insert(id, Live { env, actions: Vec::new(), combo, episode, sent: Instant::now() });
+    };
+    let mut fresh = Vec::new();
+    while w.live.len() < cfg.envs.max(1) {
+        let Some((c, i)) = queue.pop_front() else { break };
+        start_env(&mut w, c, i, next_id);
+        fresh.push(next_id);
+        next_id += 1;
+    }
+    w.publish(&fresh)?;
+    let mut last_progress = Instant::now();
+    let mut done_sent = false;
+    loop {
+        let mut ready = Vec::new();
+        for (space, inbox, errors) in &actions {
+            while let Some(s) = inbox.receive()? {
+                let checked = view(&s, ports.graph, Kind::Action, Some(space.index() as u32)).and_then(|v| {
+                    v.expect_data(DType::U32, &[1])?;
+                    // Every row must be an environment waiting for this very step's action.
+                    for (r, row) in v.rows().iter().enumerate() {
+                        let l = w.live.get(&row.env).ok_or(Invalid::UnknownEnv(row.env))?;
+                        if row.step as usize != l.env.steps() {
+                            return Err(Invalid::StepOrder { env: row.env, found: row.step, expected: l.env.steps() as u32 });
+                        }
+                        if v.data_u32()[r] as usize >= space.num_actions() {
+                            return Err(Invalid::Row { row: r, what: format!("action {} is not in {space}", v.data_u32()[r]) });
+                        }
+                    }
+                    Ok(v.rows().iter().zip(v.data_u32()).map(|(row, &a)| (row.env, a as u8)).collect::<Vec<_>>())
+                });
+                match checked {
+                    Ok(rows) => ready.extend(rows),
+                    Err(why) => {
+                        rejected += 1;
+                        inbox.rejected.set(inbox.rejected.get() + 1);
+                        reject(errors, &ports, role, &s, &why)?;
+                    }
+                }
+            }
+        }
+        let mut to_publish = Vec::new();
+        for (id, a) in ready {
+            let Some(l) = w.live.get_mut(&id) else { continue };
+            steps += 1;
+            let status = l.env.step(a).map_err(|e| anyhow::anyhow!("environment {id}: {e}"))?;
+            l.actions.push(a);
+            if status == Status::Running {
+                to_publish.push(id);
+                continue;
+            }
+            let l = w.live.remove(&id).expect("present");
+            results.push(EpisodeResult {
+                env: id,
+                combo: l.combo,
+                episode: l.episode,
+                success: status == Status::Succeeded,
+                steps: l.env.steps() as u32,
+                actions: coin_modules::eval::digest(&l.actions),
+            });
+            if let Some((c, i)) = queue.pop_front() {
+                start_env(&mut w, c, i, next_id);
+                to_publish.push(next_id);
+                next_id += 1;
+            }
+        }
+        // An observation whose action never came back (a module restarted) is sent again.
+        let now = Instant::now();
+        let stale: Vec<u32> =
+            w.live.iter().filter(|(id, l)| now - l.sent > cfg.resend_after && !to_publish.contains(id)).map(|(id, _)| *id).collect();
+        to_publish.extend(stale);
+        if !to_publish.is_empty() {
+            w.publish(&to_publish)?;
+        }
+        for e in &obs_errors {
+            rejected += read_errors(e, &ports, role)?;
+        }
+        if last_progress.elapsed() > Duration::from_millis(200) || (results.len() == total && !done_sent) {
+            send_progress(&control, &ports, steps, &results, total, rejected)?;
+            last_progress = Instant::now();
+        }
+        if results.len() == total && !done_sent {
+            send_done(&control, &ports, &results)?;
+            done_sent = true;
+        }
+        control.poll(ports.graph)?;
+        if control.is_stopped() {
+            return Ok(());
+        }
+        wait(&waitset, &inboxes, Duration::from_millis(50))?;
+    }
+}
+
+fn send_progress(control: &Control, ports: &Ports, steps: u64, results: &[EpisodeResult], total: usize, rejected: u64) -> anyhow::Result<()> {
+    let mut h = Header::new(Kind::Progress, ports.graph, ports.sender, 0);
+    h.rows = 1;
+    h.dtype = DType::U32 as u32;
+    h.rank = 1;
+    h.shape[0] = 6;
+    let succeeded = results.iter().filter(|r| r.success).count() as u32;
+    let v = [steps as u32, (steps >> 32) as u32, results.len() as u32, succeeded, total as u32, rejected as u32];
+    control.up.send(h, |w| w.data_u32_mut().copy_from_slice(&v))?;
+    Ok(())
+}
+
+fn send_done(control: &Control, ports: &Ports, results: &[EpisodeResult]) -> anyhow::Result<()> {
+    let mut h = Header::new(Kind::Done, ports.graph, ports.sender, 0);
+    h.rows = results.len() as u32;
+    h.dtype = DType::U32 as u32;
+    h.rank = 1;
+    h.shape[0] = DONE_WIDTH as u32;
+    control.up.send(h, |w| {
+        for (r, e) in results.iter().enumerate() {
+            w.data_u32_mut()[r * DONE_WIDTH..(r + 1) * DONE_WIDTH].copy_from_slice(&e.encode());
+        }
+    })?;
+    Ok(())
+}

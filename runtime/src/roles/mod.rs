@@ -1,0 +1,108 @@
+//! The process roles of the graph, one file each, and what they share: the control stream
+//! (ready, start, stop), error replies to a bad message's sender, and blocking waits.
+
+pub mod action_head;
+pub mod controller;
+pub mod env_worker;
+pub mod perception;
+
+use std::time::Duration;
+
+use iceoryx2::prelude::*;
+
+use crate::schema::{DType, Header, Invalid, Kind};
+use crate::transport::{Inbox, Ipc, Outbox, Ports, Received, view};
+
+/// Streams every role has, besides its data streams.
+pub struct Control {
+    /// Launcher → processes.
+    pub down: Inbox,
+    /// Processes → launcher.
+    pub up: Outbox,
+    pub stopped: std::cell::Cell<bool>,
+}
+
+impl Control {
+    pub fn open(ports: &Ports) -> anyhow::Result<Control> {
+        let patience = Duration::from_secs(30);
+        let down = ports.inbox(&ports.open("control", "down", patience)?)?;
+        let up = ports.outbox(&ports.open("control", "up", patience)?, 4096)?;
+        Ok(Control { down, up, stopped: std::cell::Cell::new(false) })
+    }
+
+    /// Tells the launcher this process is `name` and ready.
+    pub fn ready(&self, ports: &Ports, name: &str) -> anyhow::Result<()> {
+        let mut h = Header::new(Kind::Ready, ports.graph, ports.sender, 0);
+        h.rows = 1;
+        h.dtype = DType::U8 as u32;
+        h.rank = 1;
+        h.shape[0] = name.len() as u32;
+        self.up.send(h, |w| w.data_u8_mut().copy_from_slice(name.as_bytes()))?;
+        Ok(())
+    }
+
+    /// Reads control messages; returns whether Start arrived. Sets `stopped` on Stop.
+    pub fn poll(&self, graph: u64) -> anyhow::Result<bool> {
+        let mut started = false;
+        while let Some(s) = self.down.receive()? {
+            let h = s.user_header();
+            if h.graph != graph {
+                continue;
+            }
+            match Kind::from_u32(h.kind) {
+                Some(Kind::Stop) => self.stopped.set(true),
+                Some(Kind::Start) => started = true,
+                _ => {}
+            }
+        }
+        Ok(started)
+    }
+}
+
+/// Sends `why` back to the sender of a refused message and logs it.
+pub fn reject(errors: &Outbox, ports: &Ports, role: &str, about: &Received, why: &Invalid) -> anyhow::Result<()> {
+    let h = about.user_header();
+    eprintln!("[{role}] refused message {} from {:#x} on {}: {why}", h.seq, h.sender, errors.name);
+    let text = why.to_string();
+    let mut e = Header::new(Kind::Error, ports.graph, ports.sender, h.space);
+    e.about_seq = h.seq;
+    e.rows = 1;
+    e.dtype = DType::U8 as u32;
+    e.rank = 1;
+    e.shape[0] = text.len() as u32;
+    errors.send(e, |w| w.data_u8_mut().copy_from_slice(text.as_bytes()))?;
+    Ok(())
+}
+
+/// Logs the error replies that came back for this process's own messages; returns how many.
+pub fn read_errors(inbox: &Inbox, ports: &Ports, role: &str) -> anyhow::Result<u64> {
+    let mut n = 0;
+    while let Some(s) = inbox.receive()? {
+        let Ok(v) = view(&s, ports.graph, Kind::Error, None) else { continue };
+        if v.header.about_seq == 0 {
+            continue;
+        }
+        let text = String::from_utf8_lossy(v.data_u8());
+        eprintln!("[{role}] {} refused our message {}: {text}", inbox.name, v.header.about_seq);
+        n += 1;
+    }
+    Ok(n)
+}
+
+/// Blocks until one of `inboxes` is notified or `timeout` passes, then empties their
+/// notifications (the samples stay to be received).
+pub fn wait(waitset: &WaitSet<Ipc>, inboxes: &[&Inbox], timeout: Duration) -> anyhow::Result<()> {
+    waitset
+        .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
+        .map_err(|e| anyhow::anyhow!("waiting: {e:?}"))?;
+    for i in inboxes {
+        i.drain_events();
+    }
+    Ok(())
+}
+
+impl Control {
+    pub fn is_stopped(&self) -> bool {
+        self.stopped.get()
+    }
+}

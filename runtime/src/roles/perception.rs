@@ -1,0 +1,210 @@
+//! A perception process: one observation space's module (with its adapter), loaded alone from
+//! a run. It batches every observation message waiting, embeds them in one forward, and
+//! publishes the embeddings with each row's prompt turned into token ids for the controller.
+
+use std::time::Duration;
+
+use candle_core::Device;
+use coin_env::observation::{INVENTORY_LEN, INVENTORY_ROWS, LIST_ROWS};
+use coin_env::{ActionSpace, ObservationSpace};
+use coin_modules::CoinTokenizer;
+use coin_modules::checkpoint::RunDir;
+use coin_modules::perception::{InventoryInput, ObsInput};
+use coin_modules::train::RunManifest;
+use iceoryx2::prelude::*;
+
+use super::{Control, read_errors, reject, wait};
+use crate::schema::{DType, Header, Invalid, Kind, Row, View};
+use crate::transport::{Ipc, Ports, view};
+
+pub struct PerceptionConfig {
+    pub graph: String,
+    pub run: std::path::PathBuf,
+    pub space: ObservationSpace,
+    pub device: Device,
+}
+
+/// What one accepted observation row brings.
+struct Pending {
+    row: Row,
+    prompt: Vec<u32>,
+}
+
+/// Collects rows of several messages into one model input.
+#[derive(Default)]
+struct Gather {
+    rows: Vec<Pending>,
+    tokens: Vec<Vec<u32>>,
+    data_f32: Vec<f32>,
+    data_u8: Vec<u8>,
+    list_mask: Vec<f32>,
+    inventory: InventoryInput,
+    size: usize,
+}
+
+fn check(v: &View, space: ObservationSpace, image_size: usize) -> Result<(), Invalid> {
+    let inv = (INVENTORY_LEN + INVENTORY_ROWS) as u32;
+    let want = |dtype, shape: &[u32], aux: u32| -> Result<(), Invalid> {
+        v.expect_data(dtype, shape)?;
+        if v.header.aux_len != aux {
+            return Err(Invalid::Shape(format!("aux of {} f32 per row, expected {aux}", v.header.aux_len)));
+        }
+        Ok(())
+    };
+    match space {
+        ObservationSpace::Text | ObservationSpace::Symbol => {
+            if v.header.dtype != DType::U8 as u32 || v.header.rank != 1 {
+                return Err(Invalid::Shape("text observations are u8 [len]".into()));
+            }
+        }
+        ObservationSpace::List => want(DType::F32, &[5, 28], LIST_ROWS as u32 + inv)?,
+        ObservationSpace::Grid => want(DType::F32, &[13, 7, 7], inv)?,
+        ObservationSpace::TopView | ObservationSpace::SideView => want(DType::U8, &[3, image_size as u32, image_size as u32], inv)?,
+    }
+    if v.header.prompt_dtype != DType::U8 as u32 {
+        return Err(Invalid::Shape("the prompt of an observation is UTF-8 text".into()));
+    }
+    for (r, row) in v.rows().iter().enumerate() {
+        if row.obs_space as usize != space.index() {
+            return Err(Invalid::Row { row: r, what: format!("observation space {} on the {space} stream", row.obs_space) });
+        }
+        if row.action_space as usize >= ActionSpace::ALL.len() {
+            return Err(Invalid::Row { row: r, what: format!("action space {} does not exist", row.action_space) });
+        }
+        if row.prompt_len as u32 > v.header.prompt_width || (space.is_text() && row.data_len as usize > v.header.row_elems()) {
+            return Err(Invalid::Row { row: r, what: "a length past its section".into() });
+        }
+        if std::str::from_utf8(v.prompt_bytes(r)).is_err() {
+            return Err(Invalid::Row { row: r, what: "the instruction is not UTF-8".into() });
+        }
+    }
+    v.expect_finite()
+}
+
+pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
+    let role = format!("perception:{}", cfg.space);
+    let ports = Ports::new(&cfg.graph, &format!("perception-{}", cfg.space))?;
+    let run = RunDir(cfg.run.clone());
+    let manifest = RunManifest::read(&run)?;
+    let modules = manifest.modules(&run)?;
+    let (module, _) = coin_modules::model::load_perception(&modules.module("perception", Some(cfg.space.name())), &cfg.device, true)?;
+    let tokenizer = CoinTokenizer::from_file(&run.tokenizer())?;
+    let descriptions: Vec<Vec<u32>> = ActionSpace::ALL.iter().map(|a| tokenizer.encode(&a.description())).collect::<Result<_, _>>()?;
+    let image_size = manifest.config.model.image_size;
+    let d = manifest.config.d();
+    let l = manifest.config.model.obs_tokens;
+
+    let patience = Duration::from_secs(30);
+    let control = Control::open(&ports)?;
+    let inbox = ports.inbox(&ports.open("obs", cfg.space.name(), patience)?)?;
+    let errors = ports.outbox(&ports.open("error", &format!("obs-{}", cfg.space.name()), patience)?, 4096)?;
+    let out = ports.outbox(&ports.open("emb", cfg.space.name(), patience)?, 256 * (l * d * 4 + 512))?;
+    let emb_errors = ports.inbox(&ports.open("error", &format!("emb-{}", cfg.space.name()), patience)?)?;
+    let waitset = WaitSetBuilder::new().create::<Ipc>().map_err(|e| anyhow::anyhow!("a wait set: {e:?}"))?;
+    let _g1 = waitset.attach_notification(&inbox.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let _g2 = waitset.attach_notification(&control.down.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    control.ready(&ports, &role)?;
+
+    loop {
+        let mut g = Gather { size: image_size, ..Default::default() };
+        while let Some(s) = inbox.receive()? {
+            let v = match view(&s, ports.graph, Kind::Observation, Some(cfg.space.index() as u32)).and_then(|v| check(&v, cfg.space, image_size).map(|_| v)) {
+                Ok(v) => v,
+                Err(why) => {
+                    reject(&errors, &ports, &role, &s, &why)?;
+                    continue;
+                }
+            };
+            let per = v.header.row_elems();
+            let aux = v.header.aux_len as usize;
+            let mut prompts = Vec::new();
+            for (r, row) in v.rows().iter().enumerate() {
+                let text = std::str::from_utf8(v.prompt_bytes(r)).expect("checked");
+                let mut p = tokenizer.encode(text)?;
+                p.extend(&descriptions[row.action_space as usize]);
+                prompts.push(p);
+            }
+            match cfg.space {
+                ObservationSpace::Text | ObservationSpace::Symbol => {
+                    for (r, row) in v.rows().iter().enumerate() {
+                        let bytes = &v.data_u8()[r * per..r * per + row.data_len as usize];
+                        g.tokens.push(tokenizer.encode(std::str::from_utf8(bytes).unwrap_or(""))?);
+                    }
+                }
+                ObservationSpace::List => {
+                    g.data_f32.extend_from_slice(v.data_f32());
+                    for r in 0..v.rows().len() {
+                        let a = &v.aux_f32()[r * aux..(r + 1) * aux];
+                        g.list_mask.extend_from_slice(&a[..LIST_ROWS]);
+                        g.inventory.rows.extend_from_slice(&a[LIST_ROWS..LIST_ROWS + INVENTORY_LEN]);
+                        g.inventory.mask.extend_from_slice(&a[LIST_ROWS + INVENTORY_LEN..]);
+                    }
+                }
+                _ => {
+                    if cfg.space == ObservationSpace::Grid {
+                        g.data_f32.extend_from_slice(v.data_f32());
+                    } else {
+                        g.data_u8.extend_from_slice(v.data_u8());
+                    }
+                    for r in 0..v.rows().len() {
+                        let a = &v.aux_f32()[r * aux..(r + 1) * aux];
+                        g.inventory.rows.extend_from_slice(&a[..INVENTORY_LEN]);
+                        g.inventory.mask.extend_from_slice(&a[INVENTORY_LEN..]);
+                    }
+                }
+            }
+            for (row, prompt) in v.rows().iter().zip(prompts) {
+                g.rows.push(Pending { row: *row, prompt });
+            }
+        }
+        if !g.rows.is_empty() {
+            let input = g.input(cfg.space);
+            let emb = module.forward(&input, &cfg.device)?.flatten_all()?.to_vec1::<f32>()?;
+            let mut h = Header::new(Kind::Embedding, ports.graph, ports.sender, cfg.space.index() as u32);
+            h.rows = g.rows.len() as u32;
+            h.prompt_width = g.rows.iter().map(|p| p.prompt.len()).max().unwrap_or(0) as u32;
+            h.prompt_dtype = DType::U32 as u32;
+            h.dtype = DType::F32 as u32;
+            h.rank = 2;
+            h.shape[..2].copy_from_slice(&[l as u32, d as u32]);
+            out.send(h, |w| {
+                let pw = h.prompt_width as usize;
+                for (r, p) in g.rows.iter().enumerate() {
+                    w.rows_mut()[r] = Row { prompt_len: p.prompt.len() as u16, data_len: (l * d) as u16, ..p.row };
+                    w.prompt_u32_mut()[r * pw..r * pw + p.prompt.len()].copy_from_slice(&p.prompt);
+                }
+                w.data_f32_mut().copy_from_slice(&emb);
+            })?;
+        }
+        read_errors(&emb_errors, &ports, &role)?;
+        control.poll(ports.graph)?;
+        if control.is_stopped() {
+            return Ok(());
+        }
+        wait(&waitset, &[&inbox, &control.down], Duration::from_millis(200))?;
+    }
+}
+
+impl Gather {
+    fn input(&mut self, space: ObservationSpace) -> ObsInput {
+        let n = self.rows.len();
+        let inventory = std::mem::take(&mut self.inventory);
+        match space {
+            ObservationSpace::Text | ObservationSpace::Symbol => {
+                let t = self.tokens.iter().map(|x| x.len()).max().unwrap_or(1).max(1);
+                let mut ids = vec![0u32; n * t];
+                let mut mask = vec![0f32; n * t];
+                for (k, row) in self.tokens.iter().enumerate() {
+                    ids[k * t..k * t + row.len()].copy_from_slice(row);
+                    mask[k * t..k * t + row.len()].fill(1.0);
+                }
+                ObsInput::Tokens { ids, mask, n, t }
+            }
+            ObservationSpace::List => ObsInput::List { rows: std::mem::take(&mut self.data_f32), mask: std::mem::take(&mut self.list_mask), inventory },
+            ObservationSpace::Grid => ObsInput::Grid { cells: std::mem::take(&mut self.data_f32), inventory },
+            ObservationSpace::TopView | ObservationSpace::SideView => {
+                ObsInput::Image { pixels: std::mem::take(&mut self.data_u8), size: self.size, inventory }
+            }
+        }
+    }
+}

@@ -1,0 +1,399 @@
+//! The messages of the process graph: what every process agrees on.
+//!
+//! A message is an iceoryx2 sample with a fixed `#[repr(C)]` [`Header`] (the user header) and
+//! a `[u8]` payload of up to four sections, each starting on an 8-byte boundary:
+//!
+//! 1. `rows` × [`Row`]: per environment, its id, its step, its spaces and lengths;
+//! 2. the prompt: `rows` × `prompt_width` elements (UTF-8 bytes of the instruction from the
+//!    environment, token ids after perception), padded;
+//! 3. the data: `rows` × the elements of `shape`, of `dtype`;
+//! 4. the auxiliary data: `rows` × `aux_len` f32 (the inventory tensor of tensor and image
+//!    observations).
+//!
+//! Streams are named by their ends, `coin/<graph>/<stream>/<space>`:
+//!
+//! | stream | from → to | data per row |
+//! |---|---|---|
+//! | `obs/<obs space>` | env worker → perception | the observation (text bytes, f32 tensors, RGB u8), inventory in aux |
+//! | `emb/<obs space>` | perception → controller | f32 `[L, d]`; prompt: token ids |
+//! | `actemb/<action space>` | controller → action head | f32 `[q, d]` |
+//! | `action/<action space>` | action head → env worker | u32 `[1]`, the action id |
+//! | `control/all` | launcher ↔ every process | none: kind says it (ready, start, stop, progress, done) |
+//! | `error/<stream>` | a receiver → the senders of `<stream>` | UTF-8 text saying what was wrong |
+//!
+//! Every stream has an event service of the same name beside it, notified after each send,
+//! so receivers block instead of spinning.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Bumped whenever a message's layout changes meaning; receivers refuse other versions.
+pub const SCHEMA_VERSION: u32 = 1;
+/// Section alignment within a payload.
+pub const ALIGN: usize = 8;
+
+/// What a message is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum Kind {
+    Observation = 1,
+    Embedding = 2,
+    ActionEmbedding = 3,
+    Action = 4,
+    /// A process has opened its ports (control).
+    Ready = 10,
+    /// The launcher lets the environments go (control).
+    Start = 11,
+    /// Every process ends (control).
+    Stop = 12,
+    /// The env worker's counters (control; data: [`Progress`]).
+    Progress = 13,
+    /// The env worker has played every episode (control; data: per-episode results).
+    Done = 14,
+    /// A receiver refused a message (error streams; data: the reason).
+    Error = 20,
+}
+
+impl Kind {
+    pub fn from_u32(v: u32) -> Option<Kind> {
+        Some(match v {
+            1 => Kind::Observation,
+            2 => Kind::Embedding,
+            3 => Kind::ActionEmbedding,
+            4 => Kind::Action,
+            10 => Kind::Ready,
+            11 => Kind::Start,
+            12 => Kind::Stop,
+            13 => Kind::Progress,
+            14 => Kind::Done,
+            20 => Kind::Error,
+            _ => return None,
+        })
+    }
+}
+
+/// Element type of the data section.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum DType {
+    U8 = 1,
+    U32 = 2,
+    F32 = 3,
+}
+
+impl DType {
+    pub fn from_u32(v: u32) -> Option<DType> {
+        Some(match v {
+            1 => DType::U8,
+            2 => DType::U32,
+            3 => DType::F32,
+            _ => return None,
+        })
+    }
+
+    pub fn size(self) -> usize {
+        match self {
+            DType::U8 => 1,
+            DType::U32 | DType::F32 => 4,
+        }
+    }
+}
+
+/// The fixed header of every message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct Header {
+    pub kind: u32,
+    pub schema_version: u32,
+    /// The graph's id: two graphs on one machine never take each other's messages.
+    pub graph: u64,
+    /// The sending process's id (random per process).
+    pub sender: u64,
+    /// The sender's message counter on this stream, from 1.
+    pub seq: u64,
+    /// Index of the stream's space in its kind's list (observation or action spaces).
+    pub space: u32,
+    /// Environments (rows) in the message.
+    pub rows: u32,
+    /// Prompt elements per row and their type (u8 text or u32 tokens).
+    pub prompt_width: u32,
+    pub prompt_dtype: u32,
+    /// Element type and per-row shape of the data section (`rank` of the 4 dims used).
+    pub dtype: u32,
+    pub rank: u32,
+    pub shape: [u32; 4],
+    /// f32 elements per row in the auxiliary section.
+    pub aux_len: u32,
+    /// For errors: the `seq` of the refused message.
+    pub about_seq: u64,
+}
+
+impl Header {
+    pub fn new(kind: Kind, graph: u64, sender: u64, space: u32) -> Header {
+        Header {
+            kind: kind as u32,
+            schema_version: SCHEMA_VERSION,
+            graph,
+            sender,
+            seq: 0,
+            space,
+            rows: 0,
+            prompt_width: 0,
+            prompt_dtype: DType::U8 as u32,
+            dtype: DType::F32 as u32,
+            rank: 0,
+            shape: [0; 4],
+            aux_len: 0,
+            about_seq: 0,
+        }
+    }
+
+    /// Elements per row of the data section.
+    pub fn row_elems(&self) -> usize {
+        self.shape[..self.rank.min(4) as usize].iter().map(|&d| d as usize).product::<usize>()
+    }
+}
+
+/// Per-environment facts at the head of a payload.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, bytemuck::Pod, bytemuck::Zeroable)]
+#[repr(C)]
+pub struct Row {
+    /// The environment's id, unique within the graph.
+    pub env: u32,
+    /// The environment's step this row is for (0 before the first action).
+    pub step: u32,
+    pub obs_space: u16,
+    pub action_space: u16,
+    /// Used prompt elements of this row.
+    pub prompt_len: u16,
+    /// Used data elements of this row, for variable-length data (text).
+    pub data_len: u16,
+}
+
+/// The env worker's counters, in a Progress message's data section (u32 × 6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Progress {
+    pub steps: u64,
+    pub finished: u32,
+    pub succeeded: u32,
+    pub total: u32,
+    pub rejected: u32,
+}
+
+fn align(n: usize) -> usize {
+    n.div_ceil(ALIGN) * ALIGN
+}
+
+/// Where each section of a payload starts, from a header.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Layout {
+    pub rows: usize,
+    pub prompt: usize,
+    pub data: usize,
+    pub aux: usize,
+    pub len: usize,
+}
+
+impl Layout {
+    pub fn of(h: &Header) -> Option<Layout> {
+        let rows = h.rows as usize;
+        let prompt_size = DType::from_u32(h.prompt_dtype)?.size();
+        let data_size = DType::from_u32(h.dtype)?.size();
+        let prompt = align(rows * std::mem::size_of::<Row>());
+        let data = prompt + align(rows * h.prompt_width as usize * prompt_size);
+        let aux = data + align(rows * h.row_elems() * data_size);
+        let len = aux + rows * h.aux_len as usize * 4;
+        Some(Layout { rows, prompt, data, aux, len })
+    }
+}
+
+/// Errors a receiver finds in a message; each says what was wrong.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Invalid {
+    #[error("schema version {0}, this process reads {SCHEMA_VERSION}")]
+    Version(u32),
+    #[error("graph {found:#x}, this is graph {expected:#x}")]
+    Graph { found: u64, expected: u64 },
+    #[error("message kind {found}, this stream carries {expected:?}")]
+    Kind { found: u32, expected: Kind },
+    #[error("space {found} on the stream of space {expected}")]
+    Space { found: u32, expected: u32 },
+    #[error("{0}")]
+    Shape(String),
+    #[error("the payload has {found} bytes, its header says {expected}")]
+    Length { found: usize, expected: usize },
+    #[error("row {row}: {what}")]
+    Row { row: usize, what: String },
+    #[error("row {row} holds a value that is not finite ({value})")]
+    NotFinite { row: usize, value: f32 },
+    #[error("environment {0} is not one of this graph's")]
+    UnknownEnv(u32),
+    #[error("environment {env} at step {found}, expected step {expected}")]
+    StepOrder { env: u32, found: u32, expected: u32 },
+}
+
+/// A received message, read in place.
+pub struct View<'a> {
+    pub header: &'a Header,
+    pub payload: &'a [u8],
+    pub layout: Layout,
+}
+
+impl<'a> View<'a> {
+    /// Checks the header against what the stream carries and the payload against the header.
+    pub fn new(header: &'a Header, payload: &'a [u8], graph: u64, kind: Kind, space: Option<u32>) -> Result<View<'a>, Invalid> {
+        if header.schema_version != SCHEMA_VERSION {
+            return Err(Invalid::Version(header.schema_version));
+        }
+        if header.graph != graph {
+            return Err(Invalid::Graph { found: header.graph, expected: graph });
+        }
+        if header.kind != kind as u32 {
+            return Err(Invalid::Kind { found: header.kind, expected: kind });
+        }
+        if let Some(s) = space
+            && header.space != s
+        {
+            return Err(Invalid::Space { found: header.space, expected: s });
+        }
+        if header.rank > 4 {
+            return Err(Invalid::Shape(format!("rank {} is more than 4", header.rank)));
+        }
+        let layout = Layout::of(header).ok_or_else(|| Invalid::Shape(format!("unknown dtype {} or {}", header.dtype, header.prompt_dtype)))?;
+        if payload.len() < layout.len {
+            return Err(Invalid::Length { found: payload.len(), expected: layout.len });
+        }
+        Ok(View { header, payload, layout })
+    }
+
+    pub fn rows(&self) -> &'a [Row] {
+        let n = self.layout.rows;
+        bytemuck::cast_slice(&self.payload[..n * std::mem::size_of::<Row>()])
+    }
+
+    fn section(&self, start: usize, bytes: usize) -> &'a [u8] {
+        &self.payload[start..start + bytes]
+    }
+
+    /// Row `r`'s prompt as bytes (UTF-8 text).
+    pub fn prompt_bytes(&self, r: usize) -> &'a [u8] {
+        let w = self.header.prompt_width as usize;
+        let all = self.section(self.layout.prompt, self.layout.rows * w);
+        &all[r * w..r * w + self.rows()[r].prompt_len as usize]
+    }
+
+    /// Row `r`'s prompt as token ids.
+    pub fn prompt_tokens(&self, r: usize) -> &'a [u32] {
+        let w = self.header.prompt_width as usize;
+        let all: &[u32] = bytemuck::cast_slice(self.section(self.layout.prompt, self.layout.rows * w * 4));
+        &all[r * w..r * w + self.rows()[r].prompt_len as usize]
+    }
+
+    pub fn data_u8(&self) -> &'a [u8] {
+        self.section(self.layout.data, self.layout.rows * self.header.row_elems())
+    }
+
+    pub fn data_u32(&self) -> &'a [u32] {
+        bytemuck::cast_slice(self.section(self.layout.data, self.layout.rows * self.header.row_elems() * 4))
+    }
+
+    pub fn data_f32(&self) -> &'a [f32] {
+        bytemuck::cast_slice(self.section(self.layout.data, self.layout.rows * self.header.row_elems() * 4))
+    }
+
+    pub fn aux_f32(&self) -> &'a [f32] {
+        bytemuck::cast_slice(self.section(self.layout.aux, self.layout.rows * self.header.aux_len as usize * 4))
+    }
+
+    /// Checks that the data has the per-row shape `shape` and dtype `dtype`.
+    pub fn expect_data(&self, dtype: DType, shape: &[u32]) -> Result<(), Invalid> {
+        let h = self.header;
+        let got = &h.shape[..h.rank as usize];
+        if h.dtype != dtype as u32 || got != shape {
+            return Err(Invalid::Shape(format!("data {:?} of dtype {}, expected {shape:?} of {dtype:?}", got, h.dtype)));
+        }
+        Ok(())
+    }
+
+    /// Checks every f32 of the data and aux sections is finite.
+    pub fn expect_finite(&self) -> Result<(), Invalid> {
+        let per = self.header.row_elems().max(1);
+        if self.header.dtype == DType::F32 as u32
+            && let Some(i) = self.data_f32().iter().position(|v| !v.is_finite())
+        {
+            return Err(Invalid::NotFinite { row: i / per, value: self.data_f32()[i] });
+        }
+        let aux = (self.header.aux_len as usize).max(1);
+        if let Some(i) = self.aux_f32().iter().position(|v| !v.is_finite()) {
+            return Err(Invalid::NotFinite { row: i / aux, value: self.aux_f32()[i] });
+        }
+        Ok(())
+    }
+}
+
+/// Builds a payload in a buffer (the loaned sample's memory).
+pub struct Writer<'a> {
+    pub buf: &'a mut [u8],
+    pub layout: Layout,
+    pub header: Header,
+}
+
+impl<'a> Writer<'a> {
+    /// Bytes a message with this header needs.
+    pub fn len(h: &Header) -> usize {
+        Layout::of(h).expect("our own dtypes").len
+    }
+
+    pub fn new(buf: &'a mut [u8], header: Header) -> Writer<'a> {
+        let layout = Layout::of(&header).expect("our own dtypes");
+        assert!(buf.len() >= layout.len, "the loan holds the message");
+        // Padding between sections must not carry old bytes.
+        buf.fill(0);
+        Writer { buf, layout, header }
+    }
+
+    pub fn rows_mut(&mut self) -> &mut [Row] {
+        let n = self.header.rows as usize;
+        bytemuck::cast_slice_mut(&mut self.buf[..n * std::mem::size_of::<Row>()])
+    }
+
+    pub fn prompt_u8_mut(&mut self) -> &mut [u8] {
+        let n = self.header.rows as usize * self.header.prompt_width as usize;
+        &mut self.buf[self.layout.prompt..self.layout.prompt + n]
+    }
+
+    pub fn prompt_u32_mut(&mut self) -> &mut [u32] {
+        let n = self.header.rows as usize * self.header.prompt_width as usize;
+        bytemuck::cast_slice_mut(&mut self.buf[self.layout.prompt..self.layout.prompt + 4 * n])
+    }
+
+    pub fn data_u8_mut(&mut self) -> &mut [u8] {
+        let n = self.header.rows as usize * self.header.row_elems();
+        &mut self.buf[self.layout.data..self.layout.data + n]
+    }
+
+    pub fn data_u32_mut(&mut self) -> &mut [u32] {
+        let n = self.header.rows as usize * self.header.row_elems();
+        bytemuck::cast_slice_mut(&mut self.buf[self.layout.data..self.layout.data + 4 * n])
+    }
+
+    pub fn data_f32_mut(&mut self) -> &mut [f32] {
+        let n = self.header.rows as usize * self.header.row_elems();
+        bytemuck::cast_slice_mut(&mut self.buf[self.layout.data..self.layout.data + 4 * n])
+    }
+
+    pub fn aux_f32_mut(&mut self) -> &mut [f32] {
+        let n = self.header.rows as usize * self.header.aux_len as usize;
+        bytemuck::cast_slice_mut(&mut self.buf[self.layout.aux..self.layout.aux + 4 * n])
+    }
+}
+
+/// `coin/<graph>/<stream>/<space>`.
+pub fn service_name(graph: &str, stream: &str, space: &str) -> String {
+    format!("coin/{graph}/{stream}/{space}")
+}
+
+/// The numeric id of a graph name, carried in every header.
+pub fn graph_id(name: &str) -> u64 {
+    // FNV-1a: stable across processes and builds.
+    name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
