@@ -123,8 +123,9 @@ pub struct Header {
     pub shape: [u32; 4],
     /// f32 elements per row in the auxiliary section.
     pub aux_len: u32,
-    /// For errors: the `seq` of the refused message.
+    /// For errors: the `seq` and `sender` of the refused message.
     pub about_seq: u64,
+    pub about_sender: u64,
 }
 
 impl Header {
@@ -144,6 +145,7 @@ impl Header {
             shape: [0; 4],
             aux_len: 0,
             about_seq: 0,
+            about_sender: 0,
         }
     }
 

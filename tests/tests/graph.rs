@@ -172,3 +172,92 @@ fn a_killed_module_whose_policy_is_never_ends_the_launch_with_its_status() {
     assert!(text.contains("process 'controller' ended (signal: 9"), "{text}");
     assert_graph_gone(&graph);
 }
+
+/// Waits for the error replies addressed to `rogue`, by the seq of the refused message.
+fn replies(inbox: &coin_runtime::transport::Inbox, rogue: &coin_runtime::transport::Ports, want: usize) -> Vec<(u64, String)> {
+    use coin_runtime::schema::Kind;
+    let mut got = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while got.len() < want && Instant::now() < deadline {
+        while let Some(s) = inbox.receive().unwrap() {
+            let v = coin_runtime::transport::view(&s, rogue.graph, Kind::Error, None).expect("a well-formed error reply");
+            if v.header.about_sender == rogue.sender {
+                got.push((v.header.about_seq, String::from_utf8_lossy(v.data_u8()).into_owned()));
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    got
+}
+
+#[test]
+fn malformed_messages_from_a_rogue_process_are_refused_with_a_reason_and_change_no_episode() {
+    use coin_runtime::schema::{DType, Header, Kind, Row};
+    use coin_runtime::transport::Ports;
+
+    let dir = tempfile::tempdir().unwrap();
+    let graph = graph_name("rogue");
+    // Untrained combinations play all 100 steps: the graph runs long enough to be attacked.
+    let combos = "grid:cardinals:go_to,grid:rotations:bring_shape,text:move_nw:pickup_n";
+    let expected = eval_episodes(combos, 250, &dir.path().join("eval.jsonl"));
+    let mut child = launch(&graph, combos, 250, 16, &dir.path().join("graph.jsonl")).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    let mut log = Log::of(&mut child);
+    log.wait_for("steps/s", Duration::from_secs(120));
+
+    let rogue = Ports::new(&graph, "rogue").unwrap();
+    let patience = Duration::from_secs(5);
+    let obs = rogue.outbox(&rogue.open("obs", "grid", patience).unwrap(), 1 << 16).unwrap();
+    let obs_errors = rogue.inbox(&rogue.open("error", "obs-grid", patience).unwrap()).unwrap();
+    let act = rogue.outbox(&rogue.open("action", "cardinals", patience).unwrap(), 4096).unwrap();
+    let act_errors = rogue.inbox(&rogue.open("error", "action-cardinals", patience).unwrap()).unwrap();
+
+    // A grid observation as the env worker sends one, but for `rows` and with `edit` applied.
+    let grid = |edit: &dyn Fn(&mut Header), poison: bool| {
+        let mut h = Header::new(Kind::Observation, rogue.graph, rogue.sender, 3);
+        h.rows = 1;
+        h.prompt_width = 8;
+        h.rank = 3;
+        h.shape[..3].copy_from_slice(&[13, 7, 7]);
+        h.aux_len = 36;
+        edit(&mut h);
+        obs.send(h, |w| {
+            w.rows_mut()[0] = Row { env: 7, step: 0, obs_space: 3, action_space: 0, prompt_len: 8, data_len: 637 };
+            w.prompt_u8_mut()[..8].copy_from_slice(b"go to it");
+            if poison {
+                w.data_f32_mut()[100] = f32::NAN;
+            }
+        })
+        .unwrap()
+    };
+    let version = grid(&|h| h.schema_version = 99, false);
+    let other_graph = grid(&|h| h.graph ^= 1, false);
+    let shape = grid(&|h| h.shape[2] = 6, false);
+    let nan = grid(&|_| {}, true);
+    let mut a = Header::new(Kind::Action, rogue.graph, rogue.sender, 0);
+    a.rows = 1;
+    a.dtype = DType::U32 as u32;
+    a.rank = 1;
+    a.shape[0] = 1;
+    let unknown = act.send(a, |w| w.rows_mut()[0] = Row { env: 999_999, ..Row::default() }).unwrap();
+
+    let on_obs = replies(&obs_errors, &rogue, 4);
+    let on_act = replies(&act_errors, &rogue, 1);
+    let reason = |got: &[(u64, String)], seq: u64| {
+        got.iter().find(|(s, _)| *s == seq).map(|(_, r)| r.clone()).unwrap_or_else(|| panic!("no reply for message {seq}: {got:?}"))
+    };
+    assert!(reason(&on_obs, version).contains("schema version 99"), "{on_obs:?}");
+    assert!(reason(&on_obs, other_graph).contains("graph"), "{on_obs:?}");
+    assert!(reason(&on_obs, shape).contains("[13, 7, 6]"), "{on_obs:?}");
+    assert!(reason(&on_obs, nan).contains("not finite"), "{on_obs:?}");
+    assert!(reason(&on_act, unknown).contains("environment 999999"), "{on_act:?}");
+
+    let status = child.wait().unwrap();
+    let text = log.rest();
+    assert!(status.success(), "{text}");
+    assert!(text.contains("refused message"), "the refusals are logged:\n{text}");
+    let results = std::fs::read_to_string(dir.path().join("graph.jsonl")).unwrap();
+    assert_eq!(results, expected, "the rogue's messages changed the episodes");
+    // The rogue's own ports hold the services it opened.
+    drop((obs, obs_errors, act, act_errors, rogue));
+    assert_graph_gone(&graph);
+}

@@ -66,6 +66,7 @@ pub fn reject(errors: &Outbox, ports: &Ports, role: &str, about: &Received, why:
     let text = why.to_string();
     let mut e = Header::new(Kind::Error, ports.graph, ports.sender, h.space);
     e.about_seq = h.seq;
+    e.about_sender = h.sender;
     e.rows = 1;
     e.dtype = DType::U8 as u32;
     e.rank = 1;
@@ -74,12 +75,13 @@ pub fn reject(errors: &Outbox, ports: &Ports, role: &str, about: &Received, why:
     Ok(())
 }
 
-/// Logs the error replies that came back for this process's own messages; returns how many.
+/// Logs the error replies that came back for this process's own messages (others' are for
+/// other senders on the same stream); returns how many.
 pub fn read_errors(inbox: &Inbox, ports: &Ports, role: &str) -> anyhow::Result<u64> {
     let mut n = 0;
     while let Some(s) = inbox.receive()? {
         let Ok(v) = view(&s, ports.graph, Kind::Error, None) else { continue };
-        if v.header.about_seq == 0 {
+        if v.header.about_sender != ports.sender {
             continue;
         }
         let text = String::from_utf8_lossy(v.data_u8());
