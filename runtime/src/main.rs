@@ -41,6 +41,7 @@ enum Command {
 
 fn main() -> ExitCode {
     coin_modules::runtime_setup();
+    coin_runtime::transport::quiet_iceoryx2();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Data(c) => cli::data::run(c),

@@ -153,7 +153,7 @@ impl Ports {
 
 /// iceoryx2 warns on every start that it runs without a config file, which is how we run it;
 /// keep its errors. `IOX2_LOG_LEVEL` still sets the level.
-fn quiet_iceoryx2() {
+pub fn quiet_iceoryx2() {
     let level = match std::env::var("IOX2_LOG_LEVEL").as_deref() {
         Ok("trace") => iceoryx2_log::LogLevel::Trace,
         Ok("debug") => iceoryx2_log::LogLevel::Debug,

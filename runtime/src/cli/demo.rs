@@ -1,79 +1,78 @@
-//! `coin demo`: the main job. For now it shows the world end to end: a dataset of every
-//! combination generated on all cores, its statistics, TopView and SideView frames, and expert
-//! episodes stepped through the environment with their completion.
+//! `coin demo`: the main job, end to end on a fresh clone in a few minutes on 2 cores. It runs
+//! the very commands a user would type, printing each: a dataset of expert episodes, a `tiny`
+//! COIN agent trained on four GoTo combinations, then the real process graph (an env worker, a
+//! perception process per observation space, the controller, an action head per action space,
+//! talking over iceoryx2) playing those four and three combinations the agent never saw.
+//! Run it again and it reuses what it has made.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::process::Command;
 
+use anyhow::{Context, bail};
 use clap::Args;
-use coin_env::dataset::DatasetSpec;
-use coin_env::observation::Observer;
-use coin_env::render::View;
-use coin_env::{Combination, Env, Split, Status, expert_action};
+use coin_modules::checkpoint::RunDir;
+use coin_modules::train::RunManifest;
 
 #[derive(Args)]
 pub struct DemoArgs {
-    /// Where the demo writes its dataset and pictures.
+    /// Where the demo writes its dataset, agent and results.
     #[arg(long, default_value = "runs/demo")]
     out: PathBuf,
-    /// Episodes per combination in the demo dataset.
-    #[arg(long, default_value_t = 16)]
+    /// Expert episodes per training combination.
+    #[arg(long, default_value_t = 300)]
     episodes: u64,
+    /// Training epochs of the `tiny` agent.
+    #[arg(long, default_value_t = 16)]
+    epochs: usize,
+    /// Episodes per combination played by the process graph.
+    #[arg(long, default_value_t = 100)]
+    play: usize,
 }
 
-pub fn run(args: DemoArgs) -> anyhow::Result<()> {
-    let data = args.out.join("data");
-    println!("== 1. A dataset of expert episodes for all 240 combinations");
-    let spec = DatasetSpec {
-        combos: Combination::all().collect(),
-        episodes: args.episodes,
-        split: Split::Train,
-    };
-    super::data::generate(&data, &spec, 0)?;
-    println!("== 2. Its statistics");
-    super::data::run(super::data::DataCommand::Stats { dir: data })?;
+/// What the agent learns from: two observation spaces with two action spaces, and a third
+/// observation space with one. The graph also plays the combinations they leave out.
+const TRAINED: &str = "grid:cardinals:go_to,text:cardinals:go_to,list:cardinals:go_to,grid:move_nw:go_to";
+const UNSEEN: &str = "text:move_nw:go_to,list:move_nw:go_to";
 
-    println!("== 3. Frames of the two image spaces");
-    let observer = Observer::new(256)?;
-    // The first episode with four objects: the busiest kind of scene.
-    let combo: Combination = "top_view:cardinals:bring_object".parse()?;
-    let env = (0..)
-        .map(|seed| Env::new(combo, seed))
-        .find(|e| e.state().items().len() == 4)
-        .expect("some seed has four objects");
-    for (view, name) in [(View::Top, "top_view.png"), (View::Side, "side_view.png")] {
-        let path = args.out.join(name);
-        std::fs::write(&path, observer.renderer().png(view, env.state()))?;
-        println!("{} ({})", path.display(), env.instruction().text());
+fn coin(args: &[&str]) -> anyhow::Result<()> {
+    println!("$ coin {}", args.join(" "));
+    let status = Command::new(std::env::current_exe()?).args(args).status().context("running coin")?;
+    if !status.success() {
+        bail!("`coin {}` failed ({status})", args.join(" "));
     }
-    println!(
-        "The same scene in Text: {}",
-        coin_env::observation::text(env.state())
-    );
+    Ok(())
+}
 
-    println!("== 4. Expert episodes on unseen seeds of several combinations");
-    for spec in [
-        "text:rotations:go_to",
-        "grid:knight_rotations:bring_conditional",
-        "side_view:teleport_direction:pickup_in_order",
-        "symbol:move_nw:sort_by_property",
-    ] {
-        let combo: Combination = spec.parse()?;
-        let (mut done, mut steps) = (0, 0);
-        let n = 20;
-        for i in 0..n {
-            let mut env = Env::new(combo, Split::Eval.seed(i));
-            while env.status() == Status::Running {
-                let a =
-                    expert_action(env.state(), env.instruction(), combo.action).expect("a plan");
-                env.step(a)?;
-            }
-            done += (env.status() == Status::Succeeded) as u32;
-            steps += env.steps();
+fn trained(run: &Path, epochs: usize) -> bool {
+    RunManifest::read(&RunDir(run.to_path_buf())).is_ok_and(|m| m.epochs_done >= epochs)
+}
+
+pub fn run(a: DemoArgs) -> anyhow::Result<()> {
+    let path = |p: &str| a.out.join(p).display().to_string();
+    let (data, run, results) = (path("data"), path("run"), path("graph.json"));
+
+    println!("== 1. Expert episodes of four GoTo combinations");
+    coin(&["data", "gen", "--out", &data, "--combos", TRAINED, "--episodes", &a.episodes.to_string()])?;
+
+    println!("\n== 2. A tiny COIN agent trained on them by behavioural cloning");
+    if trained(Path::new(&run), a.epochs) {
+        println!("{run} is trained already");
+    } else {
+        let mut args = vec!["train", "--data", &data, "--combos", TRAINED, "--preset", "tiny", "--out", &run];
+        let epochs = a.epochs.to_string();
+        args.extend(["--epochs", &epochs]);
+        if Path::new(&run).join("run.json").exists() {
+            args.push("--resume");
         }
-        println!(
-            "{combo:<48} completion {done}/{n}, mean length {:.1}",
-            steps as f64 / n as f64
-        );
+        coin(&args)?;
     }
+
+    println!("\n== 3. The process graph: every module its own process, tensors over iceoryx2");
+    println!("It plays the four combinations above and {UNSEEN}, which the agent never saw:");
+    println!("their observation and action modules were trained, but never together.");
+    let combos = format!("{TRAINED},{UNSEEN}");
+    let play = a.play.to_string();
+    coin(&["launch", "--run", &run, "--combos", &combos, "--episodes", &play, "--envs", "32", "--graph", "demo", "--json", &results])?;
+    println!("\nThe results are in {results}; `coin eval --run {run} --combos {combos} --episodes {play}` gives the same, in one process.");
     Ok(())
 }
