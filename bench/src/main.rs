@@ -2,6 +2,7 @@
 //! ratio to it measured in the same run.
 
 mod env;
+mod graph;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -19,6 +20,12 @@ enum Command {
     Env(env::EnvArgs),
     /// Training and inference of the COIN model; PyTorch beside it.
     Train(train::TrainArgs),
+    /// The process graph: per-hop latency beside raw iceoryx2 and a Unix socket; steps/s beside
+    /// the in-process evaluator.
+    Graph(graph::GraphArgs),
+    /// (Internal) the far end of the per-hop measurement.
+    #[command(hide = true)]
+    GraphEcho(graph::EchoArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -26,5 +33,7 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Env(a) => env::run(a),
         Command::Train(a) => train::run(a),
+        Command::Graph(a) => graph::run(a),
+        Command::GraphEcho(a) => graph::echo(a),
     }
 }
