@@ -132,8 +132,8 @@ fn a_killed_module_restarted_by_policy_changes_no_episode() {
     let dir = tempfile::tempdir().unwrap();
     let graph = graph_name("restart");
     let combos = "grid:cardinals:go_to,grid:rotations:pickup_color,text:cardinals:go_to,list:move_nw:bring_shape";
-    let expected = eval_episodes(combos, 60, &dir.path().join("eval.jsonl"));
-    let file = graph_file(dir.path(), &graph, combos, 60, "on-failure");
+    let expected = eval_episodes(combos, 150, &dir.path().join("eval.jsonl"));
+    let file = graph_file(dir.path(), &graph, combos, 150, "on-failure");
     let mut child = coin()
         .args(["launch"])
         .arg(&file)
@@ -161,7 +161,8 @@ fn a_killed_module_restarted_by_policy_changes_no_episode() {
 fn a_killed_module_whose_policy_is_never_ends_the_launch_with_its_status() {
     let dir = tempfile::tempdir().unwrap();
     let graph = graph_name("never");
-    let file = graph_file(dir.path(), &graph, "grid:cardinals:go_to,text:cardinals:go_to", 500, "never");
+    // Untrained combinations play all 100 steps: the graph is still running when the kill comes.
+    let file = graph_file(dir.path(), &graph, "grid:rotations:bring_shape,text:move_nw:pickup_n", 500, "never");
     let mut child = coin().args(["launch"]).arg(&file).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
     let mut log = Log::of(&mut child);
     log.wait_for("steps/s", Duration::from_secs(120));
