@@ -31,14 +31,7 @@ pub struct LaunchOptions {
 }
 
 /// What the env worker's progress messages say.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct Counters {
-    pub steps: u64,
-    pub finished: u32,
-    pub succeeded: u32,
-    pub total: u32,
-    pub rejected: u32,
-}
+pub use crate::schema::Progress as Counters;
 
 /// What a launch did.
 #[derive(Debug, Clone)]
@@ -225,12 +218,9 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
                 let h = *s.user_header();
                 match Kind::from_u32(h.kind) {
                     Some(Kind::Progress) => {
-                        if let Ok(v) = view(&s, ports.graph, Kind::Progress, None) {
-                            let d = v.data_u32();
-                            if d.len() >= 6 {
-                                counters = Counters { steps: d[0] as u64 | (d[1] as u64) << 32, finished: d[2], succeeded: d[3], total: d[4], rejected: d[5] };
-                                progress(&counters);
-                            }
+                        if let Some(c) = view(&s, ports.graph, Kind::Progress, None).ok().and_then(|v| Counters::decode(v.data_u32())) {
+                            counters = c;
+                            progress(&counters);
                         }
                     }
                     Some(Kind::Done) => {

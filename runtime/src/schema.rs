@@ -171,14 +171,30 @@ pub struct Row {
     pub data_len: u16,
 }
 
-/// The env worker's counters, in a Progress message's data section (u32 × 6).
+/// The env worker's counters, in a Progress message's data section (u32 × [`Progress::WIDTH`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Progress {
+    /// Environment steps taken.
     pub steps: u64,
+    /// Episodes finished, of them succeeded, and in all.
     pub finished: u32,
     pub succeeded: u32,
     pub total: u32,
+    /// Messages the env worker refused, or whose refusal came back to it.
     pub rejected: u32,
+}
+
+impl Progress {
+    pub const WIDTH: usize = 6;
+
+    pub fn encode(&self) -> [u32; Progress::WIDTH] {
+        [self.steps as u32, (self.steps >> 32) as u32, self.finished, self.succeeded, self.total, self.rejected]
+    }
+
+    pub fn decode(d: &[u32]) -> Option<Progress> {
+        (d.len() == Progress::WIDTH)
+            .then(|| Progress { steps: d[0] as u64 | (d[1] as u64) << 32, finished: d[2], succeeded: d[3], total: d[4], rejected: d[5] })
+    }
 }
 
 fn align(n: usize) -> usize {

@@ -147,7 +147,7 @@ impl Ports {
     pub fn inbox(&self, stream: &Stream) -> anyhow::Result<Inbox> {
         let subscriber = stream.pubsub.subscriber_builder().create().map_err(|e| anyhow::anyhow!("a subscriber on {}: {e:?}", stream.name))?;
         let listener = stream.event.listener_builder().create().map_err(|e| anyhow::anyhow!("a listener on {}: {e:?}", stream.name))?;
-        Ok(Inbox { subscriber, listener, name: stream.name.clone(), rejected: std::cell::Cell::new(0) })
+        Ok(Inbox { subscriber, listener, name: stream.name.clone() })
     }
 }
 
@@ -203,8 +203,6 @@ pub struct Inbox {
     pub subscriber: Subscriber<Ipc, [u8], Header>,
     pub listener: Listener<Ipc>,
     pub name: String,
-    /// Messages refused so far.
-    pub rejected: std::cell::Cell<u64>,
 }
 
 impl Inbox {

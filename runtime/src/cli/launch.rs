@@ -57,7 +57,10 @@ pub fn run(a: LaunchArgs) -> anyhow::Result<()> {
     let mut on_progress = |c: &coin_runtime::launcher::Counters| {
         let rate = c.steps as f64 / t0.elapsed().as_secs_f64().max(1e-9);
         let completion = 100.0 * c.succeeded as f64 / (c.finished as f64).max(1.0);
-        let msg = format!("{rate:.0} steps/s, completion so far {completion:.1}%");
+        let mut msg = format!("{rate:.0} steps/s, completion so far {completion:.1}%");
+        if c.rejected > 0 {
+            msg.push_str(&format!(", {} messages refused", c.rejected));
+        }
         bar.set_position(c.finished as u64);
         bar.set_message(msg.clone());
         if bar.is_hidden() && last_print.elapsed() > Duration::from_secs(2) {

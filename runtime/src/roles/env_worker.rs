@@ -13,7 +13,7 @@ use coin_env::{ActionSpace, Combination, Env, ObservationSpace, Split, Status};
 use iceoryx2::prelude::*;
 
 use super::{Control, read_errors, reject, wait};
-use crate::schema::{DType, Header, Invalid, Kind, Row};
+use crate::schema::{DType, Header, Invalid, Kind, Progress, Row};
 use crate::transport::{Inbox, Ipc, Outbox, Ports, view};
 
 /// Most environments in one observation message.
@@ -273,7 +273,6 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
                     Ok(rows) => ready.extend(rows),
                     Err(why) => {
                         rejected += 1;
-                        inbox.rejected.set(inbox.rejected.get() + 1);
                         reject(errors, &ports, role, &s, &why)?;
                     }
                 }
@@ -336,10 +335,15 @@ fn send_progress(control: &Control, ports: &Ports, steps: u64, results: &[Episod
     h.rows = 1;
     h.dtype = DType::U32 as u32;
     h.rank = 1;
-    h.shape[0] = 6;
-    let succeeded = results.iter().filter(|r| r.success).count() as u32;
-    let v = [steps as u32, (steps >> 32) as u32, results.len() as u32, succeeded, total as u32, rejected as u32];
-    control.up.send(h, |w| w.data_u32_mut().copy_from_slice(&v))?;
+    h.shape[0] = Progress::WIDTH as u32;
+    let p = Progress {
+        steps,
+        finished: results.len() as u32,
+        succeeded: results.iter().filter(|r| r.success).count() as u32,
+        total: total as u32,
+        rejected: rejected as u32,
+    };
+    control.up.send(h, |w| w.data_u32_mut().copy_from_slice(&p.encode()))?;
     Ok(())
 }
 

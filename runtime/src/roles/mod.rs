@@ -59,10 +59,14 @@ impl Control {
     }
 }
 
-/// Sends `why` back to the sender of a refused message and logs it.
+/// Messages this process has refused.
+static REFUSED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Counts a refused message, logs what was wrong and sends it back to its sender.
 pub fn reject(errors: &Outbox, ports: &Ports, role: &str, about: &Received, why: &Invalid) -> anyhow::Result<()> {
     let h = about.user_header();
-    eprintln!("[{role}] refused message {} from {:#x} on {}: {why}", h.seq, h.sender, errors.name);
+    let n = REFUSED.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+    eprintln!("[{role}] refused message {} from {:#x} on {} ({n} refused so far): {why}", h.seq, h.sender, errors.name);
     let text = why.to_string();
     let mut e = Header::new(Kind::Error, ports.graph, ports.sender, h.space);
     e.about_seq = h.seq;
