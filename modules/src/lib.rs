@@ -13,6 +13,7 @@ pub mod data;
 pub mod error;
 pub mod eval;
 pub mod fused;
+pub mod gradients;
 pub mod model;
 pub mod nn;
 pub mod optim;

@@ -1,0 +1,48 @@
+//! Gradients through frozen modules, for training a new perception module against a
+//! controller and action heads that only answer questions (paper §5.3; DESIGN.md "Hot-plug").
+//! A trainer that holds nothing but its own module chains them:
+//!
+//! 1. its module embeds the observations: `obs = P(x)`;
+//! 2. the controller gives the action embeddings `emb = C(obs, prompts)`;
+//! 3. each action head gives its rows' summed loss and `∂loss/∂emb` ([`head_loss_grad`]);
+//! 4. the controller turns `∂loss/∂emb` into `∂loss/∂obs` ([`controller_vjp`]);
+//! 5. the trainer back-propagates `∂loss/∂obs` through its own module only.
+//!
+//! The frozen modules' weights are plain tensors, not variables: nothing of them enters the
+//! autograd graph but the path from their input to their output.
+
+use candle_core::{Tensor, Var};
+
+use crate::action_head::ActionHead;
+use crate::controller::{Controller, Prompts};
+use crate::error::{ModelError, Result};
+
+/// The summed cross-entropy of `targets` under `head` at action embeddings `emb` `[n, q, d]`,
+/// and its gradient with respect to `emb`.
+pub fn head_loss_grad(head: &ActionHead, emb: &Tensor, targets: &[u32]) -> Result<(f32, Tensor)> {
+    let n = emb.dim(0)?;
+    if targets.len() != n {
+        return Err(ModelError::Invalid(format!("{} targets for {n} action embeddings", targets.len())));
+    }
+    if let Some(&t) = targets.iter().find(|&&t| t as usize >= head.space.num_actions()) {
+        return Err(ModelError::Invalid(format!("action {t} is not in {}", head.space)));
+    }
+    let x = Var::from_tensor(&emb.detach())?;
+    let t = Tensor::from_slice(targets, n, emb.device())?;
+    let loss = (candle_nn::loss::cross_entropy(&head.forward(x.as_tensor())?, &t)? * n as f64)?;
+    let grads = loss.backward()?;
+    let g = grads.get(x.as_tensor()).cloned().unwrap_or(x.zeros_like()?);
+    Ok((loss.to_scalar::<f32>()?, g))
+}
+
+/// The gradient with respect to the observation embeddings `obs` `[n, L, d]` of
+/// `⟨C(obs, prompts), upstream⟩`: the vector–Jacobian product of the controller at `obs`.
+pub fn controller_vjp(controller: &Controller, obs: &Tensor, prompts: &Prompts, upstream: &Tensor) -> Result<Tensor> {
+    let x = Var::from_tensor(&obs.detach())?;
+    let out = controller.forward(x.as_tensor(), prompts)?;
+    if out.dims() != upstream.dims() {
+        return Err(ModelError::Invalid(format!("an upstream gradient of shape {:?} for outputs {:?}", upstream.dims(), out.dims())));
+    }
+    let grads = (out * upstream.detach())?.sum_all()?.backward()?;
+    Ok(grads.get(x.as_tensor()).cloned().unwrap_or(x.zeros_like()?))
+}
