@@ -107,6 +107,33 @@ impl Graph {
             .resolve()
     }
 
+    /// Checks, before any process starts, that every process's run holds the module it loads.
+    pub fn check_modules(&self) -> Result<(), String> {
+        use coin_modules::checkpoint::RunDir;
+        use coin_modules::train::RunManifest;
+        for p in &self.processes {
+            let (kind, space) = match p.role {
+                Role::Env => continue,
+                Role::Perception => ("perception", p.space.as_deref()),
+                Role::Controller => ("controller", None),
+                Role::ActionHead => ("action_head", p.space.as_deref()),
+            };
+            let run = RunDir(p.run.clone().unwrap_or_else(|| self.run.clone()));
+            let manifest = RunManifest::read(&run).map_err(|e| e.to_string())?;
+            let dir = manifest.modules(&run).map_err(|e| e.to_string())?.module(kind, space);
+            if !dir.join("model.safetensors").exists() {
+                let what = space.map_or(kind.to_string(), |s| format!("{kind} module for {s}"));
+                return Err(format!(
+                    "the run in {} has no {what} (process '{}'); train one with `coin train --init {} ...`",
+                    run.0.display(),
+                    p.name,
+                    run.0.display()
+                ));
+            }
+        }
+        Ok(())
+    }
+
     pub fn read(path: &Path) -> Result<Graph, String> {
         let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
         let file: GraphFile = toml::from_str(&text).map_err(|e| format!("{} is not a valid graph file: {e}", path.display()))?;

@@ -319,3 +319,20 @@ fn play_reads_actions_from_the_keyboard_and_reports_the_end() {
         "{text}"
     );
 }
+
+#[test]
+fn launch_refuses_a_graph_whose_run_lacks_a_module_before_starting_anything() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let combo = "grid:cardinals:go_to";
+    assert!(coin(&["data", "gen", "--out", &p("data"), "--combos", combo, "--episodes", "4"]).status.success());
+    let o = coin(&["train", "--data", &p("data"), "--combos", combo, "--preset", "tiny", "--epochs", "1", "--out", &p("run")]);
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    let o = coin(&["launch", "--run", &p("run"), "--combos", "grid:cardinals:go_to,top_view:rotations:go_to", "--episodes", "1"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("no perception module for top_view"), "{}", stderr(&o));
+    let o = coin(&["launch", "--run", &p("nothing"), "--combos", combo, "--episodes", "1"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("nothing/run.json"), "{}", stderr(&o));
+}

@@ -44,6 +44,7 @@ pub fn run(a: LaunchArgs) -> anyhow::Result<()> {
         _ => return Err(UsageError("give a graph file, or --run, --combos and --episodes".into()).into()),
     };
     crate::cli::train::device(&a.device)?;
+    graph.check_modules().map_err(UsageError)?;
     let opts = LaunchOptions { binary: std::env::current_exe()?, device: a.device.clone(), ready_timeout: Duration::from_secs(120) };
     let names: Vec<&str> = graph.processes.iter().map(|p| p.name.as_str()).collect();
     eprintln!("graph '{}': {} processes ({})", graph.name, names.len(), names.join(", "));
