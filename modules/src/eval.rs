@@ -129,23 +129,10 @@ struct Running {
 }
 
 /// Plays `episodes` evaluation episodes of each combination with up to `parallel`
-/// environments at once; `progress(done, total)` after each finished episode.
-pub fn evaluate(
-    model: &CoinModel,
-    encoder: &BatchEncoder,
-    combos: &[Combination],
-    episodes: usize,
-    seen: &BTreeSet<Combination>,
-    parallel: usize,
-    progress: &mut dyn FnMut(usize, usize),
-    stop: &AtomicBool,
-) -> Result<EvalReport> {
-    Ok(evaluate_episodes(model, encoder, combos, episodes, seen, parallel, progress, stop)?.0)
-}
-
-/// [`evaluate`], with the record of every episode in the order they finished.
+/// environments at once; `progress(done, total)` after each finished episode. Returns the
+/// report and the record of every episode, in the order they finished.
 #[allow(clippy::too_many_arguments)]
-pub fn evaluate_episodes(
+pub fn evaluate(
     model: &CoinModel,
     encoder: &BatchEncoder,
     combos: &[Combination],

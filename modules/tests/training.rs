@@ -73,7 +73,7 @@ fn a_tiny_agent_learns_go_to_and_completes_its_episodes() {
     let last = m.history.last().unwrap();
     assert!(last.train_loss < 0.5 * first.train_loss, "the loss fell from {} to {}", first.train_loss, last.train_loss);
     let (model, encoder, manifest) = load(&run, &combos);
-    let report = evaluate(&model, &encoder, &combos, 60, &manifest.seen(), 64, &mut |_, _| {}, &AtomicBool::new(false)).unwrap();
+    let (report, _) = evaluate(&model, &encoder, &combos, 60, &manifest.seen(), 64, &mut |_, _| {}, &AtomicBool::new(false)).unwrap();
     for r in &report.combos {
         eprintln!("{} completed {:.0}%", r.combo, 100.0 * r.completion);
         assert!(r.seen);

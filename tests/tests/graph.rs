@@ -45,6 +45,13 @@ struct Log {
     seen: Vec<String>,
 }
 
+/// Starts `c` with its stderr read by a [`Log`].
+fn spawn_logged(c: &mut Command) -> (Child, Log) {
+    let mut child = c.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    let log = Log::of(&mut child);
+    (child, log)
+}
+
 impl Log {
     fn of(child: &mut Child) -> Log {
         let (tx, lines) = std::sync::mpsc::channel();
@@ -98,12 +105,7 @@ fn the_graph_plays_exactly_the_episodes_of_the_in_process_evaluator_across_every
 fn ctrl_c_stops_every_process_and_leaves_nothing_in_shared_memory() {
     let dir = tempfile::tempdir().unwrap();
     let graph = graph_name("ctrlc");
-    let mut child = launch(&graph, &every_space(), 200, 64, &dir.path().join("e.jsonl"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut log = Log::of(&mut child);
+    let (mut child, mut log) = spawn_logged(&mut launch(&graph, &every_space(), 200, 64, &dir.path().join("e.jsonl")));
     log.wait_for("steps/s", Duration::from_secs(120));
     assert!(graph_process(&graph, &["controller"]).is_some(), "the graph runs");
     signal(child.id(), "INT");
@@ -134,16 +136,7 @@ fn a_killed_module_restarted_by_policy_changes_no_episode() {
     let combos = "grid:cardinals:go_to,grid:rotations:pickup_color,text:cardinals:go_to,list:move_nw:bring_shape";
     let expected = eval_episodes(combos, 150, &dir.path().join("eval.jsonl"));
     let file = graph_file(dir.path(), &graph, combos, 150, "on-failure");
-    let mut child = coin()
-        .args(["launch"])
-        .arg(&file)
-        .arg("--episodes-out")
-        .arg(dir.path().join("graph.jsonl"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut log = Log::of(&mut child);
+    let (mut child, mut log) = spawn_logged(coin().arg("launch").arg(&file).arg("--episodes-out").arg(dir.path().join("graph.jsonl")));
     log.wait_for("steps/s", Duration::from_secs(120));
     let pid = graph_process(&graph, &["perception", "grid"]).expect("the grid perception process");
     signal(pid, "KILL");
@@ -163,8 +156,7 @@ fn a_killed_module_whose_policy_is_never_ends_the_launch_with_its_status() {
     let graph = graph_name("never");
     // Untrained combinations play all 100 steps: the graph is still running when the kill comes.
     let file = graph_file(dir.path(), &graph, "grid:rotations:bring_shape,text:move_nw:pickup_n", 500, "never");
-    let mut child = coin().args(["launch"]).arg(&file).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
-    let mut log = Log::of(&mut child);
+    let (mut child, mut log) = spawn_logged(coin().arg("launch").arg(&file));
     log.wait_for("steps/s", Duration::from_secs(120));
     signal(graph_process(&graph, &["controller"]).expect("the controller"), "KILL");
     let status = child.wait().unwrap();
@@ -201,8 +193,7 @@ fn malformed_messages_from_a_rogue_process_are_refused_with_a_reason_and_change_
     // Untrained combinations play all 100 steps: the graph runs long enough to be attacked.
     let combos = "grid:cardinals:go_to,grid:rotations:bring_shape,text:move_nw:pickup_n";
     let expected = eval_episodes(combos, 250, &dir.path().join("eval.jsonl"));
-    let mut child = launch(&graph, combos, 250, 16, &dir.path().join("graph.jsonl")).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
-    let mut log = Log::of(&mut child);
+    let (mut child, mut log) = spawn_logged(&mut launch(&graph, combos, 250, 16, &dir.path().join("graph.jsonl")));
     log.wait_for("steps/s", Duration::from_secs(120));
 
     let rogue = Ports::new(&graph, "rogue").unwrap();

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 use coin_modules::checkpoint::RunDir;
-use coin_modules::eval::{evaluate_episodes, table, write_episodes};
+use coin_modules::eval::{evaluate, table, write_episodes};
 use coin_modules::model::{CoinModel, Learning, Part, Source};
 use coin_modules::train::{Event, RunManifest, TrainSpec, train};
 use coin_modules::{CoinTokenizer, Preset};
@@ -211,7 +211,7 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
     );
     let stop = super::stop_on_ctrl_c();
     let result =
-        evaluate_episodes(&model, &encoder, &a.combos.0, a.episodes, &manifest.seen(), a.parallel, &mut |d, _| bar.set_position(d as u64), &stop);
+        evaluate(&model, &encoder, &a.combos.0, a.episodes, &manifest.seen(), a.parallel, &mut |d, _| bar.set_position(d as u64), &stop);
     bar.finish_and_clear();
     let (report, episodes) = result?;
     if let Some(path) = &a.episodes_out {
