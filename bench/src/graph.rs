@@ -130,22 +130,13 @@ impl Raw {
 }
 
 fn uds_send(s: &mut UnixStream, payload: &[f32]) -> anyhow::Result<()> {
-    s.write_all(bytemuck_bytes(payload))?;
+    s.write_all(bytemuck::cast_slice(payload))?;
     Ok(())
 }
 
 fn uds_receive(s: &mut UnixStream, into: &mut [f32]) -> anyhow::Result<()> {
-    let mut bytes = vec![0u8; into.len() * 4];
-    s.read_exact(&mut bytes)?;
-    for (v, b) in into.iter_mut().zip(bytes.chunks_exact(4)) {
-        *v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-    }
+    s.read_exact(bytemuck::cast_slice_mut(into))?;
     Ok(())
-}
-
-fn bytemuck_bytes(v: &[f32]) -> &[u8] {
-    // SAFETY: f32 has no padding and any byte pattern of it is readable as u8.
-    unsafe { std::slice::from_raw_parts(v.as_ptr().cast(), std::mem::size_of_val(v)) }
 }
 
 /// The child's side: bounce every message back until the parent closes.

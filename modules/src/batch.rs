@@ -123,14 +123,7 @@ impl BatchEncoder {
                         None => self.observation_tokens(space, it.state),
                     })
                     .collect::<Result<_>>()?;
-                let t = tokens.iter().map(|x| x.len()).max().unwrap_or(1).max(1);
-                let mut ids = vec![self.pad; n * t];
-                let mut mask = vec![0.0; n * t];
-                for (k, row) in tokens.iter().enumerate() {
-                    ids[k * t..k * t + row.len()].copy_from_slice(row);
-                    mask[k * t..k * t + row.len()].fill(1.0);
-                }
-                ObsInput::Tokens { ids, mask, n, t }
+                ObsInput::tokens(&tokens, self.pad)
             }
             ObservationSpace::Grid => {
                 let mut cells = vec![0.0; n * GRID_LEN];

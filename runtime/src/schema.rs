@@ -361,11 +361,10 @@ impl<'a> Writer<'a> {
         Layout::of(h).expect("our own dtypes").len
     }
 
+    /// `buf` must be zeroed, so the padding between sections carries no old bytes.
     pub fn new(buf: &'a mut [u8], header: Header) -> Writer<'a> {
         let layout = Layout::of(&header).expect("our own dtypes");
         assert!(buf.len() >= layout.len, "the loan holds the message");
-        // Padding between sections must not carry old bytes.
-        buf.fill(0);
         Writer { buf, layout, header }
     }
 
@@ -410,8 +409,7 @@ pub fn service_name(graph: &str, stream: &str, space: &str) -> String {
     format!("coin/{graph}/{stream}/{space}")
 }
 
-/// The numeric id of a graph name, carried in every header.
+/// The numeric id of a graph name, carried in every header: stable across processes and builds.
 pub fn graph_id(name: &str) -> u64 {
-    // FNV-1a: stable across processes and builds.
-    name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+    coin_modules::eval::digest(name.as_bytes())
 }

@@ -186,6 +186,7 @@ impl Outbox {
         let len = Writer::len(&header);
         let mut sample = self.publisher.loan_slice_uninit(len).map_err(|e| anyhow::anyhow!("loaning {len} bytes on {}: {e:?}", self.name))?;
         *sample.user_header_mut() = header;
+        // Zeroed, so the padding between sections carries no old bytes.
         let mut sample = sample.write_from_fn(|_| 0u8);
         let mut w = Writer::new(sample.payload_mut(), header);
         fill(&mut w);

@@ -62,6 +62,19 @@ impl InventoryInput {
 }
 
 impl ObsInput {
+    /// Token observations of different lengths, padded with `pad` to the longest and masked.
+    pub fn tokens(rows: &[Vec<u32>], pad: u32) -> ObsInput {
+        let n = rows.len();
+        let t = rows.iter().map(|x| x.len()).max().unwrap_or(1).max(1);
+        let mut ids = vec![pad; n * t];
+        let mut mask = vec![0.0; n * t];
+        for (k, row) in rows.iter().enumerate() {
+            ids[k * t..k * t + row.len()].copy_from_slice(row);
+            mask[k * t..k * t + row.len()].fill(1.0);
+        }
+        ObsInput::Tokens { ids, mask, n, t }
+    }
+
     /// Observations in the batch.
     pub fn len(&self) -> usize {
         match self {

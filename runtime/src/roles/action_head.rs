@@ -77,8 +77,7 @@ pub fn run(cfg: HeadConfig) -> anyhow::Result<()> {
             })?;
         }
         read_errors(&action_errors, &ports, &role)?;
-        control.poll(ports.graph)?;
-        if control.is_stopped() {
+        if control.stop_requested(ports.graph)? {
             return Ok(());
         }
         wait(&waitset, &[&inbox, &control.down], Duration::from_millis(200))?;

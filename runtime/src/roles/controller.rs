@@ -126,8 +126,7 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
         for (_, errors) in outputs.values() {
             read_errors(errors, &ports, role)?;
         }
-        control.poll(ports.graph)?;
-        if control.is_stopped() {
+        if control.stop_requested(ports.graph)? {
             return Ok(());
         }
         let all: Vec<&Inbox> = inputs.iter().map(|(_, i, _)| i).chain([&control.down]).collect();

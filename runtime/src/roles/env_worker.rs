@@ -322,8 +322,7 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
             send_done(&control, &ports, &results)?;
             done_sent = true;
         }
-        control.poll(ports.graph)?;
-        if control.is_stopped() {
+        if control.stop_requested(ports.graph)? {
             return Ok(());
         }
         wait(&waitset, &inboxes, Duration::from_millis(50))?;

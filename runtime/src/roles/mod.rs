@@ -111,4 +111,10 @@ impl Control {
     pub fn is_stopped(&self) -> bool {
         self.stopped.get()
     }
+
+    /// Reads the control messages waiting; whether Stop has come.
+    pub fn stop_requested(&self, graph: u64) -> anyhow::Result<bool> {
+        self.poll(graph)?;
+        Ok(self.is_stopped())
+    }
 }

@@ -40,6 +40,8 @@ struct Gather {
     list_mask: Vec<f32>,
     inventory: InventoryInput,
     size: usize,
+    /// The tokenizer's padding id.
+    pad: u32,
 }
 
 fn check(v: &View, space: ObservationSpace, image_size: usize) -> Result<(), Invalid> {
@@ -106,7 +108,7 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
     control.ready(&ports, &role)?;
 
     loop {
-        let mut g = Gather { size: image_size, ..Default::default() };
+        let mut g = Gather { size: image_size, pad: tokenizer.pad_id(), ..Default::default() };
         while let Some(s) = inbox.receive()? {
             let v = match view(&s, ports.graph, Kind::Observation, Some(cfg.space.index() as u32)).and_then(|v| check(&v, cfg.space, image_size).map(|_| v)) {
                 Ok(v) => v,
@@ -177,8 +179,7 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
             })?;
         }
         read_errors(&emb_errors, &ports, &role)?;
-        control.poll(ports.graph)?;
-        if control.is_stopped() {
+        if control.stop_requested(ports.graph)? {
             return Ok(());
         }
         wait(&waitset, &[&inbox, &control.down], Duration::from_millis(200))?;
@@ -187,18 +188,10 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
 
 impl Gather {
     fn input(&mut self, space: ObservationSpace) -> ObsInput {
-        let n = self.rows.len();
         let inventory = std::mem::take(&mut self.inventory);
         match space {
             ObservationSpace::Text | ObservationSpace::Symbol => {
-                let t = self.tokens.iter().map(|x| x.len()).max().unwrap_or(1).max(1);
-                let mut ids = vec![0u32; n * t];
-                let mut mask = vec![0f32; n * t];
-                for (k, row) in self.tokens.iter().enumerate() {
-                    ids[k * t..k * t + row.len()].copy_from_slice(row);
-                    mask[k * t..k * t + row.len()].fill(1.0);
-                }
-                ObsInput::Tokens { ids, mask, n, t }
+                ObsInput::tokens(&self.tokens, self.pad)
             }
             ObservationSpace::List => ObsInput::List { rows: std::mem::take(&mut self.data_f32), mask: std::mem::take(&mut self.list_mask), inventory },
             ObservationSpace::Grid => ObsInput::Grid { cells: std::mem::take(&mut self.data_f32), inventory },
