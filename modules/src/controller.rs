@@ -8,7 +8,7 @@
 //! looks at padding and a row's output does not depend on the rest of the batch. Output: the
 //! vectors at the query positions, `[B, action_tokens, d]`.
 
-use candle_core::{D, Module, Tensor};
+use candle_core::{Module, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::config::Gpt2Config;
@@ -57,14 +57,7 @@ impl Block {
     }
 
     fn attention(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (b, t, d) = x.dims3()?;
-        let h = self.attn.heads;
-        let dh = d / h;
-        let qkv = self.attn.c_attn.forward(x)?;
-        let split = |k: usize| qkv.narrow(D::Minus1, k * d, d)?.reshape((b, t, h, dh))?.transpose(1, 2)?.contiguous();
-        let (q, k, v) = (split(0)?, split(1)?, split(2)?);
-        let att = crate::fused::attention_softmax(&q.matmul(&k.t()?)?, 1.0 / (dh as f64).sqrt(), true)?;
-        let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))?;
+        let y = crate::fused::causal_attention(&self.attn.c_attn.forward(x)?, self.attn.heads)?;
         self.attn.c_proj.forward(&y)
     }
 }

@@ -1,11 +1,12 @@
-//! Fused operations with their own backward, for the CPU: GELU (tanh form), layer norm, bias
-//! addition, and the attention softmax with its scale and causal mask. Each replaces a chain
-//! of candle operations whose backward allocates and reduces one step at a time; each is
-//! tested against that chain (`tests` below).
+//! Fused operations with their own backward, for the CPU: the linear layer, GELU (tanh form),
+//! layer norm, and GPT-2's causal attention core. Each replaces a chain of candle operations
+//! whose backward allocates, zeroes and adds a gradient buffer per step (candle accumulates
+//! every gradient into a fresh zero tensor); each is tested against that chain (`tests` below).
 //!
-//! Inputs are made contiguous first. The loops run on the calling thread: handing them to a
-//! second pool next to candle's own (whose workers spin between operations) measured slower
-//! on two cores. On other devices (CUDA) each function falls back to candle's operations.
+//! Inputs are made contiguous first. The loops run on candle's own CPU worker pool (a second
+//! pool beside it, whose threads would spin too, measured slower on two cores), compiled for
+//! AVX2 + FMA when the CPU has them. On other devices (CUDA) each function falls back to
+//! candle's operations.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
@@ -28,11 +29,14 @@ fn chunk_rows(width: usize) -> usize {
 #[inline(always)]
 fn fast_exp(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
-    let k = (x * std::f32::consts::LOG2_E).round();
+    // Round to nearest by adding and taking away 1.5 · 2^23 (no libm call: it vectorises).
+    const ROUND: f32 = 12_582_912.0;
+    let k = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
     let r = (x - k * 0.693_145_75) - k * 1.428_606_8e-6;
     let p = 1.0
         + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
-    p * f32::from_bits(((k as i32 + 127) << 23) as u32)
+    // SAFETY: `k` is an integer in [-126, 127] after the clamp, so the conversion is exact.
+    p * f32::from_bits(((unsafe { k.to_int_unchecked::<i32>() } + 127) << 23) as u32)
 }
 
 /// `tanh` from [`fast_exp`]: `1 - 2 / (e^{2x} + 1)`, exact at the limits.
@@ -47,6 +51,22 @@ const GELU_A: f32 = 0.044_715;
 struct Gelu;
 struct GeluGrad;
 
+#[inline(always)]
+fn gelu_rows(x: &[f32], y: &mut [f32]) {
+    for (y, &x) in y.iter_mut().zip(x) {
+        *y = 0.5 * x * (1.0 + fast_tanh(GELU_C * (x + GELU_A * x * x * x)));
+    }
+}
+
+#[inline(always)]
+fn gelu_grad_rows(x: &[f32], g: &[f32], dx: &mut [f32]) {
+    for ((d, &x), &g) in dx.iter_mut().zip(x).zip(g) {
+        let t = fast_tanh(GELU_C * (x + GELU_A * x * x * x));
+        let du = GELU_C * (1.0 + 3.0 * GELU_A * x * x);
+        *d = g * (0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du);
+    }
+}
+
 impl CustomOp1 for Gelu {
     fn name(&self) -> &'static str {
         "fused-gelu"
@@ -55,11 +75,7 @@ impl CustomOp1 for Gelu {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = slice(s, l, self.name())?;
         let mut y = vec![0f32; x.len()];
-        y.chunks_mut(16_384).zip(x.chunks(16_384)).for_each(|(y, x)| {
-            for (y, &x) in y.iter_mut().zip(x) {
-                *y = 0.5 * x * (1.0 + fast_tanh(GELU_C * (x + GELU_A * x * x * x)));
-            }
-        });
+        par_chunks(&mut y, 16_384, |k, y| wide(#[inline(always)] || gelu_rows(&x[k * 16_384..], y)));
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
 
@@ -77,13 +93,7 @@ impl CustomOp2 for GeluGrad {
         let x = slice(s1, l1, self.name())?;
         let g = slice(s2, l2, self.name())?;
         let mut dx = vec![0f32; x.len()];
-        dx.chunks_mut(16_384).zip(x.chunks(16_384).zip(g.chunks(16_384))).for_each(|(dx, (x, g))| {
-            for ((d, &x), &g) in dx.iter_mut().zip(x).zip(g) {
-                let t = fast_tanh(GELU_C * (x + GELU_A * x * x * x));
-                let du = GELU_C * (1.0 + 3.0 * GELU_A * x * x);
-                *d = g * (0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du);
-            }
-        });
+        par_chunks(&mut dx, 16_384, |k, dx| wide(#[inline(always)] || gelu_grad_rows(&x[k * 16_384..], &g[k * 16_384..], dx)));
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }
 }
@@ -105,12 +115,51 @@ struct LayerNormGrad {
 }
 
 /// Mean and 1/σ of one row.
-#[inline]
+#[inline(always)]
 fn moments(x: &[f32], eps: f32) -> (f32, f32) {
     let n = x.len() as f32;
     let mean = x.iter().sum::<f32>() / n;
     let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
     (mean, 1.0 / (var + eps).sqrt())
+}
+
+#[inline(always)]
+fn layer_norm_rows(x: &[f32], w: &[f32], b: &[f32], eps: f32, y: &mut [f32]) {
+    let d = w.len();
+    for (y, x) in y.chunks_exact_mut(d).zip(x.chunks_exact(d)) {
+        let (mean, rstd) = moments(x, eps);
+        for k in 0..d {
+            y[k] = (x[k] - mean) * rstd * w[k] + b[k];
+        }
+    }
+}
+
+/// Rows of dx, and into `acc` the sums of dw (first `d`) and db (next `d`), accumulated in
+/// f64: they add up thousands of terms of both signs.
+#[inline(always)]
+fn layer_norm_grad_rows(x: &[f32], w: &[f32], g: &[f32], eps: f32, dx: &mut [f32], acc: &mut [f32]) {
+    let d = w.len();
+    let (mut gw, mut sums) = (vec![0f32; d], vec![0f64; 2 * d]);
+    for ((dx, x), g) in dx.chunks_exact_mut(d).zip(x.chunks_exact(d)).zip(g.chunks_exact(d)) {
+        let (mean, rstd) = moments(x, eps);
+        let (mut sum_gw, mut sum_gw_xhat) = (0f32, 0f32);
+        for k in 0..d {
+            let xhat = (x[k] - mean) * rstd;
+            gw[k] = g[k] * w[k];
+            sum_gw += gw[k];
+            sum_gw_xhat += gw[k] * xhat;
+            sums[k] += (g[k] * xhat) as f64;
+            sums[d + k] += g[k] as f64;
+        }
+        let (m1, m2) = (sum_gw / d as f32, sum_gw_xhat / d as f32);
+        for k in 0..d {
+            let xhat = (x[k] - mean) * rstd;
+            dx[k] = rstd * (gw[k] - m1 - xhat * m2);
+        }
+    }
+    for (a, s) in acc.iter_mut().zip(sums) {
+        *a = s as f32;
+    }
 }
 
 impl CustomOp3 for LayerNormOp {
@@ -125,14 +174,8 @@ impl CustomOp3 for LayerNormOp {
         let d = w.len();
         let mut y = vec![0f32; x.len()];
         let rows = chunk_rows(d) * d;
-        y.chunks_mut(rows).zip(x.chunks(rows)).for_each(|(y, x)| {
-            for (y, x) in y.chunks_exact_mut(d).zip(x.chunks_exact(d)) {
-                let (mean, rstd) = moments(x, self.eps);
-                for k in 0..d {
-                    y[k] = (x[k] - mean) * rstd * w[k] + b[k];
-                }
-            }
-        });
+        let eps = self.eps;
+        par_chunks(&mut y, rows, |k, y| wide(#[inline(always)] || layer_norm_rows(&x[k * rows..], w, b, eps, y)));
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -163,33 +206,18 @@ impl CustomOp3 for LayerNormGrad {
         let (dx, sums) = out.split_at_mut(x.len());
         let rows = chunk_rows(d) * d;
         // Per chunk of rows: dx, and partial sums of dw and db, added up at the end.
-        let partial: Vec<Vec<f32>> = dx
-            .chunks_mut(rows)
-            .zip(x.chunks(rows).zip(g.chunks(rows)))
-            .map(|(dx, (x, g))| {
-                let mut acc = vec![0f32; 2 * d];
-                let mut gw = vec![0f32; d];
-                for ((dx, x), g) in dx.chunks_exact_mut(d).zip(x.chunks_exact(d)).zip(g.chunks_exact(d)) {
-                    let (mean, rstd) = moments(x, self.eps);
-                    let (mut sum_gw, mut sum_gw_xhat) = (0f32, 0f32);
-                    for k in 0..d {
-                        let xhat = (x[k] - mean) * rstd;
-                        gw[k] = g[k] * w[k];
-                        sum_gw += gw[k];
-                        sum_gw_xhat += gw[k] * xhat;
-                        acc[k] += g[k] * xhat;
-                        acc[d + k] += g[k];
-                    }
-                    let (m1, m2) = (sum_gw / d as f32, sum_gw_xhat / d as f32);
-                    for k in 0..d {
-                        let xhat = (x[k] - mean) * rstd;
-                        dx[k] = rstd * (gw[k] - m1 - xhat * m2);
-                    }
-                }
-                acc
-            })
-            .collect();
-        for p in partial {
+        let chunks = x.len().div_ceil(rows);
+        let mut partial = vec![0f32; chunks * 2 * d];
+        let (dx_out, part_out) = (Shared(dx.as_mut_ptr()), Shared(partial.as_mut_ptr()));
+        let eps = self.eps;
+        par_items(chunks, |k| {
+            let (start, (dxp, pp)) = (k * rows, (dx_out, part_out));
+            let len = rows.min(x.len() - start);
+            // SAFETY: chunk k alone writes dx[start..start + len] and its own partial sums.
+            let (dx, acc) = unsafe { (std::slice::from_raw_parts_mut(dxp.0.add(start), len), std::slice::from_raw_parts_mut(pp.0.add(k * 2 * d), 2 * d)) };
+            wide(#[inline(always)] || layer_norm_grad_rows(&x[start..start + len], w, &g[start..start + len], eps, dx, acc));
+        });
+        for p in partial.chunks_exact(2 * d) {
             for (s, v) in sums.iter_mut().zip(p) {
                 *s += v;
             }
@@ -214,34 +242,71 @@ pub fn layer_norm_composed(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Resu
     centred.broadcast_div(&(var + eps)?.sqrt()?)?.broadcast_mul(w)?.broadcast_add(b)
 }
 
-struct AddBias;
-struct ColumnSums;
+struct Linear;
 
-impl CustomOp2 for AddBias {
+impl CustomOp3 for Linear {
     fn name(&self) -> &'static str {
-        "fused-add-bias"
+        "fused-linear"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = slice(s1, l1, self.name())?;
-        let b = slice(s2, l2, self.name())?;
-        let d = b.len();
-        let mut y = x.to_vec();
-        y.chunks_mut(chunk_rows(d) * d).for_each(|y| {
-            for row in y.chunks_exact_mut(d) {
-                for (v, b) in row.iter_mut().zip(b) {
-                    *v += b;
-                }
-            }
-        });
-        Ok((CpuStorage::F32(y), l1.shape().clone()))
+        let w = slice(s2, l2, self.name())?;
+        let b = slice(s3, l3, self.name())?;
+        let (&[k, n], Some(&input)) = (l2.dims(), l1.dims().last()) else {
+            return Err(candle_core::Error::Msg(format!("linear takes a [in, out] weight, got {:?}", l2.dims())));
+        };
+        if input != k || b.len() != n {
+            return Err(candle_core::Error::Msg(format!("linear: input {:?}, weight {:?}, bias {:?} do not fit", l1.dims(), l2.dims(), l3.dims())));
+        }
+        let m = x.len() / k;
+        // The bias rows first, then y += x W in one matrix product.
+        let mut y = Vec::with_capacity(m * n);
+        for _ in 0..m {
+            y.extend_from_slice(b);
+        }
+        let threads = candle_core::utils::get_num_threads();
+        let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+        // SAFETY: row-major y [m, n], x [m, k] and w [k, n], with the strides given.
+        unsafe {
+            gemm::gemm(m, n, k, y.as_mut_ptr(), 1, n as isize, true, x.as_ptr(), 1, k as isize, w.as_ptr(), 1, n as isize, 1.0f32, 1.0f32, false, false, false, parallelism);
+        }
+        let mut dims = l1.dims().to_vec();
+        *dims.last_mut().expect("checked above") = n;
+        Ok((CpuStorage::F32(y), Shape::from(dims)))
     }
 
-    fn bwd(&self, _x: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let db = grad.contiguous()?.apply_op1_no_bwd(&ColumnSums)?.reshape(b.shape())?;
-        Ok((Some(grad.clone()), Some(db)))
+    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (k, n) = w.dims2()?;
+        // Detached: these products are gradients, not part of any graph.
+        let (x2, w) = (x.detach().reshape(((), k))?, w.detach());
+        let g = grad.detach().contiguous()?.reshape(((), n))?;
+        let dx = g.matmul(&w.t()?)?.reshape(x.shape())?;
+        let dw = x2.t()?.matmul(&g)?;
+        let db = g.apply_op1_no_bwd(&ColumnSums)?.reshape(b.shape())?;
+        Ok((Some(dx), Some(dw), Some(db)))
     }
 }
+
+/// `x W + b` over the last dimension of `x` (`W` stored `[in, out]`): one graph node where
+/// reshapes, a matrix product and a bias addition would be four, each with its own gradient
+/// buffer to allocate, zero and add into in candle's backward.
+pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if !x.device().is_cpu() {
+        return linear_composed(x, w, b);
+    }
+    x.contiguous()?.apply_op3(w, b, Linear)
+}
+
+/// The same from candle's (differentiable) operations.
+pub fn linear_composed(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let (k, n) = w.dims2()?;
+    let mut dims = x.dims().to_vec();
+    *dims.last_mut().ok_or_else(|| candle_core::Error::Msg("linear takes at least 1-D input".into()))? = n;
+    x.reshape(((), k))?.matmul(w)?.broadcast_add(b)?.reshape(dims)
+}
+
+struct ColumnSums;
 
 /// Sums over every dimension but the last.
 impl CustomOp1 for ColumnSums {
@@ -274,102 +339,255 @@ impl CustomOp1 for ColumnSums {
     }
 }
 
-/// `x + b` with `b` broadcast over every dimension but the last.
-pub fn add_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
-    if !x.device().is_cpu() {
-        return x.broadcast_add(b);
+
+struct CausalAttention {
+    heads: usize,
+}
+
+struct CausalAttentionGrad {
+    heads: usize,
+}
+
+/// Shapes of packed `qkv` `[B, T, 3d]` for `heads` heads: (B, T, d, head width).
+fn attention_dims(l: &Layout, heads: usize) -> Result<(usize, usize, usize, usize)> {
+    let &[b, t, three_d] = l.dims() else {
+        return Err(candle_core::Error::Msg(format!("causal attention takes qkv [B, T, 3d], got {:?}", l.dims())));
+    };
+    if three_d % (3 * heads) != 0 {
+        return Err(candle_core::Error::Msg(format!("qkv width {three_d} is not 3 × {heads} heads × a head width")));
     }
-    x.contiguous()?.apply_op2(&b.contiguous()?, AddBias)
+    Ok((b, t, three_d / 3, three_d / 3 / heads))
 }
 
-struct AttentionSoftmax {
-    scale: f32,
-    causal: bool,
+/// `Σ a·b` in eight independent lanes, so the loop vectorises without reassociating floats
+/// behind the compiler's back.
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            lanes[k] += x[k] * y[k];
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
 }
 
-struct AttentionSoftmaxGrad {
-    scale: f32,
+/// `y += a · x`.
+#[inline(always)]
+fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
+    for (y, x) in y.iter_mut().zip(x) {
+        *y += a * x;
+    }
 }
 
-impl CustomOp1 for AttentionSoftmax {
+/// One head of one row of the batch, gathered contiguous: `q`, `k`, `v` `[T, dh]` each.
+struct Head {
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+}
+
+impl Head {
+    fn gather(qkv: &[f32], t: usize, d: usize, dh: usize, h: usize) -> Head {
+        let mut head = Head { q: vec![0f32; t * dh], k: vec![0f32; t * dh], v: vec![0f32; t * dh] };
+        for i in 0..t {
+            let row = &qkv[i * 3 * d..(i + 1) * 3 * d];
+            let at = h * dh;
+            head.q[i * dh..(i + 1) * dh].copy_from_slice(&row[at..at + dh]);
+            head.k[i * dh..(i + 1) * dh].copy_from_slice(&row[d + at..d + at + dh]);
+            head.v[i * dh..(i + 1) * dh].copy_from_slice(&row[2 * d + at..2 * d + at + dh]);
+        }
+        head
+    }
+
+    /// Row `i` of the attention probabilities, keys `0..=i`, into `p[..=i]`.
+    #[inline(always)]
+    fn probabilities(&self, i: usize, dh: usize, scale: f32, p: &mut [f32]) {
+        let qi = &self.q[i * dh..(i + 1) * dh];
+        let mut max = f32::NEG_INFINITY;
+        for j in 0..=i {
+            p[j] = scale * dot(qi, &self.k[j * dh..(j + 1) * dh]);
+            max = max.max(p[j]);
+        }
+        let mut sum = 0f32;
+        for v in &mut p[..=i] {
+            *v = fast_exp(*v - max);
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        for v in &mut p[..=i] {
+            *v *= inv;
+        }
+    }
+}
+
+/// A pointer to an output buffer that the items of a parallel loop write disjoint parts of.
+#[derive(Clone, Copy)]
+struct Shared(*mut f32);
+unsafe impl Send for Shared {}
+unsafe impl Sync for Shared {}
+
+/// Runs `f(item)` for `items` items on candle's CPU worker pool — the threads its own
+/// element-wise operations use, so no second pool competes with them for the two cores.
+fn par_items(items: usize, f: impl Fn(usize) + Sync) {
+    candle_core::utils::barrier_pool().execute_chunked(items, |range| range.for_each(&f));
+}
+
+/// Runs `f` compiled for AVX2 + FMA when the CPU has them (checked once, at run time, so the
+/// build stays portable). Pass `#[inline(always)] || ...` calling `#[inline(always)]` kernels, so
+/// the loops are compiled inside the AVX2 function.
+#[inline(always)]
+fn wide<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static AVX2: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        if *AVX2.get_or_init(|| std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")) {
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+                f()
+            }
+            // SAFETY: the CPU has AVX2 and FMA (checked above).
+            return unsafe { avx2(f) };
+        }
+    }
+    f()
+}
+
+/// Runs `f(k, chunk)` for the `size`-element chunks of `out` on candle's CPU worker pool.
+fn par_chunks(out: &mut [f32], size: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    let (len, ptr) = (out.len(), Shared(out.as_mut_ptr()));
+    par_items(len.div_ceil(size), |k| {
+        let start = k * size;
+        let p = ptr;
+        // SAFETY: chunk k alone covers out[start..start + size].
+        f(k, unsafe { std::slice::from_raw_parts_mut(p.0.add(start), size.min(len - start)) });
+    });
+}
+
+/// Batch row `item / heads`, head `item % heads` of [`CausalAttention`], written into `out`.
+#[inline(always)]
+fn attention_item(qkv: &[f32], out: Shared, item: usize, heads: usize, (t, d, dh): (usize, usize, usize)) {
+    let scale = 1.0 / (dh as f32).sqrt();
+    let (r, h) = (item / heads, item % heads);
+    let head = Head::gather(&qkv[r * t * 3 * d..(r + 1) * t * 3 * d], t, d, dh, h);
+    let (mut p, mut yi) = (vec![0f32; t], vec![0f32; dh]);
+    for i in 0..t {
+        head.probabilities(i, dh, scale, &mut p);
+        yi.fill(0.0);
+        for j in 0..=i {
+            axpy(&mut yi, p[j], &head.v[j * dh..(j + 1) * dh]);
+        }
+        // SAFETY: item (r, h) alone writes columns h·dh.. of rows r·T..(r+1)·T.
+        let o = out;
+        unsafe { std::ptr::copy_nonoverlapping(yi.as_ptr(), o.0.add((r * t + i) * d + h * dh), dh) };
+    }
+}
+
+/// Batch row `item / heads`, head `item % heads` of [`CausalAttentionGrad`], written into `out`.
+#[inline(always)]
+fn attention_grad_item(qkv: &[f32], dy: &[f32], out: Shared, item: usize, heads: usize, (t, d, dh): (usize, usize, usize)) {
+    let scale = 1.0 / (dh as f32).sqrt();
+    let (r, h) = (item / heads, item % heads);
+    let head = Head::gather(&qkv[r * t * 3 * d..(r + 1) * t * 3 * d], t, d, dh, h);
+    let mut dyh = vec![0f32; t * dh];
+    for i in 0..t {
+        let at = (r * t + i) * d + h * dh;
+        dyh[i * dh..(i + 1) * dh].copy_from_slice(&dy[at..at + dh]);
+    }
+    let mut grads = Head { q: vec![0f32; t * dh], k: vec![0f32; t * dh], v: vec![0f32; t * dh] };
+    let (mut p, mut dp) = (vec![0f32; t], vec![0f32; t]);
+    for i in 0..t {
+        head.probabilities(i, dh, scale, &mut p);
+        let dyi = &dyh[i * dh..(i + 1) * dh];
+        let mut row = 0f32;
+        for j in 0..=i {
+            dp[j] = dot(dyi, &head.v[j * dh..(j + 1) * dh]);
+            row += p[j] * dp[j];
+        }
+        let qi = &head.q[i * dh..(i + 1) * dh];
+        for j in 0..=i {
+            // Softmax backward, then the scores' scale.
+            let ds = p[j] * (dp[j] - row) * scale;
+            axpy(&mut grads.q[i * dh..(i + 1) * dh], ds, &head.k[j * dh..(j + 1) * dh]);
+            axpy(&mut grads.k[j * dh..(j + 1) * dh], ds, qi);
+            axpy(&mut grads.v[j * dh..(j + 1) * dh], p[j], dyi);
+        }
+    }
+    for i in 0..t {
+        let row = (r * t + i) * 3 * d + h * dh;
+        let o = out;
+        // SAFETY: item (r, h) alone writes head h's columns of q, k and v in rows of r.
+        unsafe {
+            std::ptr::copy_nonoverlapping(grads.q[i * dh..].as_ptr(), o.0.add(row), dh);
+            std::ptr::copy_nonoverlapping(grads.k[i * dh..].as_ptr(), o.0.add(row + d), dh);
+            std::ptr::copy_nonoverlapping(grads.v[i * dh..].as_ptr(), o.0.add(row + 2 * d), dh);
+        }
+    }
+}
+
+impl CustomOp1 for CausalAttention {
     fn name(&self) -> &'static str {
-        "fused-attention-softmax"
+        "fused-causal-attention"
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = slice(s, l, self.name())?;
-        let dims = l.dims();
-        let t = dims[dims.len() - 1];
-        let q = dims[dims.len() - 2];
-        let mut y = vec![0f32; x.len()];
-        y.chunks_mut(q * t).zip(x.chunks(q * t)).for_each(|(y, x)| {
-            for i in 0..q {
-                let (yr, xr) = (&mut y[i * t..(i + 1) * t], &x[i * t..(i + 1) * t]);
-                // Causal: query i sees keys 0..=i (queries and keys are the same positions).
-                let n = if self.causal { i + 1 } else { t };
-                let max = xr[..n].iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v)) * self.scale;
-                let mut sum = 0f32;
-                for j in 0..n {
-                    let e = fast_exp(xr[j] * self.scale - max);
-                    yr[j] = e;
-                    sum += e;
-                }
-                let inv = 1.0 / sum;
-                for v in &mut yr[..n] {
-                    *v *= inv;
-                }
-            }
-        });
-        Ok((CpuStorage::F32(y), l.shape().clone()))
+        let qkv = slice(s, l, self.name())?;
+        let (b, t, d, dh) = attention_dims(l, self.heads)?;
+        let mut y = vec![0f32; b * t * d];
+        let out = Shared(y.as_mut_ptr());
+        par_items(b * self.heads, |item| wide(#[inline(always)] || attention_item(qkv, out, item, self.heads, (t, d, dh))));
+        Ok((CpuStorage::F32(y), Shape::from((b, t, d))))
     }
 
-    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(res.apply_op2_no_bwd(&grad.contiguous()?, &AttentionSoftmaxGrad { scale: self.scale })?))
+    fn bwd(&self, qkv: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(qkv.apply_op2_no_bwd(&grad.contiguous()?, &CausalAttentionGrad { heads: self.heads })?))
     }
 }
 
-impl CustomOp2 for AttentionSoftmaxGrad {
+impl CustomOp2 for CausalAttentionGrad {
     fn name(&self) -> &'static str {
-        "fused-attention-softmax-grad"
+        "fused-causal-attention-grad"
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let y = slice(s1, l1, self.name())?;
-        let g = slice(s2, l2, self.name())?;
-        let t = *l1.dims().last().unwrap_or(&1);
-        let mut dx = vec![0f32; y.len()];
-        dx.chunks_mut(chunk_rows(t) * t).zip(y.chunks(chunk_rows(t) * t).zip(g.chunks(chunk_rows(t) * t))).for_each(
-            |(dx, (y, g))| {
-                for ((dx, y), g) in dx.chunks_exact_mut(t).zip(y.chunks_exact(t)).zip(g.chunks_exact(t)) {
-                    let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
-                    for k in 0..t {
-                        dx[k] = self.scale * y[k] * (g[k] - dot);
-                    }
-                }
-            },
-        );
-        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+        let qkv = slice(s1, l1, self.name())?;
+        let dy = slice(s2, l2, self.name())?;
+        let (b, t, d, dh) = attention_dims(l1, self.heads)?;
+        let mut dqkv = vec![0f32; qkv.len()];
+        let out = Shared(dqkv.as_mut_ptr());
+        par_items(b * self.heads, |item| wide(#[inline(always)] || attention_grad_item(qkv, dy, out, item, self.heads, (t, d, dh))));
+        Ok((CpuStorage::F32(dqkv), l1.shape().clone()))
     }
 }
 
-/// `softmax(scale · x)` over the last dimension of attention scores `[..., T, T]`, with keys
-/// after the query masked out when `causal`.
-pub fn attention_softmax(x: &Tensor, scale: f64, causal: bool) -> Result<Tensor> {
-    if !x.device().is_cpu() {
-        let t = x.dim(candle_core::D::Minus1)?;
-        let mut y = (x * scale)?;
-        if causal {
-            let mask: Vec<f32> = (0..t * t).map(|k| if k % t > k / t { f32::NEG_INFINITY } else { 0.0 }).collect();
-            y = y.broadcast_add(&Tensor::from_vec(mask, (t, t), x.device())?)?;
-        }
-        return crate::nn::softmax(&y, y.rank() - 1);
+/// GPT-2's causal self-attention core on packed `qkv` `[B, T, 3d]` (queries, keys, values
+/// side by side, each `heads` heads wide): `softmax(q kᵀ / √dh + causal mask) v` per head,
+/// heads merged back, `[B, T, d]`. One pass each way, with no transposed copies, per-head
+/// matrix products or score tensors kept for the backward (the probabilities are recomputed).
+pub fn causal_attention(qkv: &Tensor, heads: usize) -> Result<Tensor> {
+    if !qkv.device().is_cpu() {
+        return causal_attention_composed(qkv, heads);
     }
-    x.contiguous()?.apply_op1(AttentionSoftmax { scale: scale as f32, causal })
+    qkv.contiguous()?.apply_op1(CausalAttention { heads })
+}
+
+/// The same from candle's (differentiable) operations.
+pub fn causal_attention_composed(qkv: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, t, three_d) = qkv.dims3()?;
+    let (d, dh) = (three_d / 3, three_d / 3 / heads);
+    let split = |k: usize| qkv.narrow(candle_core::D::Minus1, k * d, d)?.reshape((b, t, heads, dh))?.transpose(1, 2)?.contiguous();
+    let (q, k, v) = (split(0)?, split(1)?, split(2)?);
+    let mask: Vec<f32> = (0..t * t).map(|k| if k % t > k / t { f32::NEG_INFINITY } else { 0.0 }).collect();
+    let scores = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?.broadcast_add(&Tensor::from_vec(mask, (t, t), qkv.device())?)?;
+    let p = crate::nn::softmax(&scores, 3)?;
+    p.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))
 }
 
 #[cfg(test)]
 mod tests {
-    use candle_core::{D, Device, Var};
+    use candle_core::{Device, Var};
 
     use super::*;
 
@@ -406,10 +624,10 @@ mod tests {
 
     #[test]
     fn gelu_matches_the_composed_op_and_its_gradient() {
-        let x = var(&[37, 53], 1.0, 1);
+        let x = var(&[97, 531], 1.0, 1);
         let y = gelu(x.as_tensor()).unwrap();
         let reference = x.as_tensor().gelu().unwrap();
-        // The approximate tanh costs a relative 1e-6 at most.
+        // Several parallel chunks; the approximate tanh costs a relative 1e-6 at most.
         assert!(rel(&y, &reference) < 1e-6, "{}", rel(&y, &reference));
         let g = upstream(&y);
         let a = (y * &g).unwrap().sum_all().unwrap().backward().unwrap();
@@ -420,57 +638,60 @@ mod tests {
 
     #[test]
     fn layer_norm_matches_the_composed_op_and_its_gradients() {
-        let x = var(&[3, 17, 24], 1.0, 2);
+        // 750 rows: two parallel chunks whose dw and db partial sums are added up.
+        let x = var(&[3, 250, 24], 1.0, 2);
         let w = var(&[24], 0.3, 3);
         let b = var(&[24], 0.2, 4);
         let y = layer_norm(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5).unwrap();
-        let composed = crate::nn::LayerNorm { weight: w.as_tensor().clone(), bias: b.as_tensor().clone(), eps: 1e-5 };
-        let reference = composed.composed(x.as_tensor()).unwrap();
-        assert!(rel(&y, &reference) < 1e-5);
+        // The reference runs in f64, so the bound measures the fused op's own error.
+        let f64_var = |v: &Var| Var::from_tensor(&v.as_tensor().to_dtype(candle_core::DType::F64).unwrap()).unwrap();
+        let (x64, w64, b64) = (f64_var(&x), f64_var(&w), f64_var(&b));
+        let composed = crate::nn::LayerNorm { weight: w64.as_tensor().clone(), bias: b64.as_tensor().clone(), eps: 1e-5 };
+        let reference = composed.composed(x64.as_tensor()).unwrap();
+        let to32 = |t: &Tensor| t.to_dtype(candle_core::DType::F32).unwrap();
+        assert!(rel(&y, &to32(&reference)) < 1e-6);
         let g = upstream(&y);
         let a = (y * &g).unwrap().sum_all().unwrap().backward().unwrap();
-        let r = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
-        for (name, v) in [("x", &x), ("w", &w), ("b", &b)] {
-            let e = rel(a.get(v.as_tensor()).unwrap(), r.get(v.as_tensor()).unwrap());
+        let r = (reference * g.to_dtype(candle_core::DType::F64).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, v, v64) in [("x", &x, &x64), ("w", &w, &w64), ("b", &b, &b64)] {
+            let e = rel(a.get(v.as_tensor()).unwrap(), &to32(r.get(v64.as_tensor()).unwrap()));
             assert!(e < 1e-5, "d{name}: {e}");
         }
     }
 
     #[test]
-    fn bias_addition_matches_broadcast_add_and_its_gradients() {
-        let x = var(&[5, 7, 11], 1.0, 5);
-        let b = var(&[11], 1.0, 6);
-        let y = add_bias(x.as_tensor(), b.as_tensor()).unwrap();
-        let reference = x.as_tensor().broadcast_add(b.as_tensor()).unwrap();
-        assert!(rel(&y, &reference) < 1e-7);
+    fn linear_matches_the_composed_op_and_its_gradients() {
+        let x = var(&[3, 41, 24], 1.0, 8);
+        let w = var(&[24, 19], 0.3, 9);
+        let b = var(&[19], 0.5, 10);
+        let y = linear(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap();
+        let reference = linear_composed(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap();
+        assert_eq!(y.dims(), &[3, 41, 19]);
+        assert!(rel(&y, &reference) < 1e-6, "{}", rel(&y, &reference));
         let g = upstream(&y);
         let a = (y * &g).unwrap().sum_all().unwrap().backward().unwrap();
         let r = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
-        for v in [&x, &b] {
-            assert!(rel(a.get(v.as_tensor()).unwrap(), r.get(v.as_tensor()).unwrap()) < 1e-6);
+        for (name, v) in [("x", &x), ("w", &w), ("b", &b)] {
+            let e = rel(a.get(v.as_tensor()).unwrap(), r.get(v.as_tensor()).unwrap());
+            assert!(e < 1e-6, "d{name}: {e}");
         }
     }
 
     #[test]
-    fn attention_softmax_matches_masked_scaled_softmax_and_its_gradient() {
-        let t = 9;
-        let x = var(&[2, 3, t, t], 2.0, 7);
-        let scale = 0.35;
-        let mask: Vec<f32> = (0..t * t).map(|k| if k % t > k / t { f32::NEG_INFINITY } else { 0.0 }).collect();
-        let mask = Tensor::from_vec(mask, (t, t), &Device::Cpu).unwrap();
-        for causal in [true, false] {
-            let y = attention_softmax(x.as_tensor(), scale, causal).unwrap();
-            let scaled = (x.as_tensor() * scale).unwrap();
-            let masked = if causal { scaled.broadcast_add(&mask).unwrap() } else { scaled };
-            let reference = crate::nn::softmax(&masked, 3).unwrap();
-            assert!(rel(&y, &reference) < 1e-6, "causal {causal}: {}", rel(&y, &reference));
+    fn causal_attention_matches_the_composed_op_and_its_gradient() {
+        // Two head widths: one a multiple of the dot product's 8 lanes, one not.
+        for (heads, d) in [(4, 64), (3, 15)] {
+            let qkv = var(&[3, 11, 3 * d], 1.5, heads as u64);
+            let y = causal_attention(qkv.as_tensor(), heads).unwrap();
+            let reference = causal_attention_composed(qkv.as_tensor(), heads).unwrap();
+            assert_eq!(y.dims(), reference.dims());
+            assert!(rel(&y, &reference) < 1e-6, "{heads} heads: {}", rel(&y, &reference));
             let g = upstream(&y);
             let a = (y * &g).unwrap().sum_all().unwrap().backward().unwrap();
             let r = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
-            let e = rel(a.get(x.as_tensor()).unwrap(), r.get(x.as_tensor()).unwrap());
-            assert!(e < 1e-5, "causal {causal}: gradient {e}");
+            let e = rel(a.get(qkv.as_tensor()).unwrap(), r.get(qkv.as_tensor()).unwrap());
+            assert!(e < 1e-5, "{heads} heads: gradient {e}");
         }
-        let _ = D::Minus1;
     }
 }
 

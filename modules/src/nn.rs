@@ -32,12 +32,7 @@ impl Dense {
 
 impl Module for Dense {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        let dims = xs.dims().to_vec();
-        let (rows, input) = (dims[..dims.len() - 1].iter().product::<usize>(), dims[dims.len() - 1]);
-        let y = crate::fused::add_bias(&xs.reshape((rows, input))?.matmul(&self.weight)?, &self.bias)?;
-        let mut out = dims;
-        *out.last_mut().expect("at least one dimension") = self.weight.dim(1)?;
-        y.reshape(out)
+        crate::fused::linear(xs, &self.weight, &self.bias)
     }
 }
 
