@@ -374,52 +374,44 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     lanes.iter().sum::<f32>() + tail
 }
 
-/// `y += a · x`.
+/// The largest value, in eight independent lanes (so it vectorises).
 #[inline(always)]
-fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
-    for (y, x) in y.iter_mut().zip(x) {
-        *y += a * x;
+fn max_of(a: &[f32]) -> f32 {
+    let mut lanes = [f32::NEG_INFINITY; 8];
+    let chunks = a.chunks_exact(8);
+    let tail = chunks.remainder().iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    for c in chunks {
+        for k in 0..8 {
+            lanes[k] = lanes[k].max(c[k]);
+        }
     }
+    lanes.iter().fold(tail, |m, &v| m.max(v))
 }
 
-/// One head of one row of the batch, gathered contiguous: `q`, `k`, `v` `[T, dh]` each.
-struct Head {
-    q: Vec<f32>,
-    k: Vec<f32>,
-    v: Vec<f32>,
+/// `Σ a`, in eight independent lanes.
+#[inline(always)]
+fn sum_of(a: &[f32]) -> f32 {
+    let mut lanes = [0f32; 8];
+    let chunks = a.chunks_exact(8);
+    let tail: f32 = chunks.remainder().iter().sum();
+    for c in chunks {
+        for k in 0..8 {
+            lanes[k] += c[k];
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
 }
 
-impl Head {
-    fn gather(qkv: &[f32], t: usize, d: usize, dh: usize, h: usize) -> Head {
-        let mut head = Head { q: vec![0f32; t * dh], k: vec![0f32; t * dh], v: vec![0f32; t * dh] };
-        for i in 0..t {
-            let row = &qkv[i * 3 * d..(i + 1) * 3 * d];
-            let at = h * dh;
-            head.q[i * dh..(i + 1) * dh].copy_from_slice(&row[at..at + dh]);
-            head.k[i * dh..(i + 1) * dh].copy_from_slice(&row[d + at..d + at + dh]);
-            head.v[i * dh..(i + 1) * dh].copy_from_slice(&row[2 * d + at..2 * d + at + dh]);
-        }
-        head
+/// `p ← softmax(p)`.
+#[inline(always)]
+fn softmax_in_place(p: &mut [f32]) {
+    let max = max_of(p);
+    for v in p.iter_mut() {
+        *v = fast_exp(*v - max);
     }
-
-    /// Row `i` of the attention probabilities, keys `0..=i`, into `p[..=i]`.
-    #[inline(always)]
-    fn probabilities(&self, i: usize, dh: usize, scale: f32, p: &mut [f32]) {
-        let qi = &self.q[i * dh..(i + 1) * dh];
-        let mut max = f32::NEG_INFINITY;
-        for j in 0..=i {
-            p[j] = scale * dot(qi, &self.k[j * dh..(j + 1) * dh]);
-            max = max.max(p[j]);
-        }
-        let mut sum = 0f32;
-        for v in &mut p[..=i] {
-            *v = fast_exp(*v - max);
-            sum += *v;
-        }
-        let inv = 1.0 / sum;
-        for v in &mut p[..=i] {
-            *v *= inv;
-        }
+    let inv = 1.0 / sum_of(p);
+    for v in p.iter_mut() {
+        *v *= inv;
     }
 }
 
@@ -466,64 +458,91 @@ fn par_chunks(out: &mut [f32], size: usize, f: impl Fn(usize, &mut [f32]) + Sync
     });
 }
 
-/// Batch row `item / heads`, head `item % heads` of [`CausalAttention`], written into `out`.
-#[inline(always)]
-fn attention_item(qkv: &[f32], out: Shared, item: usize, heads: usize, (t, d, dh): (usize, usize, usize)) {
-    let scale = 1.0 / (dh as f32).sqrt();
-    let (r, h) = (item / heads, item % heads);
-    let head = Head::gather(&qkv[r * t * 3 * d..(r + 1) * t * 3 * d], t, d, dh, h);
-    let (mut p, mut yi) = (vec![0f32; t], vec![0f32; dh]);
-    for i in 0..t {
-        head.probabilities(i, dh, scale, &mut p);
-        yi.fill(0.0);
-        for j in 0..=i {
-            axpy(&mut yi, p[j], &head.v[j * dh..(j + 1) * dh]);
-        }
-        // SAFETY: item (r, h) alone writes columns h·dh.. of rows r·T..(r+1)·T.
-        let o = out;
-        unsafe { std::ptr::copy_nonoverlapping(yi.as_ptr(), o.0.add((r * t + i) * d + h * dh), dh) };
+/// A matrix in memory: its first element and its row and column strides.
+#[derive(Clone, Copy)]
+struct Mat(*const f32, usize, usize);
+
+impl Mat {
+    fn t(self) -> Mat {
+        Mat(self.0, self.2, self.1)
     }
 }
 
-/// Batch row `item / heads`, head `item % heads` of [`CausalAttentionGrad`], written into `out`.
+/// `dst [m, n]` (row stride `dst_rs`) `= a [m, k] · b [k, n]`, on this thread (the items of
+/// the attention are already spread over the workers).
+///
+/// SAFETY: every pointer must address the whole matrix its strides describe.
 #[inline(always)]
-fn attention_grad_item(qkv: &[f32], dy: &[f32], out: Shared, item: usize, heads: usize, (t, d, dh): (usize, usize, usize)) {
-    let scale = 1.0 / (dh as f32).sqrt();
+unsafe fn small_gemm(m: usize, n: usize, k: usize, dst: *mut f32, dst_rs: usize, a: Mat, b: Mat) {
+    unsafe {
+        gemm::gemm(m, n, k, dst, 1, dst_rs as isize, false, a.0, a.2 as isize, a.1 as isize, b.0, b.2 as isize, b.1 as isize, 0.0f32, 1.0f32, false, false, false, gemm::Parallelism::None);
+    }
+}
+
+/// The views of batch row `r`, head `h` in packed `qkv` `[B, T, 3d]`: Q, K, V `[T, dh]`.
+fn head_views(qkv: *const f32, r: usize, h: usize, (t, d, dh): (usize, usize, usize)) -> [Mat; 3] {
+    // SAFETY (of the offsets): r < B and h·dh + 2d < 3d stay inside the buffer.
+    let base = unsafe { qkv.add(r * t * 3 * d + h * dh) };
+    [0, 1, 2].map(|k| Mat(unsafe { base.add(k * d) }, 3 * d, 1))
+}
+
+/// `S ← softmax(scale · S)` row by row over the keys `0..=i` of `S [T, T]`, zero above the
+/// diagonal (the causal mask).
+#[inline(always)]
+fn causal_softmax(s: &mut [f32], t: usize, scale: f32) {
+    for (i, row) in s.chunks_exact_mut(t).enumerate() {
+        let (seen, masked) = row.split_at_mut(i + 1);
+        for v in seen.iter_mut() {
+            *v *= scale;
+        }
+        softmax_in_place(seen);
+        masked.fill(0.0);
+    }
+}
+
+/// Batch row `item / heads`, head `item % heads` of [`CausalAttention`]: `P = softmax(Q Kᵀ/√dh)`,
+/// `Y = P V`, written into `y` `[B, T, d]`.
+#[inline(always)]
+fn attention_item(qkv: &[f32], y: Shared, item: usize, heads: usize, (t, d, dh): (usize, usize, usize)) {
     let (r, h) = (item / heads, item % heads);
-    let head = Head::gather(&qkv[r * t * 3 * d..(r + 1) * t * 3 * d], t, d, dh, h);
-    let mut dyh = vec![0f32; t * dh];
-    for i in 0..t {
-        let at = (r * t + i) * d + h * dh;
-        dyh[i * dh..(i + 1) * dh].copy_from_slice(&dy[at..at + dh]);
+    let [q, k, v] = head_views(qkv.as_ptr(), r, h, (t, d, dh));
+    let mut p = vec![0f32; t * t];
+    let out = y;
+    // SAFETY: the views lie inside qkv; item (r, h) alone writes head h's columns of row r of y.
+    unsafe {
+        small_gemm(t, t, dh, p.as_mut_ptr(), t, q, k.t());
+        causal_softmax(&mut p, t, 1.0 / (dh as f32).sqrt());
+        small_gemm(t, dh, t, out.0.add(r * t * d + h * dh), d, Mat(p.as_ptr(), t, 1), v);
     }
-    let mut grads = Head { q: vec![0f32; t * dh], k: vec![0f32; t * dh], v: vec![0f32; t * dh] };
-    let (mut p, mut dp) = (vec![0f32; t], vec![0f32; t]);
-    for i in 0..t {
-        head.probabilities(i, dh, scale, &mut p);
-        let dyi = &dyh[i * dh..(i + 1) * dh];
-        let mut row = 0f32;
-        for j in 0..=i {
-            dp[j] = dot(dyi, &head.v[j * dh..(j + 1) * dh]);
-            row += p[j] * dp[j];
+}
+
+/// Batch row `item / heads`, head `item % heads` of [`CausalAttentionGrad`]: with `P`
+/// recomputed, `dP = dY Vᵀ`, `dS = P ∘ (dP − rowsum(P ∘ dP)) / √dh`, then `dQ = dS K`,
+/// `dK = dSᵀ Q`, `dV = Pᵀ dY`, written into `dqkv` `[B, T, 3d]`.
+#[inline(always)]
+fn attention_grad_item(qkv: &[f32], dy: &[f32], dqkv: Shared, item: usize, heads: usize, (t, d, dh): (usize, usize, usize)) {
+    let (r, h) = (item / heads, item % heads);
+    let scale = 1.0 / (dh as f32).sqrt();
+    let [q, k, v] = head_views(qkv.as_ptr(), r, h, (t, d, dh));
+    let dyh = Mat(dy[r * t * d + h * dh..].as_ptr(), d, 1);
+    let (mut p, mut ds) = (vec![0f32; t * t], vec![0f32; t * t]);
+    let [dq, dk, dv] = head_views(dqkv.0, r, h, (t, d, dh));
+    // SAFETY: the views lie inside their buffers; item (r, h) alone writes head h's columns of
+    // row r of dqkv.
+    unsafe {
+        small_gemm(t, t, dh, p.as_mut_ptr(), t, q, k.t());
+        causal_softmax(&mut p, t, scale);
+        small_gemm(t, t, dh, ds.as_mut_ptr(), t, dyh, v.t());
+        for (g, pr) in ds.chunks_exact_mut(t).zip(p.chunks_exact(t)) {
+            let row = dot(pr, g);
+            for (g, &pj) in g.iter_mut().zip(pr) {
+                *g = pj * (*g - row) * scale;
+            }
         }
-        let qi = &head.q[i * dh..(i + 1) * dh];
-        for j in 0..=i {
-            // Softmax backward, then the scores' scale.
-            let ds = p[j] * (dp[j] - row) * scale;
-            axpy(&mut grads.q[i * dh..(i + 1) * dh], ds, &head.k[j * dh..(j + 1) * dh]);
-            axpy(&mut grads.k[j * dh..(j + 1) * dh], ds, qi);
-            axpy(&mut grads.v[j * dh..(j + 1) * dh], p[j], dyi);
-        }
-    }
-    for i in 0..t {
-        let row = (r * t + i) * 3 * d + h * dh;
-        let o = out;
-        // SAFETY: item (r, h) alone writes head h's columns of q, k and v in rows of r.
-        unsafe {
-            std::ptr::copy_nonoverlapping(grads.q[i * dh..].as_ptr(), o.0.add(row), dh);
-            std::ptr::copy_nonoverlapping(grads.k[i * dh..].as_ptr(), o.0.add(row + d), dh);
-            std::ptr::copy_nonoverlapping(grads.v[i * dh..].as_ptr(), o.0.add(row + 2 * d), dh);
-        }
+        let (ps, dss) = (Mat(p.as_ptr(), t, 1), Mat(ds.as_ptr(), t, 1));
+        small_gemm(t, dh, t, dq.0 as *mut f32, 3 * d, dss, k);
+        small_gemm(t, dh, t, dk.0 as *mut f32, 3 * d, dss.t(), q);
+        small_gemm(t, dh, t, dv.0 as *mut f32, 3 * d, ps.t(), dyh);
     }
 }
 
