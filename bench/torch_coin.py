@@ -3,7 +3,10 @@
 very batches the Rust side wrote, on the same CPU. Prints JSON with forward / backward /
 optimizer milliseconds per step and samples per second for each batch size.
 
-Usage: torch_coin.py DIR BATCHES STEPS, with DIR holding config.json and bN/batchK.safetensors.
+Also times the greedy forward (`act`, no gradients) on the inference batches infN.safetensors.
+
+Usage: torch_coin.py DIR BATCHES STEPS ENVS, with DIR holding config.json, bN/batchK.safetensors
+and infN.safetensors.
 """
 
 import json
@@ -47,16 +50,20 @@ class Inventory(nn.Module):
 
 
 class Adapter(nn.Module):
+    """coin-modules' adapter: alpha = softmax(w^T (v + b) / sqrt(d)) over positions, then a layer norm."""
+
     def __init__(self, lo, l, d):
         super().__init__()
-        self.queries = nn.Parameter(torch.randn(l, d) * 0.02)
-        self.bias = nn.Parameter(torch.randn(lo, d) * 0.02)
+        self.queries = nn.Parameter(torch.randn(l, d))
+        self.bias = nn.Parameter(torch.randn(lo, d) * 0.5)
+        self.ln = nn.LayerNorm(d)
 
     def forward(self, v, mask):
         d = v.shape[2]
-        scores = v @ self.queries.t() / math.sqrt(d) + ((1 - mask) * -1e9).unsqueeze(2)
+        values = v + self.bias[: v.shape[1]]
+        scores = values @ self.queries.t() / math.sqrt(d) + ((1 - mask) * -1e9).unsqueeze(2)
         alpha = torch.softmax(scores, dim=1)
-        return alpha.transpose(1, 2) @ (v + self.bias[: v.shape[1]])
+        return self.ln(alpha.transpose(1, 2) @ values)
 
 
 class Perception(nn.Module):
@@ -154,7 +161,8 @@ class Coin(nn.Module):
         )
         self.l, self.q, self.d = m["obs_tokens"], q, d
 
-    def forward(self, batch, groups):
+    def hidden(self, batch, groups):
+        """The controller's outputs at the action queries, [B, q * d]."""
         obs = torch.cat([self.perception[s](g) for s, g in groups], 0)
         b, l, d, q = obs.shape[0], self.l, self.d, self.q
         ids, lens = batch["prompt.ids"].long(), batch["prompt.lens"].long()
@@ -162,18 +170,23 @@ class Coin(nn.Module):
         tokens = self.wte(ids.reshape(-1))
         t = l + width + q
         source = torch.cat([obs.reshape(b * l, d), tokens, self.queries, torch.zeros(1, d)], 0)
+        # Row r: its L observation vectors, its prompt tokens, the queries, then padding.
+        r = torch.arange(b).unsqueeze(1)
         index = torch.full((b, t), source.shape[0] - 1, dtype=torch.long)
-        gather = []
-        for r in range(b):
-            n = int(lens[r])
-            index[r, :l] = torch.arange(r * l, (r + 1) * l)
-            index[r, l : l + n] = b * l + r * width + torch.arange(n)
-            index[r, l + n : l + n + q] = b * l + b * width + torch.arange(q)
-            gather.extend(r * t + l + n + k for k in range(q))
+        index[:, :l] = r * l + torch.arange(l)
+        k = torch.arange(width).unsqueeze(0)
+        prompt = torch.where(k < lens.unsqueeze(1), b * l + r * width + k, source.shape[0] - 1)
+        index[:, l : l + width] = prompt
+        at = l + lens.unsqueeze(1) + torch.arange(q)
+        index.scatter_(1, at, (b * l + b * width + torch.arange(q)).expand(b, q))
         x = source[index.reshape(-1)].reshape(b, t, d) + self.wpe.weight[:t]
         for blk in self.blocks:
             x = blk(x)
-        hidden = self.ln_f(x).reshape(b * t, d)[torch.tensor(gather)].reshape(b, q * d)
+        return self.ln_f(x).reshape(b * t, d)[(r * t + at).reshape(-1)].reshape(b, q * d)
+
+    def forward(self, batch, groups):
+        hidden = self.hidden(batch, groups)
+        b = hidden.shape[0]
         loss = 0.0
         spaces, targets = batch["action_space"].long(), batch["targets"].long()
         for a, head in enumerate(self.heads):
@@ -181,6 +194,17 @@ class Coin(nn.Module):
             if len(rows):
                 loss = loss + F.cross_entropy(head(hidden[rows]), targets[rows]) * (len(rows) / b)
         return loss
+
+    @torch.no_grad()
+    def act(self, batch, groups):
+        hidden = self.hidden(batch, groups)
+        actions = torch.zeros(hidden.shape[0], dtype=torch.long)
+        spaces = batch["action_space"].long()
+        for a, head in enumerate(self.heads):
+            rows = (spaces == a).nonzero().flatten()
+            if len(rows):
+                actions[rows] = head(hidden[rows]).argmax(1)
+        return actions
 
 
 def groups_of(batch):
@@ -194,6 +218,7 @@ def groups_of(batch):
 
 def main():
     root, sizes, steps = sys.argv[1], [int(x) for x in sys.argv[2].split(",")], int(sys.argv[3])
+    envs = [int(x) for x in sys.argv[4].split(",")]
     cfg = json.load(open(f"{root}/config.json"))
     out = []
     for bs in sizes:
@@ -221,7 +246,20 @@ def main():
                 upd.append((t3 - t2) * 1e3)
         f, b, u = (sorted(v)[len(v) // 2] for v in (fwd, bwd, upd))
         out.append({"batch": bs, "forward_ms": f, "backward_ms": b, "optimizer_ms": u, "samples_per_sec": bs / ((f + b + u) / 1e3)})
-    print(json.dumps({"torch_version": torch.__version__, "batches": out}))
+    inference = []
+    torch.manual_seed(0)
+    model = Coin(cfg).eval()
+    for n in envs:
+        batch = load_safetensors(f"{root}/inf{n}.safetensors")
+        g = groups_of(batch)
+        times = []
+        for _ in range(7):
+            t0 = time.perf_counter()
+            model.act(batch, g)
+            times.append((time.perf_counter() - t0) * 1e3)
+        m = sorted(times[2:])[len(times[2:]) // 2]
+        inference.append({"environments": n, "ms": m, "steps_per_sec": n / (m / 1e3)})
+    print(json.dumps({"torch_version": torch.__version__, "batches": out, "inference": inference}))
 
 
 main()

@@ -1,8 +1,9 @@
 //! The training benchmark: the COIN model of a preset trained on mixed batches of all 240
 //! combinations, forward / backward / optimizer milliseconds per step and samples per second
-//! for batch sizes 8, 64 and 256; the controller's batched inference; the batch encoder's
-//! throughput; and, in the same run, the same model, batches and steps in PyTorch
-//! (`bench/torch_coin.py`, PyTorch installed into `bench/.venv-torch` from PyPI).
+//! for batch sizes 8, 64 and 256; the agent's batched greedy inference at 1, 8, 64 and 256
+//! environments; the batch encoder's throughput; and, in the same run, the same model, batches
+//! and steps in PyTorch (`bench/torch_coin.py`, PyTorch installed into `bench/.venv-torch` from
+//! PyPI), with the ratios (ours / PyTorch in samples or steps per second).
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -21,6 +22,9 @@ use coin_modules::optim::AdamW;
 use coin_modules::perception::ObsInput;
 use coin_modules::{CoinTokenizer, Preset};
 use serde_json::{Value, json};
+
+/// Environment counts of the inference measurement.
+const INFERENCE_ENVS: [usize; 4] = [1, 8, 64, 256];
 
 #[derive(Args)]
 pub struct TrainArgs {
@@ -117,6 +121,7 @@ fn peer(dir: &Path, config: &Value, batches: &[usize], steps: usize) -> anyhow::
         .arg(dir)
         .arg(batches.iter().map(|b| b.to_string()).collect::<Vec<_>>().join(","))
         .arg(steps.to_string())
+        .arg(INFERENCE_ENVS.map(|e| e.to_string()).join(","))
         .env("OMP_NUM_THREADS", "2")
         .output()
         .context("running the PyTorch benchmark")?;
@@ -183,21 +188,25 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         rows.push(json!({"batch": bs, "ours": {"samples_per_sec": sps, "forward_ms": f, "backward_ms": b, "optimizer_ms": u, "encode_ms": encode_ms}}));
     }
 
-    // Inference: the whole model's greedy forward, no gradients.
+    // Inference: the whole agent's greedy forward (perception, controller, heads), no gradients.
     let frozen = CoinModel::build(&cfg, &obs, &acts, Source::Fresh, &Learning::none(), &Device::Cpu)?;
     let mut inference = Vec::new();
-    for envs in [1usize, 8, 64, 256] {
+    for &envs in &INFERENCE_ENVS {
         let items: Vec<_> = (0..envs).map(|i| set.item(order[i % order.len()])).collect();
         let b = encoder.encode(&items)?;
+        export(&b, &tmp.path().join(format!("inf{envs}.safetensors")))?;
+        // Seven runs, the first two warm-up, as the PyTorch side does.
         let mut times = vec![];
-        for _ in 0..5 {
+        for k in 0..7 {
             let t = Instant::now();
             let _ = frozen.act(&b)?;
-            times.push(ms(t));
+            if k >= 2 {
+                times.push(ms(t));
+            }
         }
         let m = median(times);
         eprintln!("inference {envs:>4} environments: {m:8.2} ms ({:.0} steps/s)", envs as f64 / (m / 1e3));
-        inference.push(json!({"environments": envs, "ms": m, "steps_per_sec": envs as f64 / (m / 1e3)}));
+        inference.push(json!({"environments": envs, "ours": {"ms": m, "steps_per_sec": envs as f64 / (m / 1e3)}}));
     }
 
     let config = serde_json::to_value(&cfg)?;
@@ -216,6 +225,15 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
                             t["optimizer_ms"].as_f64().unwrap_or(0.0),
                             t["samples_per_sec"].as_f64().unwrap_or(0.0)
                         );
+                        row["torch"] = t.clone();
+                        row["ratio"] = json!(ratio);
+                    }
+                }
+                for row in result["inference"].as_array_mut().expect("array") {
+                    let envs = row["environments"].as_u64().unwrap_or(0);
+                    if let Some(t) = p["inference"].as_array().and_then(|a| a.iter().find(|x| x["environments"].as_u64() == Some(envs))) {
+                        let ratio = t["ms"].as_f64().unwrap_or(f64::NAN) / row["ours"]["ms"].as_f64().unwrap_or(f64::NAN);
+                        eprintln!("inference {envs:>4} environments: torch {:.2} ms; ratio {ratio:.2}", t["ms"].as_f64().unwrap_or(0.0));
                         row["torch"] = t.clone();
                         row["ratio"] = json!(ratio);
                     }
