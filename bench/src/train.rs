@@ -41,6 +41,9 @@ pub struct TrainArgs {
     /// Skip PyTorch.
     #[arg(long)]
     no_peer: bool,
+    /// Rounds of ours then PyTorch's; the figures are medians over them.
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
 }
 
 fn ms(t: Instant) -> f64 {
@@ -144,10 +147,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let acts: BTreeSet<ActionSpace> = ActionSpace::ALL.iter().copied().collect();
     let tmp = tempfile::tempdir()?;
 
-    let mut rows = Vec::new();
+    // The batches, encoded once and written for the PyTorch side.
+    let mut training = Vec::new();
     for &bs in &args.batches {
-        let model = CoinModel::build(&cfg, &obs, &acts, Source::Fresh, &Learning::default(), &Device::Cpu)?;
-        let mut opt = AdamW::new(model.trainable(), cfg.train.weight_decay)?;
         let n = args.steps + 2;
         let t = Instant::now();
         let batches: Vec<Batch> = (0..n)
@@ -162,6 +164,135 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         for (k, b) in batches.iter().enumerate() {
             export(b, &dir.join(format!("batch{k}.safetensors")))?;
         }
+        training.push((bs, batches, encode_ms));
+    }
+    let mut inference = Vec::new();
+    for &envs in &INFERENCE_ENVS {
+        let items: Vec<_> = (0..envs).map(|i| set.item(order[i % order.len()])).collect();
+        let b = encoder.encode(&items)?;
+        export(&b, &tmp.path().join(format!("inf{envs}.safetensors")))?;
+        inference.push((envs, b));
+    }
+    let config = serde_json::to_value(&cfg)?;
+
+    // Rounds of ours then PyTorch's, so that a slow spell of the machine hits both sides alike;
+    // every figure is the median over the rounds.
+    let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+    let mut torch_error = None;
+    for round in 0..args.rounds {
+        eprintln!("round {} of {}", round + 1, args.rounds);
+        ours.push(measure(&cfg, &obs, &acts, &training, &inference)?);
+        if !args.no_peer && torch_error.is_none() {
+            match peer(tmp.path(), &config, &args.batches, args.steps) {
+                Ok(p) => theirs.push(p),
+                Err(e) => {
+                    eprintln!("PyTorch skipped: {e:#}");
+                    torch_error = Some(format!("{e:#}"));
+                }
+            }
+        }
+    }
+    let rows: Vec<Value> = args
+        .batches
+        .iter()
+        .map(|&bs| {
+            let pick = |runs: &[Value], field: &str| {
+                let row = |r: &Value| r["batches"].as_array().and_then(|a| a.iter().find(|x| x["batch"].as_u64() == Some(bs as u64))).cloned();
+                let values: Vec<f64> = runs.iter().filter_map(|r| row(r)?[field].as_f64()).collect();
+                (!values.is_empty()).then(|| median(values))
+            };
+            let side = |runs: &[Value]| {
+                let mut v = json!({});
+                for f in ["samples_per_sec", "forward_ms", "backward_ms", "optimizer_ms", "encode_ms"] {
+                    if let Some(x) = pick(runs, f) {
+                        v[f] = json!(x);
+                    }
+                }
+                v
+            };
+            let mut row = json!({"batch": bs, "ours": side(&ours)});
+            if !theirs.is_empty() {
+                row["torch"] = side(&theirs);
+                row["ratio"] = json!(row["ours"]["samples_per_sec"].as_f64().unwrap_or(0.0) / row["torch"]["samples_per_sec"].as_f64().unwrap_or(f64::NAN));
+            }
+            row
+        })
+        .collect();
+    let inference_rows: Vec<Value> = INFERENCE_ENVS
+        .iter()
+        .map(|&envs| {
+            let ms_of = |runs: &[Value]| {
+                let values: Vec<f64> = runs
+                    .iter()
+                    .filter_map(|r| r["inference"].as_array()?.iter().find(|x| x["environments"].as_u64() == Some(envs as u64))?["ms"].as_f64())
+                    .collect();
+                (!values.is_empty()).then(|| median(values))
+            };
+            let side = |m: f64| json!({"ms": m, "steps_per_sec": envs as f64 / (m / 1e3)});
+            let mut row = json!({"environments": envs});
+            if let Some(m) = ms_of(&ours) {
+                row["ours"] = side(m);
+            }
+            if let (Some(a), Some(b)) = (ms_of(&ours), ms_of(&theirs)) {
+                row["torch"] = side(b);
+                row["ratio"] = json!(b / a);
+            }
+            row
+        })
+        .collect();
+    for r in &rows {
+        eprintln!(
+            "batch {:>4}: ours {:7.1} samples/s (forward {:.1} ms, backward {:.1} ms, optimizer {:.1} ms); torch {:7.1} samples/s (forward {:.1} ms, backward {:.1} ms, optimizer {:.1} ms); ratio {:.2}",
+            r["batch"],
+            r["ours"]["samples_per_sec"].as_f64().unwrap_or(f64::NAN),
+            r["ours"]["forward_ms"].as_f64().unwrap_or(f64::NAN),
+            r["ours"]["backward_ms"].as_f64().unwrap_or(f64::NAN),
+            r["ours"]["optimizer_ms"].as_f64().unwrap_or(f64::NAN),
+            r["torch"]["samples_per_sec"].as_f64().unwrap_or(f64::NAN),
+            r["torch"]["forward_ms"].as_f64().unwrap_or(f64::NAN),
+            r["torch"]["backward_ms"].as_f64().unwrap_or(f64::NAN),
+            r["torch"]["optimizer_ms"].as_f64().unwrap_or(f64::NAN),
+            r["ratio"].as_f64().unwrap_or(f64::NAN),
+        );
+    }
+    for r in &inference_rows {
+        eprintln!(
+            "inference {:>4} environments: ours {:.2} ms, torch {:.2} ms; ratio {:.2}",
+            r["environments"],
+            r["ours"]["ms"].as_f64().unwrap_or(f64::NAN),
+            r["torch"]["ms"].as_f64().unwrap_or(f64::NAN),
+            r["ratio"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
+    let parameters = CoinModel::build(&cfg, &obs, &acts, Source::Fresh, &Learning::none(), &Device::Cpu)?.parameter_count();
+    let mut result = json!({"preset": args.preset.to_string(), "parameters": parameters, "rounds": args.rounds, "batches": rows, "inference": inference_rows});
+    if let Some(first) = theirs.first() {
+        result["torch_version"] = first["torch_version"].clone();
+    }
+    if let Some(e) = torch_error {
+        result["torch_error"] = json!(e);
+    }
+    let text = serde_json::to_string_pretty(&result)?;
+    println!("{text}");
+    if let Some(p) = args.json {
+        std::fs::write(&p, &text)?;
+    }
+    Ok(())
+}
+
+/// One round of our side: a fresh model and optimizer per batch size trained on its batches
+/// (two warm-up steps, then medians), and the greedy forward at each environment count.
+fn measure(
+    cfg: &coin_modules::config::RunConfig,
+    obs: &BTreeSet<ObservationSpace>,
+    acts: &BTreeSet<ActionSpace>,
+    training: &[(usize, Vec<Batch>, f64)],
+    inference: &[(usize, Batch)],
+) -> anyhow::Result<Value> {
+    let mut rows = Vec::new();
+    for (bs, batches, encode_ms) in training {
+        let model = CoinModel::build(cfg, obs, acts, Source::Fresh, &Learning::default(), &Device::Cpu)?;
+        let mut opt = AdamW::new(model.trainable(), cfg.train.weight_decay)?;
         let (mut fwd, mut bwd, mut upd) = (vec![], vec![], vec![]);
         for (k, b) in batches.iter().enumerate() {
             let t0 = Instant::now();
@@ -183,75 +314,26 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             parts(&model, &batches[2])?;
         }
         let (f, b, u) = (median(fwd), median(bwd), median(upd));
-        let sps = bs as f64 / ((f + b + u) / 1e3);
-        eprintln!("batch {bs:>4}: forward {f:8.1} ms, backward {b:8.1} ms, optimizer {u:6.1} ms, {sps:8.1} samples/s (encoding {encode_ms:.1} ms/batch)");
-        rows.push(json!({"batch": bs, "ours": {"samples_per_sec": sps, "forward_ms": f, "backward_ms": b, "optimizer_ms": u, "encode_ms": encode_ms}}));
+        let sps = *bs as f64 / ((f + b + u) / 1e3);
+        eprintln!("  ours batch {bs:>4}: forward {f:8.1} ms, backward {b:8.1} ms, optimizer {u:6.1} ms, {sps:8.1} samples/s");
+        rows.push(json!({"batch": bs, "samples_per_sec": sps, "forward_ms": f, "backward_ms": b, "optimizer_ms": u, "encode_ms": encode_ms}));
     }
-
-    // Inference: the whole agent's greedy forward (perception, controller, heads), no gradients.
-    let frozen = CoinModel::build(&cfg, &obs, &acts, Source::Fresh, &Learning::none(), &Device::Cpu)?;
-    let mut inference = Vec::new();
-    for &envs in &INFERENCE_ENVS {
-        let items: Vec<_> = (0..envs).map(|i| set.item(order[i % order.len()])).collect();
-        let b = encoder.encode(&items)?;
-        export(&b, &tmp.path().join(format!("inf{envs}.safetensors")))?;
-        // Seven runs, the first two warm-up, as the PyTorch side does.
+    // The whole agent's greedy forward (perception, controller, heads), no gradients; seven
+    // runs, the first two warm-up, as the PyTorch side does.
+    let frozen = CoinModel::build(cfg, obs, acts, Source::Fresh, &Learning::none(), &Device::Cpu)?;
+    let mut inf = Vec::new();
+    for (envs, b) in inference {
         let mut times = vec![];
         for k in 0..7 {
             let t = Instant::now();
-            let _ = frozen.act(&b)?;
+            let _ = frozen.act(b)?;
             if k >= 2 {
                 times.push(ms(t));
             }
         }
-        let m = median(times);
-        eprintln!("inference {envs:>4} environments: {m:8.2} ms ({:.0} steps/s)", envs as f64 / (m / 1e3));
-        inference.push(json!({"environments": envs, "ours": {"ms": m, "steps_per_sec": envs as f64 / (m / 1e3)}}));
+        inf.push(json!({"environments": envs, "ms": median(times)}));
     }
-
-    let config = serde_json::to_value(&cfg)?;
-    let mut result = json!({"preset": args.preset.to_string(), "parameters": frozen.parameter_count(), "batches": rows, "inference": inference});
-    if !args.no_peer {
-        match peer(tmp.path(), &config, &args.batches, args.steps) {
-            Ok(p) => {
-                for row in result["batches"].as_array_mut().expect("array") {
-                    let bs = row["batch"].as_u64().unwrap_or(0);
-                    if let Some(t) = p["batches"].as_array().and_then(|a| a.iter().find(|x| x["batch"].as_u64() == Some(bs))) {
-                        let ratio = row["ours"]["samples_per_sec"].as_f64().unwrap_or(0.0) / t["samples_per_sec"].as_f64().unwrap_or(f64::NAN);
-                        eprintln!(
-                            "batch {bs:>4}: torch forward {:.1} ms, backward {:.1} ms, optimizer {:.1} ms, {:.1} samples/s; ratio {ratio:.2}",
-                            t["forward_ms"].as_f64().unwrap_or(0.0),
-                            t["backward_ms"].as_f64().unwrap_or(0.0),
-                            t["optimizer_ms"].as_f64().unwrap_or(0.0),
-                            t["samples_per_sec"].as_f64().unwrap_or(0.0)
-                        );
-                        row["torch"] = t.clone();
-                        row["ratio"] = json!(ratio);
-                    }
-                }
-                for row in result["inference"].as_array_mut().expect("array") {
-                    let envs = row["environments"].as_u64().unwrap_or(0);
-                    if let Some(t) = p["inference"].as_array().and_then(|a| a.iter().find(|x| x["environments"].as_u64() == Some(envs))) {
-                        let ratio = t["ms"].as_f64().unwrap_or(f64::NAN) / row["ours"]["ms"].as_f64().unwrap_or(f64::NAN);
-                        eprintln!("inference {envs:>4} environments: torch {:.2} ms; ratio {ratio:.2}", t["ms"].as_f64().unwrap_or(0.0));
-                        row["torch"] = t.clone();
-                        row["ratio"] = json!(ratio);
-                    }
-                }
-                result["torch_version"] = p["torch_version"].clone();
-            }
-            Err(e) => {
-                eprintln!("PyTorch skipped: {e:#}");
-                result["torch_error"] = json!(format!("{e:#}"));
-            }
-        }
-    }
-    let text = serde_json::to_string_pretty(&result)?;
-    println!("{text}");
-    if let Some(p) = args.json {
-        std::fs::write(&p, &text)?;
-    }
-    Ok(())
+    Ok(json!({"batches": rows, "inference": inf}))
 }
 
 /// Forward milliseconds of each part on one batch (for finding the slow one).

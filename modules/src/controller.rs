@@ -13,6 +13,7 @@ use candle_nn::{Init, VarBuilder};
 
 use crate::config::Gpt2Config;
 use crate::error::{ModelError, Result};
+use crate::fused::Gpt2Block;
 use crate::nn::{Dense, LayerNorm};
 
 #[derive(Debug, Clone)]
@@ -50,6 +51,29 @@ impl Block {
     }
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        if x.device().is_cpu() {
+            let params = [
+                &self.ln_1.weight,
+                &self.ln_1.bias,
+                &self.attn.c_attn.weight,
+                &self.attn.c_attn.bias,
+                &self.attn.c_proj.weight,
+                &self.attn.c_proj.bias,
+                &self.ln_2.weight,
+                &self.ln_2.bias,
+                &self.c_fc.weight,
+                &self.c_fc.bias,
+                &self.mlp_proj.weight,
+                &self.mlp_proj.bias,
+            ];
+            let shape = Gpt2Block { d: self.ln_1.weight.dim(0)?, inner: self.c_fc.weight.dim(1)?, heads: self.attn.heads, eps: self.ln_1.eps as f32 };
+            return crate::fused::gpt2_block(x, &params, shape);
+        }
+        self.forward_composed(x)
+    }
+
+    /// The same block from the single operations (other devices, and the check of the fused one).
+    fn forward_composed(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let a = self.attention(&self.ln_1.forward(x)?)?;
         let x = (x + a)?;
         let m = self.mlp_proj.forward(&crate::fused::gelu(&self.c_fc.forward(&self.ln_2.forward(&x)?)?)?)?;

@@ -8,6 +8,10 @@
 //! AVX2 + FMA when the CPU has them. On other devices (CUDA) each function falls back to
 //! candle's operations.
 
+mod block;
+
+pub use block::{Gpt2Block, gpt2_block};
+
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 fn slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
@@ -67,16 +71,27 @@ fn gelu_grad_rows(x: &[f32], g: &[f32], dx: &mut [f32]) {
     }
 }
 
+/// GELU of every element, on the worker pool.
+fn gelu_fwd(x: &[f32]) -> Vec<f32> {
+    let mut y = vec![0f32; x.len()];
+    par_chunks(&mut y, 16_384, |k, y| wide(#[inline(always)] || gelu_rows(&x[k * 16_384..], y)));
+    y
+}
+
+/// The gradient at `x` of GELU, given the gradient `g` at its output.
+fn gelu_bwd(x: &[f32], g: &[f32]) -> Vec<f32> {
+    let mut dx = vec![0f32; x.len()];
+    par_chunks(&mut dx, 16_384, |k, dx| wide(#[inline(always)] || gelu_grad_rows(&x[k * 16_384..], &g[k * 16_384..], dx)));
+    dx
+}
+
 impl CustomOp1 for Gelu {
     fn name(&self) -> &'static str {
         "fused-gelu"
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = slice(s, l, self.name())?;
-        let mut y = vec![0f32; x.len()];
-        par_chunks(&mut y, 16_384, |k, y| wide(#[inline(always)] || gelu_rows(&x[k * 16_384..], y)));
-        Ok((CpuStorage::F32(y), l.shape().clone()))
+        Ok((CpuStorage::F32(gelu_fwd(slice(s, l, self.name())?)), l.shape().clone()))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -90,11 +105,7 @@ impl CustomOp2 for GeluGrad {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = slice(s1, l1, self.name())?;
-        let g = slice(s2, l2, self.name())?;
-        let mut dx = vec![0f32; x.len()];
-        par_chunks(&mut dx, 16_384, |k, dx| wide(#[inline(always)] || gelu_grad_rows(&x[k * 16_384..], &g[k * 16_384..], dx)));
-        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+        Ok((CpuStorage::F32(gelu_bwd(slice(s1, l1, self.name())?, slice(s2, l2, self.name())?)), l1.shape().clone()))
     }
 }
 
@@ -162,20 +173,45 @@ fn layer_norm_grad_rows(x: &[f32], w: &[f32], g: &[f32], eps: f32, dx: &mut [f32
     }
 }
 
+/// Layer norm of every `w.len()`-wide row of `x`, on the worker pool.
+fn layer_norm_fwd(x: &[f32], w: &[f32], b: &[f32], eps: f32) -> Vec<f32> {
+    let mut y = vec![0f32; x.len()];
+    let rows = chunk_rows(w.len()) * w.len();
+    par_chunks(&mut y, rows, |k, y| wide(#[inline(always)] || layer_norm_rows(&x[k * rows..], w, b, eps, y)));
+    y
+}
+
+/// The layer norm's gradients given `g` at its output: `dx` into `dx`, and `dw` then `db`
+/// into `sums` (`2 · w.len()`).
+fn layer_norm_bwd(x: &[f32], w: &[f32], g: &[f32], eps: f32, dx: &mut [f32], sums: &mut [f32]) {
+    let d = w.len();
+    let rows = chunk_rows(d) * d;
+    // Per chunk of rows: dx, and partial sums of dw and db, added up at the end.
+    let chunks = x.len().div_ceil(rows);
+    let mut partial = vec![0f32; chunks * 2 * d];
+    let (dx_out, part_out) = (Shared(dx.as_mut_ptr()), Shared(partial.as_mut_ptr()));
+    par_items(chunks, |k| {
+        let (start, (dxp, pp)) = (k * rows, (dx_out, part_out));
+        let len = rows.min(x.len() - start);
+        // SAFETY: chunk k alone writes dx[start..start + len] and its own partial sums.
+        let (dx, acc) = unsafe { (std::slice::from_raw_parts_mut(dxp.0.add(start), len), std::slice::from_raw_parts_mut(pp.0.add(k * 2 * d), 2 * d)) };
+        wide(#[inline(always)] || layer_norm_grad_rows(&x[start..start + len], w, &g[start..start + len], eps, dx, acc));
+    });
+    sums.fill(0.0);
+    for p in partial.chunks_exact(2 * d) {
+        for (s, v) in sums.iter_mut().zip(p) {
+            *s += v;
+        }
+    }
+}
+
 impl CustomOp3 for LayerNormOp {
     fn name(&self) -> &'static str {
         "fused-layer-norm"
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = slice(s1, l1, self.name())?;
-        let w = slice(s2, l2, self.name())?;
-        let b = slice(s3, l3, self.name())?;
-        let d = w.len();
-        let mut y = vec![0f32; x.len()];
-        let rows = chunk_rows(d) * d;
-        let eps = self.eps;
-        par_chunks(&mut y, rows, |k, y| wide(#[inline(always)] || layer_norm_rows(&x[k * rows..], w, b, eps, y)));
+        let y = layer_norm_fwd(slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, slice(s3, l3, self.name())?, self.eps);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -199,29 +235,11 @@ impl CustomOp3 for LayerNormGrad {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = slice(s1, l1, self.name())?;
         let w = slice(s2, l2, self.name())?;
-        let g = slice(s3, l3, self.name())?;
         let d = w.len();
-        let n = x.len() / d;
         let mut out = vec![0f32; x.len() + 2 * d];
         let (dx, sums) = out.split_at_mut(x.len());
-        let rows = chunk_rows(d) * d;
-        // Per chunk of rows: dx, and partial sums of dw and db, added up at the end.
-        let chunks = x.len().div_ceil(rows);
-        let mut partial = vec![0f32; chunks * 2 * d];
-        let (dx_out, part_out) = (Shared(dx.as_mut_ptr()), Shared(partial.as_mut_ptr()));
-        let eps = self.eps;
-        par_items(chunks, |k| {
-            let (start, (dxp, pp)) = (k * rows, (dx_out, part_out));
-            let len = rows.min(x.len() - start);
-            // SAFETY: chunk k alone writes dx[start..start + len] and its own partial sums.
-            let (dx, acc) = unsafe { (std::slice::from_raw_parts_mut(dxp.0.add(start), len), std::slice::from_raw_parts_mut(pp.0.add(k * 2 * d), 2 * d)) };
-            wide(#[inline(always)] || layer_norm_grad_rows(&x[start..start + len], w, &g[start..start + len], eps, dx, acc));
-        });
-        for p in partial.chunks_exact(2 * d) {
-            for (s, v) in sums.iter_mut().zip(p) {
-                *s += v;
-            }
-        }
+        layer_norm_bwd(x, w, slice(s3, l3, self.name())?, self.eps, dx, sums);
+        let n = x.len() / d;
         Ok((CpuStorage::F32(out), Shape::from((n + 2, d))))
     }
 }
@@ -244,6 +262,51 @@ pub fn layer_norm_composed(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Resu
 
 struct Linear;
 
+/// `dst [m, n] = a [m, k] · b [k, n]` on the worker threads.
+fn matmul_into(dst: &mut [f32], (m, n, k): (usize, usize, usize), a: Mat, b: Mat) {
+    debug_assert_eq!(dst.len(), m * n);
+    let threads = candle_core::utils::get_num_threads();
+    let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // SAFETY: the callers' views address whole matrices of these sizes.
+    unsafe {
+        gemm::gemm(m, n, k, dst.as_mut_ptr(), 1, n as isize, false, a.0, a.2 as isize, a.1 as isize, b.0, b.2 as isize, b.1 as isize, 0.0f32, 1.0f32, false, false, false, parallelism);
+    }
+}
+
+/// A row-major `[rows, cols]` matrix.
+fn rows_of(x: &[f32], cols: usize) -> Mat {
+    Mat(x.as_ptr(), cols, 1)
+}
+
+/// `x W + b` for row-major `x [m, k]`, `w [k, n]`: the bias rows, then `y += x W`.
+fn linear_fwd(x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
+    let n = b.len();
+    let k = w.len() / n;
+    let m = x.len() / k;
+    let mut y = Vec::with_capacity(m * n);
+    for _ in 0..m {
+        y.extend_from_slice(b);
+    }
+    let threads = candle_core::utils::get_num_threads();
+    let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // SAFETY: row-major y [m, n], x [m, k] and w [k, n], with the strides given.
+    unsafe {
+        gemm::gemm(m, n, k, y.as_mut_ptr(), 1, n as isize, true, x.as_ptr(), 1, k as isize, w.as_ptr(), 1, n as isize, 1.0f32, 1.0f32, false, false, false, parallelism);
+    }
+    y
+}
+
+/// The linear layer's gradients given `g [m, n]` at its output: `dx [m, k]` into `dx`, `dw
+/// [k, n]` into `dw` and `db [n]` into `db`.
+fn linear_bwd(x: &[f32], w: &[f32], g: &[f32], dx: &mut [f32], dw: &mut [f32], db: &mut [f32]) {
+    let n = db.len();
+    let k = w.len() / n;
+    let m = x.len() / k;
+    matmul_into(dx, (m, k, n), rows_of(g, n), rows_of(w, n).t());
+    matmul_into(dw, (k, n, m), rows_of(x, k).t(), rows_of(g, n));
+    db.copy_from_slice(&column_sums(g, n));
+}
+
 impl CustomOp3 for Linear {
     fn name(&self) -> &'static str {
         "fused-linear"
@@ -259,18 +322,7 @@ impl CustomOp3 for Linear {
         if input != k || b.len() != n {
             return Err(candle_core::Error::Msg(format!("linear: input {:?}, weight {:?}, bias {:?} do not fit", l1.dims(), l2.dims(), l3.dims())));
         }
-        let m = x.len() / k;
-        // The bias rows first, then y += x W in one matrix product.
-        let mut y = Vec::with_capacity(m * n);
-        for _ in 0..m {
-            y.extend_from_slice(b);
-        }
-        let threads = candle_core::utils::get_num_threads();
-        let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-        // SAFETY: row-major y [m, n], x [m, k] and w [k, n], with the strides given.
-        unsafe {
-            gemm::gemm(m, n, k, y.as_mut_ptr(), 1, n as isize, true, x.as_ptr(), 1, k as isize, w.as_ptr(), 1, n as isize, 1.0f32, 1.0f32, false, false, false, parallelism);
-        }
+        let y = linear_fwd(x, w, b);
         let mut dims = l1.dims().to_vec();
         *dims.last_mut().expect("checked above") = n;
         Ok((CpuStorage::F32(y), Shape::from(dims)))
@@ -308,6 +360,23 @@ pub fn linear_composed(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
 
 struct ColumnSums;
 
+/// Sums of the `d`-wide rows of `g`.
+fn column_sums(g: &[f32], d: usize) -> Vec<f32> {
+    let mut out = vec![0f32; d];
+    for g in g.chunks(chunk_rows(d) * d) {
+        let mut acc = vec![0f32; d];
+        for row in g.chunks_exact(d) {
+            for (a, v) in acc.iter_mut().zip(row) {
+                *a += v;
+            }
+        }
+        for (o, v) in out.iter_mut().zip(acc) {
+            *o += v;
+        }
+    }
+    out
+}
+
 /// Sums over every dimension but the last.
 impl CustomOp1 for ColumnSums {
     fn name(&self) -> &'static str {
@@ -315,26 +384,8 @@ impl CustomOp1 for ColumnSums {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = slice(s, l, self.name())?;
         let d = *l.dims().last().unwrap_or(&1);
-        let partial: Vec<Vec<f32>> = g
-            .chunks(chunk_rows(d) * d)
-            .map(|g| {
-                let mut acc = vec![0f32; d];
-                for row in g.chunks_exact(d) {
-                    for (a, v) in acc.iter_mut().zip(row) {
-                        *a += v;
-                    }
-                }
-                acc
-            })
-            .collect();
-        let mut out = vec![0f32; d];
-        for p in partial {
-            for (o, v) in out.iter_mut().zip(p) {
-                *o += v;
-            }
-        }
+        let out = column_sums(slice(s, l, self.name())?, d);
         Ok((CpuStorage::F32(out), Shape::from(d)))
     }
 }
@@ -546,18 +597,30 @@ fn attention_grad_item(qkv: &[f32], dy: &[f32], dqkv: Shared, item: usize, heads
     }
 }
 
+/// Causal attention of packed `qkv [B, T, 3d]` to `[B, T, d]`, one (row, head) per item.
+fn attention_fwd(qkv: &[f32], (b, t, d): (usize, usize, usize), heads: usize) -> Vec<f32> {
+    let mut y = vec![0f32; b * t * d];
+    let out = Shared(y.as_mut_ptr());
+    par_items(b * heads, |item| wide(#[inline(always)] || attention_item(qkv, out, item, heads, (t, d, d / heads))));
+    y
+}
+
+/// The gradient at `qkv` of [`attention_fwd`], given `dy` at its output.
+fn attention_bwd(qkv: &[f32], dy: &[f32], (b, t, d): (usize, usize, usize), heads: usize) -> Vec<f32> {
+    let mut dqkv = vec![0f32; qkv.len()];
+    let out = Shared(dqkv.as_mut_ptr());
+    par_items(b * heads, |item| wide(#[inline(always)] || attention_grad_item(qkv, dy, out, item, heads, (t, d, d / heads))));
+    dqkv
+}
+
 impl CustomOp1 for CausalAttention {
     fn name(&self) -> &'static str {
         "fused-causal-attention"
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let qkv = slice(s, l, self.name())?;
-        let (b, t, d, dh) = attention_dims(l, self.heads)?;
-        let mut y = vec![0f32; b * t * d];
-        let out = Shared(y.as_mut_ptr());
-        par_items(b * self.heads, |item| wide(#[inline(always)] || attention_item(qkv, out, item, self.heads, (t, d, dh))));
-        Ok((CpuStorage::F32(y), Shape::from((b, t, d))))
+        let (b, t, d, _) = attention_dims(l, self.heads)?;
+        Ok((CpuStorage::F32(attention_fwd(slice(s, l, self.name())?, (b, t, d), self.heads)), Shape::from((b, t, d))))
     }
 
     fn bwd(&self, qkv: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -571,13 +634,8 @@ impl CustomOp2 for CausalAttentionGrad {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let qkv = slice(s1, l1, self.name())?;
-        let dy = slice(s2, l2, self.name())?;
-        let (b, t, d, dh) = attention_dims(l1, self.heads)?;
-        let mut dqkv = vec![0f32; qkv.len()];
-        let out = Shared(dqkv.as_mut_ptr());
-        par_items(b * self.heads, |item| wide(#[inline(always)] || attention_grad_item(qkv, dy, out, item, self.heads, (t, d, dh))));
-        Ok((CpuStorage::F32(dqkv), l1.shape().clone()))
+        let (b, t, d, _) = attention_dims(l1, self.heads)?;
+        Ok((CpuStorage::F32(attention_bwd(slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, (b, t, d), self.heads)), l1.shape().clone()))
     }
 }
 

@@ -1,0 +1,242 @@
+//! A whole GPT-2 block as one operation with its own backward:
+//! `x₁ = x + attn(ln₁(x))`, `z = x₁ + mlp(ln₂(x₁))`. Inside it the kernels of the single fused
+//! operations run on plain buffers, and the backward adds every gradient into its own buffer
+//! in place; candle sees one node per block instead of a dozen, each of which would cost a
+//! zeroed gradient tensor and an addition in its backward.
+//!
+//! The parameters enter packed (flattened and concatenated in [`Gpt2Block::PARAMS`] order), so
+//! candle's own backward of that concatenation hands each parameter its gradient.
+
+use std::sync::Mutex;
+
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+
+use super::{attention_bwd, attention_fwd, gelu_bwd, gelu_fwd, layer_norm_bwd, layer_norm_fwd, linear_bwd, linear_fwd, slice};
+
+/// The sizes of a block.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gpt2Block {
+    pub d: usize,
+    pub inner: usize,
+    pub heads: usize,
+    pub eps: f32,
+}
+
+/// What the forward keeps for the backward (rows `R = B · T`).
+struct Saved {
+    ln1: Vec<f32>,
+    qkv: Vec<f32>,
+    y: Vec<f32>,
+    x1: Vec<f32>,
+    ln2: Vec<f32>,
+    u: Vec<f32>,
+    h: Vec<f32>,
+}
+
+impl Gpt2Block {
+    /// Hugging Face's parameter names within `h.N`, in packing order.
+    pub const PARAMS: [&'static str; 12] = [
+        "ln_1.weight",
+        "ln_1.bias",
+        "attn.c_attn.weight",
+        "attn.c_attn.bias",
+        "attn.c_proj.weight",
+        "attn.c_proj.bias",
+        "ln_2.weight",
+        "ln_2.bias",
+        "mlp.c_fc.weight",
+        "mlp.c_fc.bias",
+        "mlp.c_proj.weight",
+        "mlp.c_proj.bias",
+    ];
+
+    /// Element counts of the parameters, in [`Self::PARAMS`] order.
+    fn sizes(&self) -> [usize; 12] {
+        let (d, i) = (self.d, self.inner);
+        [d, d, d * 3 * d, 3 * d, d * d, d, d, d, d * i, i, i * d, d]
+    }
+
+    /// The parameters' slices of a packed buffer.
+    fn split<'a>(&self, packed: &'a [f32]) -> Result<[&'a [f32]; 12]> {
+        let sizes = self.sizes();
+        let total: usize = sizes.iter().sum();
+        if packed.len() != total {
+            return Err(candle_core::Error::Msg(format!("a GPT-2 block of d {} and inner {} takes {total} packed parameters, got {}", self.d, self.inner, packed.len())));
+        }
+        let mut at = 0;
+        Ok(sizes.map(|n| {
+            at += n;
+            &packed[at - n..at]
+        }))
+    }
+
+    /// The forward on `x` `[B, T, d]` (flat), returning the output and what the backward needs.
+    fn run(&self, x: &[f32], p: &[&[f32]; 12], (b, t): (usize, usize)) -> (Vec<f32>, Saved) {
+        let ln1 = layer_norm_fwd(x, p[0], p[1], self.eps);
+        let qkv = linear_fwd(&ln1, p[2], p[3]);
+        let y = attention_fwd(&qkv, (b, t, self.d), self.heads);
+        let mut x1 = linear_fwd(&y, p[4], p[5]);
+        x1.iter_mut().zip(x).for_each(|(a, b)| *a += b);
+        let ln2 = layer_norm_fwd(&x1, p[6], p[7], self.eps);
+        let u = linear_fwd(&ln2, p[8], p[9]);
+        let h = gelu_fwd(&u);
+        let mut z = linear_fwd(&h, p[10], p[11]);
+        z.iter_mut().zip(&x1).for_each(|(a, b)| *a += b);
+        (z, Saved { ln1, qkv, y, x1, ln2, u, h })
+    }
+}
+
+/// The operation: a block and, once the forward has run, what it saved.
+struct BlockOp {
+    block: Gpt2Block,
+    saved: Mutex<Option<Saved>>,
+    keep: bool,
+}
+
+/// The backward: `dx` then the packed parameter gradients, one flat buffer.
+struct BlockGrad<'a> {
+    op: &'a BlockOp,
+}
+
+fn dims_of(l: &Layout, d: usize) -> Result<(usize, usize)> {
+    match l.dims() {
+        &[b, t, w] if w == d => Ok((b, t)),
+        other => Err(candle_core::Error::Msg(format!("a GPT-2 block of width {d} takes [B, T, {d}], got {other:?}"))),
+    }
+}
+
+impl CustomOp2 for BlockOp {
+    fn name(&self) -> &'static str {
+        "fused-gpt2-block"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s1, l1, self.name())?;
+        let p = self.block.split(slice(s2, l2, self.name())?)?;
+        let (b, t) = dims_of(l1, self.block.d)?;
+        let (z, saved) = self.block.run(x, &p, (b, t));
+        if self.keep {
+            *self.saved.lock().expect("not poisoned") = Some(saved);
+        }
+        Ok((CpuStorage::F32(z), l1.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, packed: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let all = x.apply_op3_no_bwd(packed, &grad.contiguous()?, &BlockGrad { op: self })?;
+        let n = x.elem_count();
+        Ok((Some(all.narrow(0, 0, n)?.reshape(x.shape())?), Some(all.narrow(0, n, packed.elem_count())?)))
+    }
+}
+
+impl candle_core::CustomOp3 for BlockGrad<'_> {
+    fn name(&self) -> &'static str {
+        "fused-gpt2-block-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let blk = self.op.block;
+        let x = slice(s1, l1, self.name())?;
+        let p = blk.split(slice(s2, l2, self.name())?)?;
+        let dz = slice(s3, l3, self.name())?;
+        let (b, t) = dims_of(l1, blk.d)?;
+        // The forward's buffers, or the forward again when it did not keep them.
+        let s = match self.op.saved.lock().expect("not poisoned").take() {
+            Some(s) => s,
+            None => blk.run(x, &p, (b, t)).1,
+        };
+        let sizes = blk.sizes();
+        let mut out = vec![0f32; x.len() + sizes.iter().sum::<usize>()];
+        let (dx, rest) = out.split_at_mut(x.len());
+        let mut grads: Vec<&mut [f32]> = Vec::with_capacity(12);
+        let mut rest = rest;
+        for n in sizes {
+            let (g, r) = rest.split_at_mut(n);
+            grads.push(g);
+            rest = r;
+        }
+        let [g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11]: [&mut [f32]; 12] = grads.try_into().expect("twelve");
+        let rows = x.len() / blk.d;
+        // z = x₁ + h W₁₀ + b₁₁.
+        let mut dh = vec![0f32; rows * blk.inner];
+        linear_bwd(&s.h, p[10], dz, &mut dh, g10, g11);
+        let du = gelu_bwd(&s.u, &dh);
+        let mut dln2 = vec![0f32; rows * blk.d];
+        linear_bwd(&s.ln2, p[8], &du, &mut dln2, g8, g9);
+        let mut dx1 = vec![0f32; rows * blk.d];
+        let mut sums = vec![0f32; 2 * blk.d];
+        layer_norm_bwd(&s.x1, p[6], &dln2, blk.eps, &mut dx1, &mut sums);
+        g6.copy_from_slice(&sums[..blk.d]);
+        g7.copy_from_slice(&sums[blk.d..]);
+        dx1.iter_mut().zip(dz).for_each(|(a, b)| *a += b);
+        // x₁ = x + y W₄ + b₅, y = attention(qkv), qkv = ln₁(x) W₂ + b₃.
+        let mut dy = vec![0f32; rows * blk.d];
+        linear_bwd(&s.y, p[4], &dx1, &mut dy, g4, g5);
+        let dqkv = attention_bwd(&s.qkv, &dy, (b, t, blk.d), blk.heads);
+        let mut dln1 = vec![0f32; rows * blk.d];
+        linear_bwd(&s.ln1, p[2], &dqkv, &mut dln1, g2, g3);
+        layer_norm_bwd(x, p[0], &dln1, blk.eps, dx, &mut sums);
+        g0.copy_from_slice(&sums[..blk.d]);
+        g1.copy_from_slice(&sums[blk.d..]);
+        dx.iter_mut().zip(&dx1).for_each(|(a, b)| *a += b);
+        let len = out.len();
+        Ok((CpuStorage::F32(out), Shape::from(len)))
+    }
+}
+
+/// The block on `x` `[B, T, d]` with `params` in [`Gpt2Block::PARAMS`] order. CPU only: the
+/// controller composes candle's operations on other devices.
+pub fn gpt2_block(x: &Tensor, params: &[&Tensor; 12], block: Gpt2Block) -> Result<Tensor> {
+    let flat = params.iter().map(|p| p.flatten_all()).collect::<Result<Vec<_>>>()?;
+    let packed = Tensor::cat(&flat, 0)?;
+    // Keep the activations only when a backward may follow.
+    let keep = x.track_op() || packed.track_op();
+    x.contiguous()?.apply_op2(&packed, BlockOp { block, saved: Mutex::new(None), keep })
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Tensor, Var};
+
+    use super::*;
+    use crate::fused::{causal_attention, gelu, layer_norm, linear};
+
+    fn var(shape: &[usize], scale: f32, seed: usize) -> Var {
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|i| scale * ((i * 7 + seed * 13) as f32 * 0.618).sin()).collect();
+        Var::from_tensor(&Tensor::from_vec(v, shape, &Device::Cpu).unwrap()).unwrap()
+    }
+
+    fn rel(a: &Tensor, b: &Tensor) -> f32 {
+        let (a, b) = (a.flatten_all().unwrap().to_vec1::<f32>().unwrap(), b.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        let num: f32 = a.iter().zip(&b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt();
+        num / b.iter().map(|y| y * y).sum::<f32>().sqrt().max(1e-12)
+    }
+
+    #[test]
+    fn the_block_matches_its_single_operations_and_their_gradients() {
+        // Widths that are no multiples of the vector lanes.
+        let block = Gpt2Block { d: 24, inner: 40, heads: 3, eps: 1e-5 };
+        let (d, i) = (block.d, block.inner);
+        let shapes: [Vec<usize>; 12] = [vec![d], vec![d], vec![d, 3 * d], vec![3 * d], vec![d, d], vec![d], vec![d], vec![d], vec![d, i], vec![i], vec![i, d], vec![d]];
+        let params: Vec<Var> = shapes.iter().enumerate().map(|(k, s)| var(s, if s.len() == 1 && k % 2 == 0 && k != 4 { 1.0 } else { 0.3 }, k + 1)).collect();
+        let p: Vec<&Tensor> = params.iter().map(|v| v.as_tensor()).collect();
+        let x = var(&[2, 7, d], 1.0, 20);
+        let z = gpt2_block(x.as_tensor(), &p.clone().try_into().unwrap(), block).unwrap();
+        let xt = x.as_tensor();
+        let a = linear(&causal_attention(&linear(&layer_norm(xt, p[0], p[1], 1e-5).unwrap(), p[2], p[3]).unwrap(), 3).unwrap(), p[4], p[5]).unwrap();
+        let x1 = (xt + a).unwrap();
+        let m = linear(&gelu(&linear(&layer_norm(&x1, p[6], p[7], 1e-5).unwrap(), p[8], p[9]).unwrap()).unwrap(), p[10], p[11]).unwrap();
+        let reference = (x1 + m).unwrap();
+        assert!(rel(&z, &reference) < 1e-6, "output: {}", rel(&z, &reference));
+        let g: Vec<f32> = (0..z.elem_count()).map(|k| (k as f32 * 0.37).cos()).collect();
+        let g = Tensor::from_vec(g, z.shape(), &Device::Cpu).unwrap();
+        let ours = (z * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        let theirs = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        let e = rel(ours.get(xt).unwrap(), theirs.get(xt).unwrap());
+        assert!(e < 1e-5, "dx: {e}");
+        for (name, v) in Gpt2Block::PARAMS.iter().zip(&params) {
+            let e = rel(ours.get(v.as_tensor()).unwrap(), theirs.get(v.as_tensor()).unwrap());
+            assert!(e < 1e-5, "d {name}: {e}");
+        }
+    }
+}
