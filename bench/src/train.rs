@@ -336,21 +336,31 @@ fn measure(
     Ok(json!({"batches": rows, "inference": inf}))
 }
 
-/// Forward milliseconds of each part on one batch (for finding the slow one).
+/// Forward and forward + backward milliseconds of each part on one batch, medians of five
+/// (for finding the slow one; `COIN_BENCH_PARTS=1`).
 pub fn parts(model: &CoinModel, batch: &Batch) -> anyhow::Result<()> {
     let dev = Device::Cpu;
+    let time = |f: &dyn Fn() -> anyhow::Result<()>| -> anyhow::Result<f64> {
+        let mut v = vec![];
+        for _ in 0..5 {
+            let t = Instant::now();
+            f()?;
+            v.push(ms(t));
+        }
+        Ok(median(v))
+    };
     let mut outs = vec![];
     for (space, input) in &batch.groups {
-        let t = Instant::now();
-        let y = model.perception[space].forward(input, &dev)?;
-        let _ = y.sum_all()?.to_scalar::<f32>()?;
-        eprintln!("  {space:<10} {:>4} rows {:8.2} ms", input.len(), ms(t));
-        outs.push(y);
+        let m = &model.perception[space];
+        let fwd = time(&|| Ok(m.forward(input, &dev)?.sum_all()?.to_scalar::<f32>().map(|_| ())?))?;
+        let both = time(&|| Ok(m.forward(input, &dev)?.sum_all()?.backward().map(|_| ())?))?;
+        eprintln!("  {space:<10} {:>4} rows: forward {fwd:6.2} ms, forward + backward {both:6.2} ms", input.len());
+        outs.push(m.forward(input, &dev)?.detach());
     }
-    let obs = Tensor::cat(&outs, 0)?;
-    let t = Instant::now();
-    let e = model.controller.forward(&obs, &batch.prompts)?;
-    let _ = e.sum_all()?.to_scalar::<f32>()?;
-    eprintln!("  controller {:>4} rows {:8.2} ms (prompt width {})", batch.rows(), ms(t), batch.prompts.width);
+    let obs = candle_core::Var::from_tensor(&Tensor::cat(&outs, 0)?)?;
+    let c = &model.controller;
+    let fwd = time(&|| Ok(c.forward(obs.as_tensor(), &batch.prompts)?.sum_all()?.to_scalar::<f32>().map(|_| ())?))?;
+    let both = time(&|| Ok(c.forward(obs.as_tensor(), &batch.prompts)?.sum_all()?.backward().map(|_| ())?))?;
+    eprintln!("  controller {:>4} rows: forward {fwd:6.2} ms, forward + backward {both:6.2} ms (prompt width {})", batch.rows(), batch.prompts.width);
     Ok(())
 }

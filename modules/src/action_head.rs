@@ -29,7 +29,7 @@ impl ActionHead {
     /// Action embeddings `[n, q, d]` to logits `[n, actions]`.
     pub fn forward(&self, emb: &Tensor) -> Result<Tensor> {
         let x = emb.flatten_from(1)?;
-        let h = self.fc2.forward(&self.fc1.forward(&x)?.relu()?)?.relu()?;
+        let h = self.fc2.forward_relu(&self.fc1.forward_relu(&x)?)?;
         Ok(self.out.forward(&h)?)
     }
 }

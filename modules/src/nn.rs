@@ -36,6 +36,13 @@ impl Module for Dense {
     }
 }
 
+impl Dense {
+    /// `relu(x W + b)` in one fused operation.
+    pub fn forward_relu(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        crate::fused::linear_relu(xs, &self.weight, &self.bias)
+    }
+}
+
 /// Layer normalisation over the last dimension (the fused operation; [`LayerNorm::composed`]
 /// is the same from candle's operations, for checking it).
 #[derive(Debug, Clone)]
@@ -103,22 +110,46 @@ impl Conv {
 
     /// `[n, t, c]` → `[n, t_out, c_out]`, stride 1.
     pub fn forward_1d(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (n, t, c) = x.dims3()?;
-        if !x.device().is_cpu() {
-            return self.candle_conv(&x.reshape((n, 1, t, c))?, (0, 0))?.squeeze(1);
-        }
-        let cols = crate::fused::unfold(&x.reshape((n, 1, t, c))?, 1, self.kernel, 1, (0, 0), self.pad)?;
-        let (_, _, t_out, width) = cols.dims4()?;
-        self.dense.forward(&cols.reshape((n, t_out, width))?)
+        self.run_1d(x, false)
+    }
+
+    /// The same followed by a ReLU (fused into the matrix product).
+    pub fn forward_1d_relu(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.run_1d(x, true)
     }
 
     /// `[n, h, w, c]` → `[n, h_out, w_out, c_out]`.
     pub fn forward_2d(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.run_2d(x, false)
+    }
+
+    /// The same followed by a ReLU (fused into the matrix product).
+    pub fn forward_2d_relu(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.run_2d(x, true)
+    }
+
+    fn dense(&self, cols: &Tensor, relu: bool) -> candle_core::Result<Tensor> {
+        if relu { self.dense.forward_relu(cols) } else { self.dense.forward(cols) }
+    }
+
+    fn run_1d(&self, x: &Tensor, relu: bool) -> candle_core::Result<Tensor> {
+        let (n, t, c) = x.dims3()?;
+        if !x.device().is_cpu() {
+            let y = self.candle_conv(&x.reshape((n, 1, t, c))?, (0, 0))?.squeeze(1)?;
+            return if relu { y.relu() } else { Ok(y) };
+        }
+        let cols = crate::fused::unfold(&x.reshape((n, 1, t, c))?, 1, self.kernel, 1, (0, 0), self.pad)?;
+        let (_, _, t_out, width) = cols.dims4()?;
+        self.dense(&cols.reshape((n, t_out, width))?, relu)
+    }
+
+    fn run_2d(&self, x: &Tensor, relu: bool) -> candle_core::Result<Tensor> {
         let k = self.kernel;
         if !x.device().is_cpu() {
-            return self.candle_conv(x, self.pad);
+            let y = self.candle_conv(x, self.pad)?;
+            return if relu { y.relu() } else { Ok(y) };
         }
-        self.dense.forward(&crate::fused::unfold(x, k, k, self.stride, self.pad, self.pad)?)
+        self.dense(&crate::fused::unfold(x, k, k, self.stride, self.pad, self.pad)?, relu)
     }
 
     /// The same through candle's channels-first convolution (for devices without the fused

@@ -340,6 +340,62 @@ impl CustomOp3 for Linear {
     }
 }
 
+/// [`Linear`] followed by a ReLU, applied in place: one node, and a backward that masks the
+/// gradient in one pass (candle's ReLU backward takes six over fresh tensors).
+struct LinearRelu;
+
+/// `g ∘ (y > 0)`: the gradient through a ReLU whose output is `y`.
+struct ReluMask;
+
+impl CustomOp3 for LinearRelu {
+    fn name(&self) -> &'static str {
+        "fused-linear-relu"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (storage, shape) = Linear.cpu_fwd(s1, l1, s2, l2, s3, l3)?;
+        let CpuStorage::F32(mut y) = storage else { unreachable!("linear gives f32") };
+        par_chunks(&mut y, 16_384, |_, y| {
+            for v in y {
+                *v = v.max(0.0);
+            }
+        });
+        Ok((CpuStorage::F32(y), shape))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = res.apply_op2_no_bwd(&grad.contiguous()?, &ReluMask)?;
+        Linear.bwd(x, w, b, res, &g)
+    }
+}
+
+impl CustomOp2 for ReluMask {
+    fn name(&self) -> &'static str {
+        "fused-relu-mask"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let y = slice(s1, l1, self.name())?;
+        let mut g = slice(s2, l2, self.name())?.to_vec();
+        par_chunks(&mut g, 16_384, |k, g| {
+            for (g, &y) in g.iter_mut().zip(&y[k * 16_384..]) {
+                if y <= 0.0 {
+                    *g = 0.0;
+                }
+            }
+        });
+        Ok((CpuStorage::F32(g), l1.shape().clone()))
+    }
+}
+
+/// `relu(x W + b)`, as [`linear`].
+pub fn linear_relu(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if !x.device().is_cpu() {
+        return linear_composed(x, w, b)?.relu();
+    }
+    x.contiguous()?.apply_op3(w, b, LinearRelu)
+}
+
 /// `x W + b` over the last dimension of `x` (`W` stored `[in, out]`): one graph node where
 /// reshapes, a matrix product and a bias addition would be four, each with its own gradient
 /// buffer to allocate, zero and add into in candle's backward.
@@ -733,6 +789,25 @@ mod tests {
         for (name, v, v64) in [("x", &x, &x64), ("w", &w, &w64), ("b", &b, &b64)] {
             let e = rel(a.get(v.as_tensor()).unwrap(), &to32(r.get(v64.as_tensor()).unwrap()));
             assert!(e < 1e-5, "d{name}: {e}");
+        }
+    }
+
+    #[test]
+    fn linear_relu_matches_the_composed_op_and_its_gradients() {
+        let x = var(&[3, 41, 24], 1.0, 11);
+        let w = var(&[24, 19], 0.3, 12);
+        let b = var(&[19], 0.5, 13);
+        let y = linear_relu(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap();
+        let reference = linear_composed(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap().relu().unwrap();
+        assert!(rel(&y, &reference) < 1e-6, "{}", rel(&y, &reference));
+        let zeros = y.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().filter(|&&v| v == 0.0).count();
+        assert!(zeros > 100 && zeros < y.elem_count() - 100, "the ReLU should cut some, not all: {zeros}");
+        let g = upstream(&y);
+        let a = (y * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        let r = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, v) in [("x", &x), ("w", &w), ("b", &b)] {
+            let e = rel(a.get(v.as_tensor()).unwrap(), r.get(v.as_tensor()).unwrap());
+            assert!(e < 1e-6, "d{name}: {e}");
         }
     }
 

@@ -39,7 +39,7 @@ impl GridEncoder {
             }
         }
         let x = Tensor::from_vec(last, (n, 7, 7, GRID_CHANNELS), dev)?;
-        let y = self.conv2.forward_2d(&self.conv1.forward_2d(&x)?.relu()?)?;
+        let y = self.conv2.forward_2d(&self.conv1.forward_2d_relu(&x)?)?;
         let d = y.dim(3)?;
         let cells = y.reshape((n, 49, d))?;
         let (iv, im) = self.inventory.forward(inv, dev)?;

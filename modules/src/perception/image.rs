@@ -68,7 +68,7 @@ impl ImageEncoder {
                     }
                 }
                 let x = Tensor::from_vec(x, (n, size, size, 3), dev)?;
-                let y = conv3.forward_2d(&conv2.forward_2d(&conv1.forward_2d(&x)?.relu()?)?.relu()?)?;
+                let y = conv3.forward_2d(&conv2.forward_2d_relu(&conv1.forward_2d_relu(&x)?)?)?;
                 let (_, h, w, d) = y.dims4()?;
                 y.reshape((n, h * w, d))?
             }

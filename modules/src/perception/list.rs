@@ -31,7 +31,7 @@ impl ListEncoder {
         let n = inv.len();
         let x = Tensor::from_slice(rows, (n, LIST_ROWS, LIST_WIDTH), dev)?;
         let m = Tensor::from_slice(mask, (n, LIST_ROWS), dev)?;
-        let y = self.conv2.forward(&self.conv1.forward(&x)?.relu()?)?.broadcast_mul(&m.unsqueeze(2)?)?;
+        let y = self.conv2.forward(&self.conv1.forward_relu(&x)?)?.broadcast_mul(&m.unsqueeze(2)?)?;
         let (iv, im) = self.inventory.forward(inv, dev)?;
         Ok((Tensor::cat(&[&y, &iv], 1)?, Tensor::cat(&[&m, &im], 1)?))
     }

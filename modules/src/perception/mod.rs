@@ -107,7 +107,7 @@ impl InventoryEncoder {
         let n = inv.len();
         let x = Tensor::from_slice(&inv.rows, (n, INVENTORY_ROWS, INVENTORY_WIDTH), device)?;
         let mask = Tensor::from_slice(&inv.mask, (n, INVENTORY_ROWS), device)?;
-        let y = self.l2.forward(&self.l1.forward(&x)?.relu()?)?;
+        let y = self.l2.forward(&self.l1.forward_relu(&x)?)?;
         Ok((y.broadcast_mul(&mask.unsqueeze(2)?)?, mask))
     }
 }

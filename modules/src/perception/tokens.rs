@@ -40,9 +40,9 @@ impl TokenEncoder {
         let keep = mask_t.unsqueeze(2)?; // [n, t, 1] against [n, t, d]
         let x = self.wte.index_select(&Tensor::from_slice(ids, n * t, dev)?, 0)?.reshape((n, t, d))?;
         let x = x.broadcast_add(&self.wpe.narrow(0, 0, t)?)?.broadcast_mul(&keep)?;
-        let y = self.conv7.forward_1d(&x)?.relu()?.broadcast_mul(&keep)?;
-        let y = self.conv2.forward_1d(&y)?.relu()?.broadcast_mul(&keep)?;
-        let y = self.conv1.forward_1d(&y)?.relu()?;
+        let y = self.conv7.forward_1d_relu(&x)?.broadcast_mul(&keep)?;
+        let y = self.conv2.forward_1d_relu(&y)?.broadcast_mul(&keep)?;
+        let y = self.conv1.forward_1d_relu(&y)?;
         let y = self.ln.forward(&y)?.broadcast_mul(&keep)?;
         Ok((y, mask_t))
     }
