@@ -240,29 +240,26 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             row
         })
         .collect();
+    let num = |v: &Value| v.as_f64().unwrap_or(f64::NAN);
     for r in &rows {
+        let (o, t) = (&r["ours"], &r["torch"]);
         eprintln!(
             "batch {:>4}: ours {:7.1} samples/s (forward {:.1} ms, backward {:.1} ms, optimizer {:.1} ms); torch {:7.1} samples/s (forward {:.1} ms, backward {:.1} ms, optimizer {:.1} ms); ratio {:.2}",
             r["batch"],
-            r["ours"]["samples_per_sec"].as_f64().unwrap_or(f64::NAN),
-            r["ours"]["forward_ms"].as_f64().unwrap_or(f64::NAN),
-            r["ours"]["backward_ms"].as_f64().unwrap_or(f64::NAN),
-            r["ours"]["optimizer_ms"].as_f64().unwrap_or(f64::NAN),
-            r["torch"]["samples_per_sec"].as_f64().unwrap_or(f64::NAN),
-            r["torch"]["forward_ms"].as_f64().unwrap_or(f64::NAN),
-            r["torch"]["backward_ms"].as_f64().unwrap_or(f64::NAN),
-            r["torch"]["optimizer_ms"].as_f64().unwrap_or(f64::NAN),
-            r["ratio"].as_f64().unwrap_or(f64::NAN),
+            num(&o["samples_per_sec"]),
+            num(&o["forward_ms"]),
+            num(&o["backward_ms"]),
+            num(&o["optimizer_ms"]),
+            num(&t["samples_per_sec"]),
+            num(&t["forward_ms"]),
+            num(&t["backward_ms"]),
+            num(&t["optimizer_ms"]),
+            num(&r["ratio"]),
         );
     }
     for r in &inference_rows {
-        eprintln!(
-            "inference {:>4} environments: ours {:.2} ms, torch {:.2} ms; ratio {:.2}",
-            r["environments"],
-            r["ours"]["ms"].as_f64().unwrap_or(f64::NAN),
-            r["torch"]["ms"].as_f64().unwrap_or(f64::NAN),
-            r["ratio"].as_f64().unwrap_or(f64::NAN)
-        );
+        let (o, t) = (num(&r["ours"]["ms"]), num(&r["torch"]["ms"]));
+        eprintln!("inference {:>4} environments: ours {o:.2} ms, torch {t:.2} ms; ratio {:.2}", r["environments"], num(&r["ratio"]));
     }
     let parameters = CoinModel::build(&cfg, &obs, &acts, Source::Fresh, &Learning::none(), &Device::Cpu)?.parameter_count();
     let mut result = json!({"preset": args.preset.to_string(), "parameters": parameters, "rounds": args.rounds, "batches": rows, "inference": inference_rows});

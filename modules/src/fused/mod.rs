@@ -262,15 +262,22 @@ pub fn layer_norm_composed(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Resu
 
 struct Linear;
 
-/// `dst [m, n] = a [m, k] · b [k, n]` on the worker threads.
-fn matmul_into(dst: &mut [f32], (m, n, k): (usize, usize, usize), a: Mat, b: Mat) {
-    debug_assert_eq!(dst.len(), m * n);
-    let threads = candle_core::utils::get_num_threads();
-    let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-    // SAFETY: the callers' views address whole matrices of these sizes.
-    unsafe {
-        gemm::gemm(m, n, k, dst.as_mut_ptr(), 1, n as isize, false, a.0, a.2 as isize, a.1 as isize, b.0, b.2 as isize, b.1 as isize, 0.0f32, 1.0f32, false, false, false, parallelism);
-    }
+/// `dst [m, n] = a [m, k] · b [k, n]` (`+=` when `accumulate`), the rows of `dst` split
+/// between candle's worker threads: they spin between operations, where gemm's own rayon
+/// threads would have to be woken for every product.
+fn matmul_into(dst: &mut [f32], (m, n, k): (usize, usize, usize), a: Mat, b: Mat, accumulate: bool) {
+    assert_eq!(dst.len(), m * n, "matmul_into: destination of the wrong size");
+    // At least 32 rows a part: below that the split costs more than it gains.
+    let parts = candle_core::utils::get_num_threads().min(m.div_ceil(32)).max(1);
+    let rows = m.div_ceil(parts);
+    let out = Shared(dst.as_mut_ptr());
+    par_items(parts, |p| {
+        let (start, o) = (p * rows, out);
+        if start < m {
+            // SAFETY: part p alone writes rows start.. of dst; a's rows start.. exist.
+            unsafe { gemm_raw(o.0.add(start * n), n, (rows.min(m - start), n, k), a.rows_from(start), b, accumulate) };
+        }
+    });
 }
 
 /// A row-major `[rows, cols]` matrix.
@@ -287,12 +294,7 @@ fn linear_fwd(x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
     for _ in 0..m {
         y.extend_from_slice(b);
     }
-    let threads = candle_core::utils::get_num_threads();
-    let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-    // SAFETY: row-major y [m, n], x [m, k] and w [k, n], with the strides given.
-    unsafe {
-        gemm::gemm(m, n, k, y.as_mut_ptr(), 1, n as isize, true, x.as_ptr(), 1, k as isize, w.as_ptr(), 1, n as isize, 1.0f32, 1.0f32, false, false, false, parallelism);
-    }
+    matmul_into(&mut y, (m, n, k), rows_of(x, k), rows_of(w, n), true);
     y
 }
 
@@ -302,8 +304,8 @@ fn linear_bwd(x: &[f32], w: &[f32], g: &[f32], dx: &mut [f32], dw: &mut [f32], d
     let n = db.len();
     let k = w.len() / n;
     let m = x.len() / k;
-    matmul_into(dx, (m, k, n), rows_of(g, n), rows_of(w, n).t());
-    matmul_into(dw, (k, n, m), rows_of(x, k).t(), rows_of(g, n));
+    matmul_into(dx, (m, k, n), rows_of(g, n), rows_of(w, n).t(), false);
+    matmul_into(dw, (k, n, m), rows_of(x, k).t(), rows_of(g, n), false);
     db.copy_from_slice(&column_sums(g, n));
 }
 
@@ -329,14 +331,33 @@ impl CustomOp3 for Linear {
     }
 
     fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (k, n) = w.dims2()?;
-        // Detached: these products are gradients, not part of any graph.
-        let (x2, w) = (x.detach().reshape(((), k))?, w.detach());
-        let g = grad.detach().contiguous()?.reshape(((), n))?;
-        let dx = g.matmul(&w.t()?)?.reshape(x.shape())?;
-        let dw = x2.t()?.matmul(&g)?;
-        let db = g.apply_op1_no_bwd(&ColumnSums)?.reshape(b.shape())?;
+        // One buffer: dx, then dw, then db.
+        let all = x.apply_op3_no_bwd(w, &grad.contiguous()?, &LinearGrad)?;
+        let (nx, nw) = (x.elem_count(), w.elem_count());
+        let dx = all.narrow(0, 0, nx)?.reshape(x.shape())?;
+        let dw = all.narrow(0, nx, nw)?.reshape(w.shape())?;
+        let db = all.narrow(0, nx + nw, b.elem_count())?.reshape(b.shape())?;
         Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// The gradients of [`Linear`] from `x`, `w` and the output's gradient, packed.
+struct LinearGrad;
+
+impl CustomOp3 for LinearGrad {
+    fn name(&self) -> &'static str {
+        "fused-linear-grad"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, w, g) = (slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, slice(s3, l3, self.name())?);
+        let n = *l2.dims().last().unwrap_or(&1);
+        let mut all = vec![0f32; x.len() + w.len() + n];
+        let (dx, rest) = all.split_at_mut(x.len());
+        let (dw, db) = rest.split_at_mut(w.len());
+        linear_bwd(x, w, g, dx, dw, db);
+        let len = all.len();
+        Ok((CpuStorage::F32(all), Shape::from(len)))
     }
 }
 
@@ -414,8 +435,6 @@ pub fn linear_composed(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
     x.reshape(((), k))?.matmul(w)?.broadcast_add(b)?.reshape(dims)
 }
 
-struct ColumnSums;
-
 /// Sums of the `d`-wide rows of `g`.
 fn column_sums(g: &[f32], d: usize) -> Vec<f32> {
     let mut out = vec![0f32; d];
@@ -433,18 +452,6 @@ fn column_sums(g: &[f32], d: usize) -> Vec<f32> {
     out
 }
 
-/// Sums over every dimension but the last.
-impl CustomOp1 for ColumnSums {
-    fn name(&self) -> &'static str {
-        "fused-column-sums"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let d = *l.dims().last().unwrap_or(&1);
-        let out = column_sums(slice(s, l, self.name())?, d);
-        Ok((CpuStorage::F32(out), Shape::from(d)))
-    }
-}
 
 
 struct CausalAttention {
@@ -569,20 +576,30 @@ fn par_chunks(out: &mut [f32], size: usize, f: impl Fn(usize, &mut [f32]) + Sync
 #[derive(Clone, Copy)]
 struct Mat(*const f32, usize, usize);
 
+// SAFETY: a view into a buffer that outlives the parallel loop reading it.
+unsafe impl Send for Mat {}
+unsafe impl Sync for Mat {}
+
 impl Mat {
     fn t(self) -> Mat {
         Mat(self.0, self.2, self.1)
     }
+
+    /// The same matrix from row `r` on.
+    fn rows_from(self, r: usize) -> Mat {
+        // SAFETY (of the offset): callers pass r within the matrix.
+        Mat(unsafe { self.0.add(r * self.1) }, self.1, self.2)
+    }
 }
 
-/// `dst [m, n]` (row stride `dst_rs`) `= a [m, k] · b [k, n]`, on this thread (the items of
-/// the attention are already spread over the workers).
+/// `dst [m, n]` (row stride `dst_rs`) `= a [m, k] · b [k, n]` (`+=` when `accumulate`), on
+/// this thread.
 ///
 /// SAFETY: every pointer must address the whole matrix its strides describe.
 #[inline(always)]
-unsafe fn small_gemm(m: usize, n: usize, k: usize, dst: *mut f32, dst_rs: usize, a: Mat, b: Mat) {
+unsafe fn gemm_raw(dst: *mut f32, dst_rs: usize, (m, n, k): (usize, usize, usize), a: Mat, b: Mat, accumulate: bool) {
     unsafe {
-        gemm::gemm(m, n, k, dst, 1, dst_rs as isize, false, a.0, a.2 as isize, a.1 as isize, b.0, b.2 as isize, b.1 as isize, 0.0f32, 1.0f32, false, false, false, gemm::Parallelism::None);
+        gemm::gemm(m, n, k, dst, 1, dst_rs as isize, accumulate, a.0, a.2 as isize, a.1 as isize, b.0, b.2 as isize, b.1 as isize, 1.0f32, 1.0f32, false, false, false, gemm::Parallelism::None);
     }
 }
 
@@ -617,9 +634,9 @@ fn attention_item(qkv: &[f32], y: Shared, item: usize, heads: usize, (t, d, dh):
     let out = y;
     // SAFETY: the views lie inside qkv; item (r, h) alone writes head h's columns of row r of y.
     unsafe {
-        small_gemm(t, t, dh, p.as_mut_ptr(), t, q, k.t());
+        gemm_raw(p.as_mut_ptr(), t, (t, t, dh), q, k.t(), false);
         causal_softmax(&mut p, t, 1.0 / (dh as f32).sqrt());
-        small_gemm(t, dh, t, out.0.add(r * t * d + h * dh), d, Mat(p.as_ptr(), t, 1), v);
+        gemm_raw(out.0.add(r * t * d + h * dh), d, (t, dh, t), Mat(p.as_ptr(), t, 1), v, false);
     }
 }
 
@@ -637,9 +654,9 @@ fn attention_grad_item(qkv: &[f32], dy: &[f32], dqkv: Shared, item: usize, heads
     // SAFETY: the views lie inside their buffers; item (r, h) alone writes head h's columns of
     // row r of dqkv.
     unsafe {
-        small_gemm(t, t, dh, p.as_mut_ptr(), t, q, k.t());
+        gemm_raw(p.as_mut_ptr(), t, (t, t, dh), q, k.t(), false);
         causal_softmax(&mut p, t, scale);
-        small_gemm(t, t, dh, ds.as_mut_ptr(), t, dyh, v.t());
+        gemm_raw(ds.as_mut_ptr(), t, (t, t, dh), dyh, v.t(), false);
         for (g, pr) in ds.chunks_exact_mut(t).zip(p.chunks_exact(t)) {
             let row = dot(pr, g);
             for (g, &pj) in g.iter_mut().zip(pr) {
@@ -647,9 +664,9 @@ fn attention_grad_item(qkv: &[f32], dy: &[f32], dqkv: Shared, item: usize, heads
             }
         }
         let (ps, dss) = (Mat(p.as_ptr(), t, 1), Mat(ds.as_ptr(), t, 1));
-        small_gemm(t, dh, t, dq.0 as *mut f32, 3 * d, dss, k);
-        small_gemm(t, dh, t, dk.0 as *mut f32, 3 * d, dss.t(), q);
-        small_gemm(t, dh, t, dv.0 as *mut f32, 3 * d, ps.t(), dyh);
+        gemm_raw(dq.0 as *mut f32, 3 * d, (t, dh, t), dss, k, false);
+        gemm_raw(dk.0 as *mut f32, 3 * d, (t, dh, t), dss.t(), q, false);
+        gemm_raw(dv.0 as *mut f32, 3 * d, (t, dh, t), ps.t(), dyh, false);
     }
 }
 
@@ -793,39 +810,30 @@ mod tests {
     }
 
     #[test]
-    fn linear_relu_matches_the_composed_op_and_its_gradients() {
-        let x = var(&[3, 41, 24], 1.0, 11);
-        let w = var(&[24, 19], 0.3, 12);
-        let b = var(&[19], 0.5, 13);
-        let y = linear_relu(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap();
-        let reference = linear_composed(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap().relu().unwrap();
-        assert!(rel(&y, &reference) < 1e-6, "{}", rel(&y, &reference));
-        let zeros = y.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().filter(|&&v| v == 0.0).count();
-        assert!(zeros > 100 && zeros < y.elem_count() - 100, "the ReLU should cut some, not all: {zeros}");
-        let g = upstream(&y);
-        let a = (y * &g).unwrap().sum_all().unwrap().backward().unwrap();
-        let r = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
-        for (name, v) in [("x", &x), ("w", &w), ("b", &b)] {
-            let e = rel(a.get(v.as_tensor()).unwrap(), r.get(v.as_tensor()).unwrap());
-            assert!(e < 1e-6, "d{name}: {e}");
-        }
-    }
-
-    #[test]
-    fn linear_matches_the_composed_op_and_its_gradients() {
-        let x = var(&[3, 41, 24], 1.0, 8);
-        let w = var(&[24, 19], 0.3, 9);
-        let b = var(&[19], 0.5, 10);
-        let y = linear(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap();
-        let reference = linear_composed(x.as_tensor(), w.as_tensor(), b.as_tensor()).unwrap();
-        assert_eq!(y.dims(), &[3, 41, 19]);
-        assert!(rel(&y, &reference) < 1e-6, "{}", rel(&y, &reference));
-        let g = upstream(&y);
-        let a = (y * &g).unwrap().sum_all().unwrap().backward().unwrap();
-        let r = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
-        for (name, v) in [("x", &x), ("w", &w), ("b", &b)] {
-            let e = rel(a.get(v.as_tensor()).unwrap(), r.get(v.as_tensor()).unwrap());
-            assert!(e < 1e-6, "d{name}: {e}");
+    fn linear_and_linear_relu_match_the_composed_ops_and_their_gradients() {
+        for relu in [false, true] {
+            let x = var(&[3, 41, 24], 1.0, 8);
+            let w = var(&[24, 19], 0.3, 9);
+            let b = var(&[19], 0.5, 10);
+            let (x_, w_, b_) = (x.as_tensor(), w.as_tensor(), b.as_tensor());
+            let (y, reference) = if relu {
+                (linear_relu(x_, w_, b_).unwrap(), linear_composed(x_, w_, b_).unwrap().relu().unwrap())
+            } else {
+                (linear(x_, w_, b_).unwrap(), linear_composed(x_, w_, b_).unwrap())
+            };
+            assert_eq!(y.dims(), &[3, 41, 19]);
+            assert!(rel(&y, &reference) < 1e-6, "relu {relu}: {}", rel(&y, &reference));
+            if relu {
+                let zeros = y.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().filter(|&&v| v == 0.0).count();
+                assert!(zeros > 100 && zeros < y.elem_count() - 100, "the ReLU should cut some, not all: {zeros}");
+            }
+            let g = upstream(&y);
+            let a = (y * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            let r = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
+            for (name, v) in [("x", &x), ("w", &w), ("b", &b)] {
+                let e = rel(a.get(v.as_tensor()).unwrap(), r.get(v.as_tensor()).unwrap());
+                assert!(e < 1e-6, "relu {relu}: d{name}: {e}");
+            }
         }
     }
 
