@@ -154,9 +154,11 @@ pub struct RunConfig {
 impl Preset {
     /// The preset's configuration for a tokenizer of `vocab_size` words.
     pub fn config(self, vocab_size: usize) -> RunConfig {
+        // `cpu` is `tiny`'s model trained longer on more data: on two cores, within an hour,
+        // the small model learns the 75 % mix where a d 64, 3-layer one stayed near the action
+        // prior (README, "The cpu agent").
         let (d, layers, heads, positions) = match self {
-            Preset::Tiny => (32, 2, 2, 64),
-            Preset::Cpu => (64, 3, 4, 64),
+            Preset::Tiny | Preset::Cpu => (32, 2, 2, 64),
             Preset::Paper => (768, 6, 12, 1024),
         };
         let controller = Gpt2Config {
@@ -175,13 +177,11 @@ impl Preset {
             action_tokens: 4,
             image_size: 64,
             cnn_channels: match self {
-                Preset::Tiny => [8, 16],
-                Preset::Cpu => [16, 32],
+                Preset::Tiny | Preset::Cpu => [8, 16],
                 Preset::Paper => [32, 64],
             },
             hidden: match self {
-                Preset::Tiny => 32,
-                Preset::Cpu => 64,
+                Preset::Tiny | Preset::Cpu => 32,
                 Preset::Paper => 256,
             },
             max_obs_tokens: 96,
@@ -202,7 +202,7 @@ impl Preset {
             Preset::Cpu => TrainConfig {
                 learning_rate: 2e-3,
                 batch_size: 32,
-                epochs: 8,
+                epochs: 4,
                 warmup: 0.03,
                 weight_decay: 0.01,
                 clip_norm: 1.0,
