@@ -452,8 +452,6 @@ fn column_sums(g: &[f32], d: usize) -> Vec<f32> {
     out
 }
 
-
-
 struct CausalAttention {
     heads: usize,
 }
