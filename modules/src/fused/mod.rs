@@ -306,7 +306,7 @@ fn linear_bwd(x: &[f32], w: &[f32], g: &[f32], dx: &mut [f32], dw: &mut [f32], d
     let m = x.len() / k;
     matmul_into(dx, (m, k, n), rows_of(g, n), rows_of(w, n).t(), false);
     matmul_into(dw, (k, n, m), rows_of(x, k).t(), rows_of(g, n), false);
-    db.copy_from_slice(&column_sums(g, n));
+    column_sums_into(g, db);
 }
 
 impl CustomOp3 for Linear {
@@ -435,9 +435,10 @@ pub fn linear_composed(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
     x.reshape(((), k))?.matmul(w)?.broadcast_add(b)?.reshape(dims)
 }
 
-/// Sums of the `d`-wide rows of `g`.
-fn column_sums(g: &[f32], d: usize) -> Vec<f32> {
-    let mut out = vec![0f32; d];
+/// Sums of the `out.len()`-wide rows of `g`, written into `out`.
+fn column_sums_into(g: &[f32], out: &mut [f32]) {
+    let d = out.len();
+    out.fill(0.0);
     for g in g.chunks(chunk_rows(d) * d) {
         let mut acc = vec![0f32; d];
         for row in g.chunks_exact(d) {
@@ -449,7 +450,6 @@ fn column_sums(g: &[f32], d: usize) -> Vec<f32> {
             *o += v;
         }
     }
-    out
 }
 
 struct CausalAttention {
