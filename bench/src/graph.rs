@@ -258,7 +258,7 @@ fn end_to_end(run: &Path, combos: &[coin_env::Combination], envs: usize, episode
 
     let graph = coin_runtime::graph::Graph::new(&format!("bench-{}-{envs}", std::process::id()), run, combos.to_vec(), episodes, envs, None)
         .map_err(|e| anyhow::anyhow!(e))?;
-    let opts = coin_runtime::launcher::LaunchOptions { binary: coin.to_path_buf(), device: "cpu".into(), ready_timeout: Duration::from_secs(120) };
+    let opts = coin_runtime::launcher::LaunchOptions { binary: coin.to_path_buf(), device: "cpu".into(), ready_timeout: Duration::from_secs(120), unserved_timeout: Duration::from_secs(60) };
     let r = coin_runtime::launcher::launch(&graph, &opts, &mut |_| {}, &AtomicBool::new(false))?;
     Ok((in_process, r.steps as f64 / r.seconds))
 }

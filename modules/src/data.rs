@@ -34,6 +34,11 @@ pub struct SampleSet {
 impl SampleSet {
     /// Every step of the dataset's episodes of `combos`.
     pub fn load(data: &Dataset, combos: &[Combination], encoder: &BatchEncoder) -> Result<SampleSet> {
+        SampleSet::load_first(data, combos, encoder, None)
+    }
+
+    /// Every step of the first `episodes` episodes per combination (all, if `None`).
+    pub fn load_first(data: &Dataset, combos: &[Combination], encoder: &BatchEncoder, episodes: Option<usize>) -> Result<SampleSet> {
         let have: BTreeSet<Combination> = data.combos().into_iter().collect();
         if let Some(c) = combos.iter().find(|c| !have.contains(c)) {
             return Err(ModelError::Invalid(format!(
@@ -44,7 +49,14 @@ impl SampleSet {
             )));
         }
         let parts: Vec<Result<SampleSet>> =
-            combos.par_iter().map(|&combo| SampleSet::from_records(&data.episodes(combo)?, encoder)).collect();
+            combos
+            .par_iter()
+            .map(|&combo| {
+                let mut records = data.episodes(combo)?;
+                records.truncate(episodes.unwrap_or(usize::MAX));
+                SampleSet::from_records(&records, encoder)
+            })
+            .collect();
         let mut out = SampleSet::default();
         for part in parts {
             out.append(part?);

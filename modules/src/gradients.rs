@@ -4,7 +4,7 @@
 //!
 //! 1. its module embeds the observations: `obs = P(x)`;
 //! 2. the controller gives the action embeddings `emb = C(obs, prompts)`;
-//! 3. each action head gives its rows' summed loss and `∂loss/∂emb` ([`head_loss_grad`]);
+//! 3. each action head gives its rows' losses and `∂loss/∂emb` ([`head_loss_grad`]);
 //! 4. the controller turns `∂loss/∂emb` into `∂loss/∂obs` ([`controller_vjp`]);
 //! 5. the trainer back-propagates `∂loss/∂obs` through its own module only.
 //!
@@ -16,10 +16,11 @@ use candle_core::{Tensor, Var};
 use crate::action_head::ActionHead;
 use crate::controller::{Controller, Prompts};
 use crate::error::{ModelError, Result};
+use crate::plug::HeadAnswer;
 
-/// The summed cross-entropy of `targets` under `head` at action embeddings `emb` `[n, q, d]`,
-/// and its gradient with respect to `emb`.
-pub fn head_loss_grad(head: &ActionHead, emb: &Tensor, targets: &[u32]) -> Result<(f32, Tensor)> {
+/// The cross-entropy of each of `targets` under `head` at action embeddings `emb` `[n, q, d]`,
+/// the head's greedy actions, and the gradient of the summed loss with respect to `emb`.
+pub fn head_loss_grad(head: &ActionHead, emb: &Tensor, targets: &[u32]) -> Result<HeadAnswer> {
     let n = emb.dim(0)?;
     if targets.len() != n {
         return Err(ModelError::Invalid(format!("{} targets for {n} action embeddings", targets.len())));
@@ -28,11 +29,12 @@ pub fn head_loss_grad(head: &ActionHead, emb: &Tensor, targets: &[u32]) -> Resul
         return Err(ModelError::Invalid(format!("action {t} is not in {}", head.space)));
     }
     let x = Var::from_tensor(&emb.detach())?;
-    let t = Tensor::from_slice(targets, n, emb.device())?;
-    let loss = (candle_nn::loss::cross_entropy(&head.forward(x.as_tensor())?, &t)? * n as f64)?;
-    let grads = loss.backward()?;
-    let g = grads.get(x.as_tensor()).cloned().unwrap_or(x.zeros_like()?);
-    Ok((loss.to_scalar::<f32>()?, g))
+    let t = Tensor::from_slice(targets, (n, 1), emb.device())?;
+    let logits = head.forward(x.as_tensor())?;
+    let losses = candle_nn::ops::log_softmax(&logits, 1)?.gather(&t, 1)?.neg()?.squeeze(1)?;
+    let grads = losses.sum_all()?.backward()?;
+    let grad = grads.get(x.as_tensor()).cloned().unwrap_or(x.zeros_like()?);
+    Ok(HeadAnswer { losses: losses.to_vec1::<f32>()?, greedy: logits.argmax(1)?.to_vec1::<u32>()?, grad })
 }
 
 /// The gradient with respect to the observation embeddings `obs` `[n, L, d]` of

@@ -19,6 +19,7 @@ pub mod nn;
 pub mod optim;
 pub mod params;
 pub mod perception;
+pub mod plug;
 pub mod tokenizer;
 pub mod train;
 

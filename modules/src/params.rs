@@ -140,6 +140,21 @@ impl ParamStore {
         Ok(())
     }
 
+    /// SHA-256 over every parameter's name and values as they are now, in name order: equal
+    /// digests mean bit-identical weights.
+    pub fn digest(&self) -> String {
+        let mut h = Sha256::new();
+        for (name, var) in self.vars() {
+            h.update(name.as_bytes());
+            h.update([0u8]);
+            let values = var.as_tensor().flatten_all().and_then(|t| t.to_dtype(DType::F32)).and_then(|t| t.to_vec1::<f32>()).unwrap_or_default();
+            for v in values {
+                h.update(v.to_le_bytes());
+            }
+        }
+        h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    }
+
     /// Writes every parameter to a safetensors file.
     pub fn save(&self, path: &Path) -> Result<()> {
         let tensors: HashMap<String, Tensor> = self.vars().into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect();

@@ -5,20 +5,19 @@
 //! Batches are encoded on a second thread while the model trains on the current one.
 
 use std::collections::BTreeSet;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 use coin_env::dataset::Dataset;
 use coin_env::{ActionSpace, Combination, ObservationSpace};
 use rand_chacha::ChaCha8Rng;
 use rand_core::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 
 use crate::batch::{Batch, BatchEncoder};
-use crate::checkpoint::{ModuleDir, RunDir, read_json, write_json};
+use crate::checkpoint::{ModuleDir, RunDir, read_json, sha256_file, write_json};
 use crate::config::RunConfig;
 use crate::data::SampleSet;
 use crate::error::{ModelError, Result};
@@ -126,10 +125,6 @@ pub enum Event {
     Epoch(EpochRecord),
 }
 
-fn sha256_file(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).map_err(|e| ModelError::io("read", path, e))?;
-    Ok(Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect())
-}
 
 /// The learning rate at `step` of `total`: linear warm-up, then linear decay to 0.
 pub fn learning_rate(cfg: &crate::config::TrainConfig, step: usize, total: usize) -> f64 {
@@ -177,8 +172,124 @@ fn learning_of(train: &Option<Vec<String>>, freeze: &[String]) -> Result<Learnin
     })
 }
 
+
+/// What the training loop trains: the whole agent, or one module whose loss is answered
+/// elsewhere ([`crate::plug`]).
+pub trait Trainee {
+    /// The mean cross-entropy over the batch's rows (its gradient reaching every parameter that
+    /// learns), and how many rows the greedy actions get right.
+    fn loss(&mut self, batch: &Batch) -> Result<(Tensor, usize)>;
+    /// Writes every module it holds into `dir`.
+    fn save(&self, dir: &ModuleDir) -> Result<()>;
+}
+
+impl Trainee for CoinModel {
+    fn loss(&mut self, batch: &Batch) -> Result<(Tensor, usize)> {
+        CoinModel::loss(self, batch)
+    }
+
+    fn save(&self, dir: &ModuleDir) -> Result<()> {
+        CoinModel::save(self, dir)
+    }
+}
+
+/// The epochs of a run from `manifest.epochs_done + 1`: a step per batch, validation, and a
+/// checkpoint (modules and optimizer) named by `run.json` only once it is complete.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn fit(
+    model: &mut dyn Trainee,
+    opt: &mut AdamW,
+    manifest: &mut RunManifest,
+    run: &RunDir,
+    encoder: &BatchEncoder,
+    set: &SampleSet,
+    (train_idx, val_idx): (&[usize], &[usize]),
+    on_event: &mut dyn FnMut(Event),
+    stop: &AtomicBool,
+) -> Result<()> {
+    let cfg = manifest.config.clone();
+    let bs = cfg.train.batch_size;
+    let steps_per_epoch = train_idx.len().div_ceil(bs);
+    let total = steps_per_epoch * cfg.train.epochs;
+    let val_batches: Vec<Vec<usize>> = val_idx.chunks(256).map(|c| c.to_vec()).collect();
+    on_event(Event::Started {
+        epochs: cfg.train.epochs,
+        steps_per_epoch,
+        first_epoch: manifest.epochs_done + 1,
+        samples: train_idx.len(),
+        parameters: manifest.parameters,
+        trainable: manifest.trainable_parameters,
+    });
+
+    for epoch in manifest.epochs_done + 1..=cfg.train.epochs {
+        let started = Instant::now();
+        let batches = epoch_batches(train_idx, bs, cfg.train.seed, epoch);
+        let (mut loss_sum, mut correct, mut rows) = (0f64, 0usize, 0usize);
+        let outcome: Result<()> = std::thread::scope(|scope| {
+            let (tx, rx) = crossbeam_channel::bounded::<Result<Batch>>(4);
+            let batches = &batches;
+            scope.spawn(move || {
+                for b in batches {
+                    let items: Vec<_> = b.iter().map(|&i| set.item(i)).collect();
+                    if tx.send(encoder.encode(&items)).is_err() {
+                        return; // training stopped
+                    }
+                }
+            });
+            for (k, batch) in rx.iter().enumerate() {
+                if stop.load(Ordering::Relaxed) {
+                    return Err(ModelError::Interrupted);
+                }
+                let batch = batch?;
+                let step = (epoch - 1) * steps_per_epoch + k;
+                let lr = learning_rate(&cfg.train, step, total);
+                let (loss, c) = model.loss(&batch)?;
+                let grads = loss.backward()?;
+                let norm = opt.grad_norm(&grads)?;
+                let scale = if norm > cfg.train.clip_norm { cfg.train.clip_norm / norm } else { 1.0 };
+                opt.update(&grads, lr, scale)?;
+                let l = loss.to_scalar::<f32>()? as f64;
+                if !l.is_finite() {
+                    return Err(ModelError::Invalid(format!("the loss became {l} at epoch {epoch}, step {k}; lower the learning rate")));
+                }
+                loss_sum += l * batch.rows() as f64;
+                correct += c;
+                rows += batch.rows();
+                on_event(Event::Step { epoch, step: k + 1, loss: l, accuracy: c as f64 / batch.rows() as f64, learning_rate: lr });
+            }
+            Ok(())
+        });
+        outcome?;
+        let seconds = started.elapsed().as_secs_f64();
+        let (validation_loss, validation_accuracy) =
+            if val_batches.is_empty() { (f64::NAN, f64::NAN) } else { measure(model, encoder, set, &val_batches)? };
+        let record = EpochRecord {
+            epoch,
+            train_loss: loss_sum / rows as f64,
+            train_accuracy: correct as f64 / rows as f64,
+            validation_loss,
+            validation_accuracy,
+            seconds,
+            samples_per_second: rows as f64 / seconds,
+        };
+        // The checkpoint is complete before run.json names it.
+        let dir = run.checkpoint(epoch);
+        model.save(&dir)?;
+        opt.save(&dir.0.join("optimizer.safetensors"))?;
+        let previous = manifest.checkpoint.replace(format!("checkpoints/epoch-{epoch:03}"));
+        manifest.epochs_done = epoch;
+        manifest.history.push(record.clone());
+        write_json(manifest, &run.manifest())?;
+        if let Some(old) = previous {
+            let _ = std::fs::remove_dir_all(run.0.join(old));
+        }
+        on_event(Event::Epoch(record));
+    }
+    Ok(())
+}
+
 /// Mean loss and accuracy of `model` on `batches` (no update).
-fn measure(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, batches: &[Vec<usize>]) -> Result<(f64, f64)> {
+fn measure(model: &mut dyn Trainee, encoder: &BatchEncoder, set: &SampleSet, batches: &[Vec<usize>]) -> Result<(f64, f64)> {
     let (mut loss, mut correct, mut rows) = (0f64, 0usize, 0usize);
     for b in batches {
         let items: Vec<_> = b.iter().map(|&i| set.item(i)).collect();
@@ -331,85 +442,8 @@ pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBoo
     manifest.trainable_parameters = trainable_count;
     write_json(&manifest, &run.manifest())?;
 
-    let bs = cfg.train.batch_size;
-    let steps_per_epoch = train_idx.len().div_ceil(bs);
-    let total = steps_per_epoch * cfg.train.epochs;
-    let val_batches: Vec<Vec<usize>> = val_idx.chunks(256).map(|c| c.to_vec()).collect();
-    on_event(Event::Started {
-        epochs: cfg.train.epochs,
-        steps_per_epoch,
-        first_epoch: manifest.epochs_done + 1,
-        samples: train_idx.len(),
-        parameters: manifest.parameters,
-        trainable: trainable_count,
-    });
-
-    for epoch in manifest.epochs_done + 1..=cfg.train.epochs {
-        let started = Instant::now();
-        let batches = epoch_batches(&train_idx, bs, cfg.train.seed, epoch);
-        let (mut loss_sum, mut correct, mut rows) = (0f64, 0usize, 0usize);
-        let outcome: Result<()> = std::thread::scope(|scope| {
-            let (tx, rx) = crossbeam_channel::bounded::<Result<Batch>>(4);
-            let encoder = &encoder;
-            let set = &set;
-            let batches = &batches;
-            scope.spawn(move || {
-                for b in batches {
-                    let items: Vec<_> = b.iter().map(|&i| set.item(i)).collect();
-                    if tx.send(encoder.encode(&items)).is_err() {
-                        return; // training stopped
-                    }
-                }
-            });
-            for (k, batch) in rx.iter().enumerate() {
-                if stop.load(Ordering::Relaxed) {
-                    return Err(ModelError::Interrupted);
-                }
-                let batch = batch?;
-                let step = (epoch - 1) * steps_per_epoch + k;
-                let lr = learning_rate(&cfg.train, step, total);
-                let (loss, c) = model.loss(&batch)?;
-                let grads = loss.backward()?;
-                let norm = opt.grad_norm(&grads)?;
-                let scale = if norm > cfg.train.clip_norm { cfg.train.clip_norm / norm } else { 1.0 };
-                opt.update(&grads, lr, scale)?;
-                let l = loss.to_scalar::<f32>()? as f64;
-                if !l.is_finite() {
-                    return Err(ModelError::Invalid(format!("the loss became {l} at epoch {epoch}, step {k}; lower the learning rate")));
-                }
-                loss_sum += l * batch.rows() as f64;
-                correct += c;
-                rows += batch.rows();
-                on_event(Event::Step { epoch, step: k + 1, loss: l, accuracy: c as f64 / batch.rows() as f64, learning_rate: lr });
-            }
-            Ok(())
-        });
-        outcome?;
-        let seconds = started.elapsed().as_secs_f64();
-        let (validation_loss, validation_accuracy) =
-            if val_batches.is_empty() { (f64::NAN, f64::NAN) } else { measure(&model, &encoder, &set, &val_batches)? };
-        let record = EpochRecord {
-            epoch,
-            train_loss: loss_sum / rows as f64,
-            train_accuracy: correct as f64 / rows as f64,
-            validation_loss,
-            validation_accuracy,
-            seconds,
-            samples_per_second: rows as f64 / seconds,
-        };
-        // The checkpoint is complete before run.json names it.
-        let dir = run.checkpoint(epoch);
-        model.save(&dir)?;
-        opt.save(&dir.0.join("optimizer.safetensors"))?;
-        let previous = manifest.checkpoint.replace(format!("checkpoints/epoch-{epoch:03}"));
-        manifest.epochs_done = epoch;
-        manifest.history.push(record.clone());
-        write_json(&manifest, &run.manifest())?;
-        if let Some(old) = previous {
-            let _ = std::fs::remove_dir_all(run.0.join(old));
-        }
-        on_event(Event::Epoch(record));
-    }
+    let mut model = model;
+    fit(&mut model, &mut opt, &mut manifest, &run, &encoder, &set, (&train_idx, &val_idx), on_event, stop)?;
     let _ = std::fs::remove_dir_all(run.0.join("checkpoints").join("initial"));
     Ok(manifest)
 }

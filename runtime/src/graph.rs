@@ -16,7 +16,8 @@
 //! ```
 //!
 //! Processes not listed are added with the defaults: the env worker, a perception process per
-//! observation space of `combos`, the controller, an action head per action space.
+//! observation space of `combos` (but those of `unplugged = ["list", ...]`, whose module is to
+//! be plugged in later with `coin plug`), the controller, an action head per action space.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -76,6 +77,9 @@ pub struct GraphFile {
     pub envs: usize,
     #[serde(default)]
     pub json: Option<PathBuf>,
+    /// Observation spaces whose perception module is not started with the graph.
+    #[serde(default)]
+    pub unplugged: Vec<String>,
     #[serde(default, rename = "process")]
     pub processes: Vec<ProcessSpec>,
 }
@@ -89,6 +93,7 @@ pub struct Graph {
     pub episodes: usize,
     pub envs: usize,
     pub json: Option<PathBuf>,
+    pub unplugged: Vec<ObservationSpace>,
     pub processes: Vec<ProcessSpec>,
 }
 
@@ -103,8 +108,32 @@ impl Graph {
 
     /// The graph a `--run --combos ...` launch builds: every process with its defaults.
     pub fn new(name: &str, run: &Path, combos: Vec<Combination>, episodes: usize, envs: usize, json: Option<PathBuf>) -> Result<Graph, String> {
-        GraphFile { graph: name.into(), run: run.into(), combos: coin_env::spaces::format_spec(&combos), episodes, envs, json, processes: vec![] }
-            .resolve()
+        GraphFile {
+            graph: name.into(),
+            run: run.into(),
+            combos: coin_env::spaces::format_spec(&combos),
+            episodes,
+            envs,
+            json,
+            unplugged: vec![],
+            processes: vec![],
+        }
+        .resolve()
+    }
+
+    /// The graph built with every default but `unplugged` spaces' perception processes left out.
+    pub fn unplugged(name: &str, run: &Path, combos: Vec<Combination>, episodes: usize, envs: usize, unplugged: &[ObservationSpace]) -> Result<Graph, String> {
+        GraphFile {
+            graph: name.into(),
+            run: run.into(),
+            combos: coin_env::spaces::format_spec(&combos),
+            episodes,
+            envs,
+            json: None,
+            unplugged: unplugged.iter().map(|s| s.name().to_string()).collect(),
+            processes: vec![],
+        }
+        .resolve()
     }
 
     /// Checks, before any process starts, that every process's run holds the module it loads.
@@ -123,8 +152,9 @@ impl Graph {
             let dir = manifest.modules(&run).map_err(|e| e.to_string())?.module(kind, space);
             if !dir.join("model.safetensors").exists() {
                 let what = space.map_or(kind.to_string(), |s| format!("{kind} module for {s}"));
+                let plug = if p.role == Role::Perception { ", or leave it out with --unplugged and plug one in with `coin plug train`" } else { "" };
                 return Err(format!(
-                    "the run in {} has no {what} (process '{}'); train one with `coin train --init {} ...`",
+                    "the run in {} has no {what} (process '{}'); train one with `coin train --init {} ...`{plug}",
                     run.0.display(),
                     p.name,
                     run.0.display()
@@ -175,6 +205,8 @@ impl GraphFile {
         }
         let obs: BTreeSet<ObservationSpace> = combos.iter().map(|c| c.obs).collect();
         let acts: BTreeSet<ActionSpace> = combos.iter().map(|c| c.action).collect();
+        let unplugged: BTreeSet<ObservationSpace> =
+            self.unplugged.iter().map(|s| s.parse::<ObservationSpace>().map_err(|e| format!("unplugged: {e}"))).collect::<Result<_, _>>()?;
         let mut names = BTreeSet::new();
         for p in &self.processes {
             if !names.insert(p.name.clone()) {
@@ -186,6 +218,9 @@ impl GraphFile {
                     let s: ObservationSpace = s.parse().map_err(|e| format!("process '{}': {e}", p.name))?;
                     if !obs.contains(&s) {
                         return Err(format!("process '{}' perceives {s}, which no combination of the graph uses", p.name));
+                    }
+                    if unplugged.contains(&s) {
+                        return Err(format!("process '{}' perceives {s}, which the graph lists as unplugged", p.name));
                     }
                 }
                 Role::ActionHead => {
@@ -214,7 +249,7 @@ impl GraphFile {
         if !has(Role::Env, None) {
             processes.push(spec("env", Role::Env, None));
         }
-        for s in &obs {
+        for s in obs.difference(&unplugged) {
             if !has(Role::Perception, Some(s.name())) {
                 processes.push(spec(&format!("perception-{s}"), Role::Perception, Some(s.name())));
             }
@@ -232,7 +267,8 @@ impl GraphFile {
             p.inputs = i;
             p.outputs = o;
         }
-        Ok(Graph { name: self.graph, run: self.run, combos, episodes: self.episodes, envs: self.envs, json: self.json, processes })
+        let unplugged = unplugged.into_iter().collect();
+        Ok(Graph { name: self.graph, run: self.run, combos, episodes: self.episodes, envs: self.envs, json: self.json, unplugged, processes })
     }
 }
 
@@ -244,7 +280,7 @@ fn streams(role: Role, space: Option<&str>, obs: &BTreeSet<ObservationSpace>, ac
     match role {
         Role::Env => (list("action", acts), list("obs", obs)),
         Role::Perception => (list("obs", vec![space.unwrap_or("")]), list("emb", vec![space.unwrap_or("")])),
-        Role::Controller => (list("emb", obs), list("actemb", acts)),
+        Role::Controller => (list("emb", ObservationSpace::ALL.iter().map(|s| s.name()).collect()), list("actemb", acts)),
         Role::ActionHead => (list("actemb", vec![space.unwrap_or("")]), list("action", vec![space.unwrap_or("")])),
     }
 }
@@ -258,7 +294,11 @@ mod tests {
         let g = Graph::new("g1", Path::new("runs/x"), parse_spec("grid:cardinals:go_to,text:rotations:go_to").unwrap(), 3, 8, None).unwrap();
         let names: Vec<&str> = g.processes.iter().map(|p| p.name.as_str()).collect();
         assert_eq!(names, ["env", "perception-text", "perception-grid", "controller", "action-head-cardinals", "action-head-rotations"]);
-        assert_eq!(g.processes[3].inputs, ["emb/text", "emb/grid"]);
+        assert_eq!(g.processes[3].inputs.len(), 6, "the controller reads every space's stream");
+        let combos = parse_spec("grid:cardinals:go_to,text:rotations:go_to").unwrap();
+        let g = Graph::unplugged("g1", Path::new("runs/x"), combos, 3, 8, &[ObservationSpace::Text]).unwrap();
+        assert!(!g.processes.iter().any(|p| p.name == "perception-text"));
+        assert_eq!(g.unplugged, [ObservationSpace::Text]);
         let bad = |toml: &str| GraphFile::resolve(toml::from_str(toml).unwrap()).unwrap_err();
         let base = "graph = \"g\"\nrun = \"r\"\ncombos = \"grid:cardinals:go_to\"\nepisodes = 1\n";
         assert!(bad(&format!("{base}[[process]]\nname = \"p\"\nrole = \"perception\"\nspace = \"text\"\n")).contains("no combination"));
@@ -268,5 +308,7 @@ mod tests {
         assert!(bad(&two).contains("one Controller"));
         assert!(toml::from_str::<GraphFile>(&format!("{base}colour = 1\n")).unwrap_err().to_string().contains("colour"));
         assert!(bad(&base.replace("\"g\"", "\"a b\"")).contains("'a b'"));
+        assert!(bad(&format!("{base}unplugged = [\"smell\"]\n")).contains("'smell'"));
+        assert!(bad(&format!("{base}unplugged = [\"grid\"]\n[[process]]\nname = \"p\"\nrole = \"perception\"\nspace = \"grid\"\n")).contains("unplugged"));
     }
 }

@@ -28,6 +28,8 @@ pub struct LaunchOptions {
     pub device: String,
     /// Longest wait for every process to be ready.
     pub ready_timeout: Duration,
+    /// How long an episode waits for a module of its observation space (see `coin plug`).
+    pub unserved_timeout: Duration,
 }
 
 /// What the env worker's progress messages say.
@@ -90,14 +92,14 @@ fn command(graph: &Graph, p: &ProcessSpec, opts: &LaunchOptions, image_size: usi
             c.args(["env", "--combos", &coin_env::spaces::format_spec(&graph.combos)]);
             c.args(["--episodes", &graph.episodes.to_string(), "--envs", &graph.envs.to_string()]);
             c.args(["--image-size", &image_size.to_string()]);
+            c.args(["--unserved-timeout", &opts.unserved_timeout.as_secs_f64().to_string()]);
         }
         Role::Perception => {
             c.args(["perception", "--space", p.space.as_deref().unwrap_or_default()]).arg("--run").arg(&run);
         }
         Role::Controller => {
-            let obs: Vec<&str> = graph.obs_spaces().iter().map(|s| s.name()).collect();
             let acts: Vec<&str> = graph.action_spaces().iter().map(|s| s.name()).collect();
-            c.args(["controller", "--obs-spaces", &obs.join(","), "--action-spaces", &acts.join(",")]).arg("--run").arg(&run);
+            c.args(["controller", "--action-spaces", &acts.join(",")]).arg("--run").arg(&run);
         }
         Role::ActionHead => {
             c.args(["action-head", "--space", p.space.as_deref().unwrap_or_default()]).arg("--run").arg(&run);
@@ -124,23 +126,33 @@ fn command(graph: &Graph, p: &ProcessSpec, opts: &LaunchOptions, image_size: usi
     c
 }
 
-/// The services of `graph`, created here with its limits; held open until the launch ends.
-fn create_services(ports: &Ports, graph: &Graph) -> anyhow::Result<Vec<Stream>> {
-    let limits = Limits::for_graph(graph.processes.len() + 1);
-    let mut s = vec![ports.create("control", "down", limits)?, ports.create("control", "up", limits)?];
-    for o in graph.obs_spaces() {
+/// The services of a graph, created by the launcher and held open until the launch ends.
+pub struct Services {
+    _streams: Vec<Stream>,
+    _services: Vec<crate::transport::Service>,
+}
+
+/// Creates `graph`'s services with its limits: the streams of every observation space (so a
+/// module can be plugged in for any of them later), the graph's action spaces, registration
+/// and the gradient services. Room is left for processes plugged in and tools.
+pub fn create_services(ports: &Ports, graph: &Graph) -> anyhow::Result<Services> {
+    let limits = Limits::for_graph(graph.processes.len() + 1 + 12);
+    let mut s = vec![ports.create("control", "down", limits)?, ports.create("control", "up", limits)?, ports.create_state("served", "all", limits)?];
+    for o in coin_env::ObservationSpace::ALL {
         for stream in ["obs", "emb"] {
             s.push(ports.create(stream, o.name(), limits)?);
             s.push(ports.create("error", &format!("{stream}-{}", o.name()), limits)?);
         }
     }
+    let mut rpc = vec![ports.create_service("register", "controller", limits)?, ports.create_service("grad", "controller", limits)?];
     for a in graph.action_spaces() {
         for stream in ["actemb", "action"] {
             s.push(ports.create(stream, a.name(), limits)?);
             s.push(ports.create("error", &format!("{stream}-{}", a.name()), limits)?);
         }
+        rpc.push(ports.create_service("grad", &format!("head/{}", a.name()), limits)?);
     }
-    Ok(s)
+    Ok(Services { _streams: s, _services: rpc })
 }
 
 fn signal(child: &Child, sig: i32) {

@@ -20,9 +20,21 @@
 //! | `action/<action space>` | action head → env worker | u32 `[1]`, the action id |
 //! | `control/all` | launcher ↔ every process | none: kind says it (ready, start, stop, progress, done) |
 //! | `error/<stream>` | a receiver → the senders of `<stream>` | UTF-8 text saying what was wrong |
+//! | `served/all` | controller → env worker, tools | u32 `[6, 2]`: per observation space, the sender id of its module (0: none) |
 //!
 //! Every stream has an event service of the same name beside it, notified after each send,
 //! so receivers block instead of spinning.
+//!
+//! Request–response services (same header and payload layout; each has two event services
+//! beside it, `<name>` woken by requests and `<name>/reply` by responses):
+//!
+//! | service | server | request → response |
+//! |---|---|---|
+//! | `register/controller` | controller | a [`Registration`] as JSON → a [`RegistrationReply`] as JSON (u8 data) |
+//! | `grad/controller` | controller | [`Kind::GradForward`]: f32 `[L, d]` + prompt tokens → f32 `[q, d]`; [`Kind::GradVjp`]: the same, with the upstream gradient `[q, d]` in aux → ∂/∂obs f32 `[L, d]` |
+//! | `grad/head/<action space>` | action head | [`Kind::GradHead`]: f32 `[q, d]`, the expert action as the one-token u32 prompt → ∂loss/∂emb f32 `[q, d]`, aux `[loss, greedy action]` |
+//!
+//! A refused request is answered with a [`Kind::Error`] response saying why.
 
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -49,8 +61,20 @@ pub enum Kind {
     Progress = 13,
     /// The env worker has played every episode (control; data: per-episode results).
     Done = 14,
+    /// Which module serves each observation space (served stream; see the table above).
+    Served = 15,
     /// A receiver refused a message (error streams; data: the reason).
     Error = 20,
+    /// A perception module asks to be plugged in, or a tool to unplug or describe (JSON).
+    Register = 30,
+    RegisterReply = 31,
+    /// Gradient services of the frozen modules (see the table above).
+    GradForward = 40,
+    GradForwardReply = 41,
+    GradVjp = 42,
+    GradVjpReply = 43,
+    GradHead = 44,
+    GradHeadReply = 45,
 }
 
 impl Kind {
@@ -65,7 +89,16 @@ impl Kind {
             12 => Kind::Stop,
             13 => Kind::Progress,
             14 => Kind::Done,
+            15 => Kind::Served,
             20 => Kind::Error,
+            30 => Kind::Register,
+            31 => Kind::RegisterReply,
+            40 => Kind::GradForward,
+            41 => Kind::GradForwardReply,
+            42 => Kind::GradVjp,
+            43 => Kind::GradVjpReply,
+            44 => Kind::GradHead,
+            45 => Kind::GradHeadReply,
             _ => return None,
         })
     }
@@ -182,19 +215,95 @@ pub struct Progress {
     pub total: u32,
     /// Messages the env worker refused, or whose refusal came back to it.
     pub rejected: u32,
+    /// Episodes waiting for a module of their observation space.
+    pub waiting: u32,
+    /// Episodes cut short because their space's module went away (they are played again).
+    pub interrupted: u32,
+    /// Actions that came twice for one step (after a resend or a module switch), ignored.
+    pub duplicates: u32,
+    /// Observations sent again because their action had not come back in time.
+    pub resent: u32,
+    /// Steps taken per observation space (in `ObservationSpace::ALL` order).
+    pub steps_by_space: [u32; 6],
 }
 
 impl Progress {
-    pub const WIDTH: usize = 6;
+    pub const WIDTH: usize = 16;
 
     pub fn encode(&self) -> [u32; Progress::WIDTH] {
-        [self.steps as u32, (self.steps >> 32) as u32, self.finished, self.succeeded, self.total, self.rejected]
+        let mut out = [0u32; Progress::WIDTH];
+        out[..10].copy_from_slice(&[
+            self.steps as u32,
+            (self.steps >> 32) as u32,
+            self.finished,
+            self.succeeded,
+            self.total,
+            self.rejected,
+            self.waiting,
+            self.interrupted,
+            self.duplicates,
+            self.resent,
+        ]);
+        out[10..].copy_from_slice(&self.steps_by_space);
+        out
     }
 
     pub fn decode(d: &[u32]) -> Option<Progress> {
-        (d.len() == Progress::WIDTH)
-            .then(|| Progress { steps: d[0] as u64 | (d[1] as u64) << 32, finished: d[2], succeeded: d[3], total: d[4], rejected: d[5] })
+        (d.len() == Progress::WIDTH).then(|| Progress {
+            steps: d[0] as u64 | (d[1] as u64) << 32,
+            finished: d[2],
+            succeeded: d[3],
+            total: d[4],
+            rejected: d[5],
+            waiting: d[6],
+            interrupted: d[7],
+            duplicates: d[8],
+            resent: d[9],
+            steps_by_space: std::array::from_fn(|k| d[10 + k]),
+        })
     }
+}
+
+/// What a registration request asks of the controller.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case", tag = "op")]
+pub enum Registration {
+    /// A perception module of `space` is up and publishing on `emb/<space>`; it replaces the
+    /// space's module if one is plugged.
+    Plug {
+        space: String,
+        /// Its output, `[obs_tokens, d]` per row; the controller refuses any other.
+        obs_tokens: usize,
+        d: usize,
+        /// The header `sender` its embedding messages carry.
+        sender: u64,
+        /// Its iceoryx2 node's id (hex), watched for death.
+        node: String,
+        /// SHA-256 of its `model.safetensors`, for the record.
+        checkpoint_sha256: String,
+    },
+    /// Unplug whatever module serves `space`.
+    Remove { space: String },
+    /// Only describe the controller.
+    Describe,
+}
+
+/// The controller's answer to a [`Registration`].
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct RegistrationReply {
+    pub accepted: bool,
+    /// Why not, or what happened.
+    pub message: String,
+    /// The sender id of the module this one replaced or removed.
+    pub previous: Option<u64>,
+    /// The controller's run folder (its config and tokenizer), `[obs_tokens, d]` it reads, and
+    /// SHA-256 of its weights as they are in memory.
+    pub run: String,
+    pub obs_tokens: usize,
+    pub d: usize,
+    pub weights_sha256: String,
+    /// Per observation space (in `ObservationSpace::ALL` order), the sender serving it or 0.
+    pub served: Vec<u64>,
 }
 
 fn align(n: usize) -> usize {

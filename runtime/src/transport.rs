@@ -1,24 +1,31 @@
 //! iceoryx2 under the schema: a process's node, the services of a graph with their limits,
-//! and the two port pairs every role uses, an [`Outbox`] (publisher + notifier) and an
-//! [`Inbox`] (subscriber + listener). The only file that talks to iceoryx2's ports.
+//! the two port pairs every role uses, an [`Outbox`] (publisher + notifier) and an [`Inbox`]
+//! (subscriber + listener), and the request–response pair of registration and gradients, a
+//! [`Server`] and a [`Client`]. The only file that talks to iceoryx2's ports.
 
 use std::time::Duration;
 
 use anyhow::{Context, bail};
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::port::client::Client as RawClient;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::server::Server as RawServer;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::response::Response;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use iceoryx2::service::port_factory::request_response::PortFactory as RpcFactory;
 
 use crate::schema::{ALIGN, Header, Invalid, Kind, View, Writer, service_name};
 
 pub type Ipc = ipc::Service;
 pub type PubSub = PubSubFactory<Ipc, [u8], Header>;
 pub type Event = EventFactory<Ipc>;
+pub type Rpc = RpcFactory<Ipc, [u8], Header, [u8], Header>;
 
 /// How big a graph's services must be; the launcher creates them with these limits, the
 /// processes only open them.
@@ -44,6 +51,14 @@ pub struct Stream {
     pub name: String,
     pub pubsub: PubSub,
     pub event: Event,
+}
+
+/// A request–response service and its two event services (requests, replies).
+pub struct Service {
+    pub name: String,
+    pub rpc: Rpc,
+    pub wake: Event,
+    pub reply: Event,
 }
 
 /// A process's handle on iceoryx2.
@@ -73,8 +88,19 @@ impl Ports {
         Ok(Ports { node, graph_name: graph_name.to_string(), graph: crate::schema::graph_id(graph_name), sender })
     }
 
-    /// Creates a stream with `limits` (the launcher's part).
+    /// Creates a stream with `limits` (the launcher's part): no message is ever dropped, a
+    /// full subscriber makes the publisher wait.
     pub fn create(&self, stream: &str, space: &str, limits: Limits) -> anyhow::Result<Stream> {
+        self.create_stream(stream, space, limits, false)
+    }
+
+    /// Creates a stream of state, where only the newest message matters: a subscriber that
+    /// does not read loses its oldest messages and never holds the publisher up.
+    pub fn create_state(&self, stream: &str, space: &str, limits: Limits) -> anyhow::Result<Stream> {
+        self.create_stream(stream, space, Limits { buffer: 4, ..limits }, true)
+    }
+
+    fn create_stream(&self, stream: &str, space: &str, limits: Limits, overflow: bool) -> anyhow::Result<Stream> {
         let n = service_name(&self.graph_name, stream, space);
         let svc = name(&n)?;
         let pubsub = self
@@ -88,8 +114,7 @@ impl Ports {
             .max_subscribers(limits.subscribers)
             .subscriber_max_buffer_size(limits.buffer)
             .history_size(0)
-            // No message is ever dropped: a full subscriber makes the publisher wait.
-            .enable_safe_overflow(false)
+            .enable_safe_overflow(overflow)
             .create()
             .map_err(|e| anyhow::anyhow!("creating service {n}: {e:?}"))?;
         let event = self
@@ -116,7 +141,6 @@ impl Ports {
                 .publish_subscribe::<[u8]>()
                 .user_header::<Header>()
                 .payload_alignment(Alignment::new(ALIGN).expect("a power of two"))
-                .enable_safe_overflow(false)
                 .open();
             let event = self.node.service_builder(&svc).event().open();
             match (pubsub, event) {
@@ -127,6 +151,99 @@ impl Ports {
                 _ => std::thread::sleep(Duration::from_millis(20)),
             }
         }
+    }
+
+    /// Creates a request–response service with `limits` (the launcher's part).
+    pub fn create_service(&self, service: &str, space: &str, limits: Limits) -> anyhow::Result<Service> {
+        let n = service_name(&self.graph_name, service, space);
+        let rpc = self
+            .node
+            .service_builder(&name(&n)?)
+            .request_response::<[u8], [u8]>()
+            .request_user_header::<Header>()
+            .response_user_header::<Header>()
+            .request_payload_alignment(Alignment::new(ALIGN).expect("a power of two"))
+            .response_payload_alignment(Alignment::new(ALIGN).expect("a power of two"))
+            .max_nodes(limits.nodes)
+            .max_clients(limits.publishers)
+            .max_servers(2)
+            .max_active_requests_per_client(2)
+            .max_response_buffer_size(2)
+            .enable_safe_overflow_for_requests(false)
+            .enable_safe_overflow_for_responses(false)
+            .create()
+            .map_err(|e| anyhow::anyhow!("creating service {n}: {e:?}"))?;
+        let event = |suffix: &str| -> anyhow::Result<Event> {
+            let en = format!("{n}{suffix}");
+            self.node
+                .service_builder(&name(&en)?)
+                .event()
+                .max_nodes(limits.nodes)
+                .max_notifiers(limits.publishers + 2)
+                .max_listeners(limits.publishers + 2)
+                .create()
+                .map_err(|e| anyhow::anyhow!("creating event service {en}: {e:?}"))
+        };
+        Ok(Service { name: n.clone(), rpc, wake: event("")?, reply: event("/reply")? })
+    }
+
+    /// Opens a request–response service the launcher created, waiting up to `patience`.
+    pub fn open_service(&self, service: &str, space: &str, patience: Duration) -> anyhow::Result<Service> {
+        let n = service_name(&self.graph_name, service, space);
+        let reply_name = format!("{n}/reply");
+        let start = std::time::Instant::now();
+        loop {
+            let rpc = self
+                .node
+                .service_builder(&name(&n)?)
+                .request_response::<[u8], [u8]>()
+                .request_user_header::<Header>()
+                .response_user_header::<Header>()
+                .request_payload_alignment(Alignment::new(ALIGN).expect("a power of two"))
+                .response_payload_alignment(Alignment::new(ALIGN).expect("a power of two"))
+                .enable_safe_overflow_for_requests(false)
+                .enable_safe_overflow_for_responses(false)
+                .open();
+            let wake = self.node.service_builder(&name(&n)?).event().open();
+            let reply = self.node.service_builder(&name(&reply_name)?).event().open();
+            match (rpc, wake, reply) {
+                (Ok(rpc), Ok(wake), Ok(reply)) => return Ok(Service { name: n, rpc, wake, reply }),
+                (r, _, _) if start.elapsed() >= patience => {
+                    bail!("service {n} does not exist (is graph '{}' running? start it with `coin launch`): {:?}", self.graph_name, r.err())
+                }
+                _ => std::thread::sleep(Duration::from_millis(20)),
+            }
+        }
+    }
+
+    /// The answering end of `service`.
+    pub fn server(&self, service: &Service) -> anyhow::Result<Server> {
+        let server = service
+            .rpc
+            .server_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .create()
+            .map_err(|e| anyhow::anyhow!("a server on {}: {e:?}", service.name))?;
+        let listener = service.wake.listener_builder().create().map_err(|e| anyhow::anyhow!("a listener on {}: {e:?}", service.name))?;
+        let notifier = service.reply.notifier_builder().create().map_err(|e| anyhow::anyhow!("a notifier on {}: {e:?}", service.name))?;
+        Ok(Server { server, listener, notifier, name: service.name.clone() })
+    }
+
+    /// The asking end of `service`.
+    pub fn client(&self, service: &Service) -> anyhow::Result<Client> {
+        let client = service
+            .rpc
+            .client_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .create()
+            .map_err(|e| anyhow::anyhow!("a client on {}: {e:?}", service.name))?;
+        let notifier = service.wake.notifier_builder().create().map_err(|e| anyhow::anyhow!("a notifier on {}: {e:?}", service.name))?;
+        let listener = service.reply.listener_builder().create().map_err(|e| anyhow::anyhow!("a listener on {}: {e:?}", service.name))?;
+        Ok(Client { client, notifier, listener, seq: std::cell::Cell::new(0), name: service.name.clone() })
     }
 
     /// A sending end on `stream`, for messages up to `max_len` bytes to begin with.
@@ -215,6 +332,117 @@ impl Inbox {
     /// Empties the listener's pending wake-ups (after a wait returned).
     pub fn drain_events(&self) {
         let _ = self.listener.try_wait(|_| {});
+    }
+}
+
+/// A request received, to be answered through its [`Server`].
+pub type Request = ActiveRequest<Ipc, [u8], Header, [u8], Header>;
+/// A response received.
+pub type Reply = Response<Ipc, [u8], Header>;
+
+/// Writes a message with `header` into `buf` (zeroed first, so padding carries no old bytes).
+fn write_message(buf: &mut [std::mem::MaybeUninit<u8>], header: Header, fill: impl FnOnce(&mut Writer)) -> &mut [u8] {
+    for b in buf.iter_mut() {
+        b.write(0);
+    }
+    // SAFETY: every byte was just written.
+    let buf = unsafe { &mut *(buf as *mut [std::mem::MaybeUninit<u8>] as *mut [u8]) };
+    fill(&mut Writer::new(buf, header));
+    buf
+}
+
+/// A request–response server and the listener that wakes it.
+pub struct Server {
+    server: RawServer<Ipc, [u8], Header, [u8], Header>,
+    pub listener: Listener<Ipc>,
+    notifier: Notifier<Ipc>,
+    pub name: String,
+}
+
+impl Server {
+    /// The next request, if any.
+    pub fn receive(&self) -> anyhow::Result<Option<Request>> {
+        self.server.receive().map_err(|e| anyhow::anyhow!("receiving on {}: {e:?}", self.name))
+    }
+
+    pub fn has_requests(&self) -> bool {
+        self.server.has_requests().unwrap_or(false)
+    }
+
+    /// Answers `request` with one message: `fill` writes the payload in place.
+    pub fn respond(&self, request: &Request, mut header: Header, fill: impl FnOnce(&mut Writer)) -> anyhow::Result<()> {
+        header.about_seq = request.user_header().seq;
+        header.about_sender = request.user_header().sender;
+        let len = Writer::len(&header);
+        let mut r = request.loan_slice_uninit(len).map_err(|e| anyhow::anyhow!("loaning {len} bytes on {}: {e:?}", self.name))?;
+        *r.user_header_mut() = header;
+        write_message(r.payload_mut(), header, fill);
+        // SAFETY: `write_message` initialised every byte.
+        let r = unsafe { r.assume_init() };
+        r.send().map_err(|e| anyhow::anyhow!("answering on {}: {e:?}", self.name))?;
+        self.notifier.notify().map_err(|e| anyhow::anyhow!("notifying {}: {e:?}", self.name))?;
+        Ok(())
+    }
+
+    /// Answers `request` with an error saying `why`.
+    pub fn refuse(&self, request: &Request, graph: u64, sender: u64, why: &str) -> anyhow::Result<()> {
+        let mut h = Header::new(Kind::Error, graph, sender, request.user_header().space);
+        h.rows = 1;
+        h.dtype = crate::schema::DType::U8 as u32;
+        h.rank = 1;
+        h.shape[0] = why.len() as u32;
+        self.respond(request, h, |w| w.data_u8_mut().copy_from_slice(why.as_bytes()))
+    }
+
+    pub fn drain_events(&self) {
+        let _ = self.listener.try_wait(|_| {});
+    }
+}
+
+/// A request–response client, the notifier that wakes its server and the listener for replies.
+pub struct Client {
+    client: RawClient<Ipc, [u8], Header, [u8], Header>,
+    notifier: Notifier<Ipc>,
+    listener: Listener<Ipc>,
+    seq: std::cell::Cell<u64>,
+    pub name: String,
+}
+
+impl Client {
+    /// Sends one request and waits up to `timeout` for its answer. An error response becomes
+    /// an error naming the service and the server's reason.
+    pub fn call(&self, mut header: Header, fill: impl FnOnce(&mut Writer), timeout: Duration) -> anyhow::Result<Reply> {
+        self.seq.set(self.seq.get() + 1);
+        header.seq = self.seq.get();
+        let len = Writer::len(&header);
+        let mut r = self.client.loan_slice_uninit(len).map_err(|e| anyhow::anyhow!("loaning {len} bytes on {}: {e:?}", self.name))?;
+        *r.user_header_mut() = header;
+        write_message(r.payload_mut(), header, fill);
+        // SAFETY: `write_message` initialised every byte.
+        let r = unsafe { r.assume_init() };
+        let pending = r.send().map_err(|e| anyhow::anyhow!("sending a request on {}: {e:?}", self.name))?;
+        self.notifier.notify().map_err(|e| anyhow::anyhow!("notifying {}: {e:?}", self.name))?;
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            if let Some(reply) = pending.receive().map_err(|e| anyhow::anyhow!("receiving on {}: {e:?}", self.name))? {
+                let h = reply.user_header();
+                if h.kind == Kind::Error as u32 {
+                    let why = View::new(h, reply.payload(), h.graph, Kind::Error, None)
+                        .map(|v| String::from_utf8_lossy(v.data_u8()).into_owned())
+                        .unwrap_or_else(|e| format!("an unreadable error ({e})"));
+                    bail!("{} refused the request: {why}", self.name);
+                }
+                return Ok(reply);
+            }
+            let now = std::time::Instant::now();
+            if now >= deadline {
+                bail!("no answer on {} within {timeout:?} (is its server alive?)", self.name);
+            }
+            if pending.number_of_server_connections() == 0 {
+                bail!("nothing serves {} (is its process running?)", self.name);
+            }
+            let _ = self.listener.timed_wait(|_| {}, (deadline - now).min(Duration::from_millis(50)));
+        }
     }
 }
 

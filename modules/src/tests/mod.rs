@@ -252,7 +252,7 @@ fn image_modules_take_a_frozen_resnet18_trunk_from_torchvision_weights() {
 
 #[test]
 fn gradients_through_the_frozen_controller_and_heads_equal_in_process_autograd() {
-    use crate::gradients::{controller_vjp, head_loss_grad};
+    use crate::plug::{LocalRest, loss_grad};
     let cfg = tiny_config();
     let (obs, act) = all_spaces();
     let learning = Learning { train: None, freeze: vec!["controller".parse().unwrap(), "action_heads".parse().unwrap()] };
@@ -265,28 +265,12 @@ fn gradients_through_the_frozen_controller_and_heads_equal_in_process_autograd()
     // The same loss, assembled from the frozen modules' answers.
     let parts: Vec<Tensor> = b.groups.iter().map(|(s, input)| model.perception[s].forward(input, &Device::Cpu).unwrap()).collect();
     let obs_emb = Tensor::cat(&parts, 0).unwrap();
-    let emb = model.controller.forward(&obs_emb.detach(), &b.prompts).unwrap();
     let n = b.rows();
-    let mut d_emb = vec![0f32; emb.elem_count()];
-    let per = emb.elem_count() / n;
-    let mut total = 0f32;
-    for (space, head) in &model.heads {
-        let mine: Vec<usize> = (0..n).filter(|&r| b.action_spaces[r] == *space).collect();
-        let idx = Tensor::from_vec(mine.iter().map(|&r| r as u32).collect::<Vec<_>>(), mine.len(), &Device::Cpu).unwrap();
-        let targets: Vec<u32> = mine.iter().map(|&r| b.targets[r]).collect();
-        let (l, g) = head_loss_grad(head, &emb.index_select(&idx, 0).unwrap(), &targets).unwrap();
-        total += l;
-        let g = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        for (k, &r) in mine.iter().enumerate() {
-            for j in 0..per {
-                d_emb[r * per + j] = g[k * per + j] / n as f32;
-            }
-        }
-    }
-    let loss_ref = loss.to_scalar::<f32>().unwrap();
-    assert!((total / n as f32 - loss_ref).abs() <= 1e-5 * loss_ref.abs(), "{} vs {loss_ref}", total / n as f32);
-    let d_emb = Tensor::from_vec(d_emb, emb.dims(), &Device::Cpu).unwrap();
-    let d_obs = controller_vjp(&model.controller, &obs_emb, &b.prompts, &d_emb).unwrap();
+    let mut rest = LocalRest { controller: &model.controller, heads: &model.heads };
+    let (total, _, d_obs) = loss_grad(&mut rest, &obs_emb.detach(), &b).unwrap();
+    let loss_ref = loss.to_scalar::<f32>().unwrap() as f64;
+    assert!((total / n as f64 - loss_ref).abs() <= 1e-5 * loss_ref.abs(), "{} vs {loss_ref}", total / n as f64);
+    let d_obs = (d_obs / n as f64).unwrap();
     let chained = (obs_emb * d_obs).unwrap().sum_all().unwrap().backward().unwrap();
 
     let mut compared = 0;

@@ -35,17 +35,27 @@ pub struct LaunchArgs {
     episodes_out: Option<PathBuf>,
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Observation spaces whose perception module is not started: their episodes wait for one
+    /// to be plugged in with `coin plug`.
+    #[arg(long, value_delimiter = ',')]
+    unplugged: Vec<coin_env::ObservationSpace>,
+    /// Seconds an episode waits for a module of its space before it ends as unserved.
+    #[arg(long, default_value_t = 120.0)]
+    unserved_timeout: f64,
 }
 
 pub fn run(a: LaunchArgs) -> anyhow::Result<()> {
     let graph = match (&a.graph_file, &a.run, &a.combos, a.episodes) {
         (Some(f), None, None, None) => Graph::read(f).map_err(UsageError)?,
-        (None, Some(run), Some(c), Some(n)) => Graph::new(&a.graph, run, c.0.clone(), n, a.envs, a.json.clone()).map_err(UsageError)?,
+        (None, Some(run), Some(c), Some(n)) => {
+            Graph { json: a.json.clone(), ..Graph::unplugged(&a.graph, run, c.0.clone(), n, a.envs, &a.unplugged).map_err(UsageError)? }
+        }
         _ => return Err(UsageError("give a graph file, or --run, --combos and --episodes".into()).into()),
     };
     crate::cli::train::device(&a.device)?;
     graph.check_modules().map_err(UsageError)?;
-    let opts = LaunchOptions { binary: std::env::current_exe()?, device: a.device.clone(), ready_timeout: Duration::from_secs(120) };
+    let unserved_timeout = Duration::try_from_secs_f64(a.unserved_timeout).map_err(|e| UsageError(format!("--unserved-timeout {}: {e}", a.unserved_timeout)))?;
+    let opts = LaunchOptions { binary: std::env::current_exe()?, device: a.device.clone(), ready_timeout: Duration::from_secs(120), unserved_timeout };
     let names: Vec<&str> = graph.processes.iter().map(|p| p.name.as_str()).collect();
     eprintln!("graph '{}': {} processes ({})", graph.name, names.len(), names.join(", "));
     let total = (graph.combos.len() * graph.episodes) as u64;
@@ -62,6 +72,12 @@ pub fn run(a: LaunchArgs) -> anyhow::Result<()> {
         if c.rejected > 0 {
             msg.push_str(&format!(", {} messages refused", c.rejected));
         }
+        if c.waiting > 0 {
+            msg.push_str(&format!(", {} episodes waiting for a module", c.waiting));
+        }
+        if c.interrupted > 0 {
+            msg.push_str(&format!(", {} interrupted", c.interrupted));
+        }
         bar.set_position(c.finished as u64);
         bar.set_message(msg.clone());
         if bar.is_hidden() && last_print.elapsed() > Duration::from_secs(2) {
@@ -73,6 +89,10 @@ pub fn run(a: LaunchArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let r = result.with_context(|| format!("running graph '{}'", graph.name))?;
     print!("{}", table(&r.report));
+    let unserved = r.episodes.iter().filter(|e| e.unserved).count();
+    if unserved > 0 {
+        eprintln!("{unserved} episodes were never served: no module of their observation space was plugged in within {:?}", opts.unserved_timeout);
+    }
     eprintln!("{} episodes, {} steps in {:.1} s ({:.0} steps/s) through the process graph", r.episodes.len(), r.steps, r.seconds, r.steps as f64 / r.seconds);
     if let Some(path) = &a.episodes_out {
         let records: Vec<EpisodeRecord> = r

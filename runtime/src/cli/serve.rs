@@ -26,6 +26,9 @@ pub enum ServeCommand {
         envs: usize,
         #[arg(long, default_value_t = 64)]
         image_size: usize,
+        /// Seconds an episode waits for a module of its observation space before it ends as unserved.
+        #[arg(long, default_value_t = 120.0)]
+        unserved_timeout: f64,
     },
     /// One observation space's perception module.
     Perception {
@@ -38,14 +41,12 @@ pub enum ServeCommand {
         #[arg(long, default_value = "cpu")]
         device: String,
     },
-    /// The controller, for every stream of the graph.
+    /// The controller, for every observation space and the graph's action spaces.
     Controller {
         #[arg(long)]
         graph: String,
         #[arg(long)]
         run: PathBuf,
-        #[arg(long, value_delimiter = ',')]
-        obs_spaces: Vec<ObservationSpace>,
         #[arg(long, value_delimiter = ',')]
         action_spaces: Vec<ActionSpace>,
         #[arg(long, default_value_t = 512)]
@@ -68,19 +69,20 @@ pub enum ServeCommand {
 
 pub fn run(c: ServeCommand) -> anyhow::Result<()> {
     match c {
-        ServeCommand::Env { graph, combos, episodes, envs, image_size } => env_worker::run(env_worker::EnvConfig {
+        ServeCommand::Env { graph, combos, episodes, envs, image_size, unserved_timeout } => env_worker::run(env_worker::EnvConfig {
             graph,
             combos: combos.0,
             episodes,
             envs,
             image_size,
             resend_after: Duration::from_secs(5),
+            unserved_timeout: Duration::try_from_secs_f64(unserved_timeout).map_err(|e| super::UsageError(format!("--unserved-timeout {unserved_timeout}: {e}")))?,
         }),
         ServeCommand::Perception { graph, run, space, device: d } => {
             perception::run(perception::PerceptionConfig { graph, run, space, device: device(&d)? })
         }
-        ServeCommand::Controller { graph, run, obs_spaces, action_spaces, max_batch, device: d } => {
-            controller::run(controller::ControllerConfig { graph, run, obs_spaces, action_spaces, device: device(&d)?, max_batch })
+        ServeCommand::Controller { graph, run, action_spaces, max_batch, device: d } => {
+            controller::run(controller::ControllerConfig { graph, run, action_spaces, device: device(&d)?, max_batch })
         }
         ServeCommand::ActionHead { graph, run, space, device: d } => {
             action_head::run(action_head::HeadConfig { graph, run, space, device: device(&d)? })

@@ -1,29 +1,88 @@
-//! The controller process: consumes the embedding stream of every observation space, runs
-//! one batched forward for all the environments whose embeddings have arrived (whatever their
-//! spaces), and publishes the action embeddings per action space.
+//! The controller process: the registry of perception modules, the batched forward of every
+//! environment whose embeddings have arrived (whatever their spaces), and the gradient service
+//! of its frozen weights.
+//!
+//! - **Registration** (`register/controller`): a perception module asks to be plugged in for
+//!   its space; the controller checks its output shape and from then on takes that space's
+//!   embeddings from it alone (a newer module replaces an older one at once: every row is
+//!   produced whole by one module, so every step is served wholly by one). `Remove` unplugs.
+//!   A module whose iceoryx2 node dies is unplugged too. Which sender serves each space is
+//!   published on `served/all`, where the env worker and the modules read it.
+//! - **Inference**: one forward per loop for every embedding row waiting, published per action
+//!   space on `actemb/<space>`.
+//! - **Gradients** (`grad/controller`): between inference batches, forward and vector–Jacobian
+//!   products for a trainer of a new module.
 
-use std::collections::BTreeMap;
-use std::time::Duration;
+use std::collections::{BTreeMap, BTreeSet};
+use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
 use coin_env::{ActionSpace, ObservationSpace};
 use coin_modules::checkpoint::RunDir;
-use coin_modules::controller::Prompts;
+use coin_modules::controller::{Controller, Prompts};
 use coin_modules::train::RunManifest;
+use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 
 use super::{Control, read_errors, reject, wait};
-use crate::schema::{DType, Header, Invalid, Kind, Row};
-use crate::transport::{Inbox, Ipc, Outbox, Ports, view};
+use crate::schema::{DType, Header, Invalid, Kind, Registration, RegistrationReply, Row, View};
+use crate::transport::{Inbox, Ipc, Outbox, Ports, Request, Server, view};
 
 pub struct ControllerConfig {
     pub graph: String,
     pub run: std::path::PathBuf,
-    pub obs_spaces: Vec<ObservationSpace>,
     pub action_spaces: Vec<ActionSpace>,
     pub device: Device,
     /// Most environments in one forward.
     pub max_batch: usize,
+}
+
+/// The module serving a space.
+#[derive(Debug, Clone)]
+struct Plugged {
+    sender: u64,
+    node: String,
+    checkpoint: String,
+}
+
+/// What the controller knows and checks every message against.
+struct Model {
+    controller: Controller,
+    l: usize,
+    d: usize,
+    q: usize,
+    vocab: u32,
+    action_spaces: Vec<ActionSpace>,
+    device: Device,
+}
+
+impl Model {
+    /// Checks an embedding-shaped message: `[L, d]` f32 rows with token prompts that fit.
+    fn check(&self, v: &View) -> Result<(), Invalid> {
+        v.expect_data(DType::F32, &[self.l as u32, self.d as u32])?;
+        if v.header.prompt_dtype != DType::U32 as u32 {
+            return Err(Invalid::Shape("embedding prompts are token ids".into()));
+        }
+        for (r, row) in v.rows().iter().enumerate() {
+            if row.action_space as usize >= ActionSpace::ALL.len() || !self.action_spaces.contains(&ActionSpace::ALL[row.action_space as usize]) {
+                return Err(Invalid::Row { row: r, what: format!("action space {} has no head in this graph", row.action_space) });
+            }
+            let p = v.prompt_tokens(r);
+            if p.len() as u32 > v.header.prompt_width || p.iter().any(|&t| t >= self.vocab) {
+                return Err(Invalid::Row { row: r, what: "a prompt token outside the vocabulary".into() });
+            }
+            if self.l + p.len() + self.q > self.controller.cfg.n_positions {
+                return Err(Invalid::Row { row: r, what: format!("a prompt of {} tokens is too long", p.len()) });
+            }
+        }
+        v.expect_finite()
+    }
+
+    fn inputs(&self, v: &View) -> candle_core::Result<(Tensor, Prompts)> {
+        let n = v.rows().len();
+        let prompts: Vec<Vec<u32>> = (0..n).map(|r| v.prompt_tokens(r).to_vec()).collect();
+        Ok((Tensor::from_slice(v.data_f32(), (n, self.l, self.d), &self.device)?, Prompts::new(&prompts)))
+    }
 }
 
 pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
@@ -33,61 +92,93 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
     let manifest = RunManifest::read(&run)?;
     let modules = manifest.modules(&run)?;
     let m = &manifest.config.model;
-    let (controller, _) = coin_modules::model::load_controller(&modules.module("controller", None), &cfg.device, true, m.action_tokens, m.obs_tokens, 0)?;
-    let (l, d, q) = (m.obs_tokens, manifest.config.d(), m.action_tokens);
+    let (controller, store) = coin_modules::model::load_controller(&modules.module("controller", None), &cfg.device, true, m.action_tokens, m.obs_tokens, 0)?;
     let vocab = controller.cfg.vocab_size as u32;
+    let model = Model { controller, l: m.obs_tokens, d: manifest.config.d(), q: m.action_tokens, vocab, action_spaces: cfg.action_spaces.clone(), device: cfg.device.clone() };
+    let weights_sha256 = store.digest();
+    let run_path = std::fs::canonicalize(&cfg.run).unwrap_or(cfg.run.clone()).display().to_string();
 
     let patience = Duration::from_secs(30);
     let control = Control::open(&ports)?;
+    // Every space's stream exists from the launch on, so a module can plug in at any time.
     let mut inputs: Vec<(ObservationSpace, Inbox, Outbox)> = Vec::new();
-    for &s in &cfg.obs_spaces {
+    for &s in ObservationSpace::ALL {
         let inbox = ports.inbox(&ports.open("emb", s.name(), patience)?)?;
         let errors = ports.outbox(&ports.open("error", &format!("emb-{}", s.name()), patience)?, 4096)?;
         inputs.push((s, inbox, errors));
     }
     let mut outputs: BTreeMap<ActionSpace, (Outbox, Inbox)> = BTreeMap::new();
     for &a in &cfg.action_spaces {
-        let out = ports.outbox(&ports.open("actemb", a.name(), patience)?, cfg.max_batch * (q * d * 4 + 64))?;
+        let out = ports.outbox(&ports.open("actemb", a.name(), patience)?, cfg.max_batch * (model.q * model.d * 4 + 64))?;
         let errors = ports.inbox(&ports.open("error", &format!("actemb-{}", a.name()), patience)?)?;
         outputs.insert(a, (out, errors));
     }
+    let register = ports.server(&ports.open_service("register", "controller", patience)?)?;
+    let grad = ports.server(&ports.open_service("grad", "controller", patience)?)?;
+    let served_out = ports.outbox(&ports.open("served", "all", patience)?, 4096)?;
     let waitset = WaitSetBuilder::new().create::<Ipc>().map_err(|e| anyhow::anyhow!("a wait set: {e:?}"))?;
     let mut guards = Vec::new();
     for (_, inbox, _) in &inputs {
         guards.push(waitset.attach_notification(&inbox.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?);
     }
-    guards.push(waitset.attach_notification(&control.down.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?);
+    for listener in [&control.down.listener, &register.listener, &grad.listener] {
+        guards.push(waitset.attach_notification(listener).map_err(|e| anyhow::anyhow!("{e:?}"))?);
+    }
     control.ready(&ports, role)?;
 
+    let mut plugged: [Option<Plugged>; 6] = Default::default();
+    // Senders replaced or removed: their late messages are dropped without a word.
+    let mut retired: BTreeSet<u64> = BTreeSet::new();
+    let mut last_served = Instant::now() - Duration::from_secs(1);
+    let mut last_liveness = Instant::now();
+    let mut changed = true;
     loop {
-        // Everything that has arrived, up to a batch.
+        while let Some(req) = register.receive()? {
+            let reply = registration(&req, &ports, &model, &mut plugged, &mut retired, &weights_sha256, &run_path, &mut changed);
+            let text = serde_json::to_string(&reply)?;
+            let mut h = Header::new(Kind::RegisterReply, ports.graph, ports.sender, 0);
+            h.rows = 1;
+            h.dtype = DType::U8 as u32;
+            h.rank = 1;
+            h.shape[0] = text.len() as u32;
+            register.respond(&req, h, |w| w.data_u8_mut().copy_from_slice(text.as_bytes()))?;
+        }
+        if last_liveness.elapsed() > Duration::from_millis(250) {
+            last_liveness = Instant::now();
+            let alive = alive_nodes();
+            for (k, p) in plugged.iter_mut().enumerate() {
+                if let Some(m) = p
+                    && !alive.contains(&m.node)
+                {
+                    eprintln!("[{role}] the {} module ({:#x}) died; its space is unplugged", ObservationSpace::ALL[k], m.sender);
+                    retired.insert(m.sender);
+                    *p = None;
+                    changed = true;
+                }
+            }
+        }
+        if changed || last_served.elapsed() > Duration::from_millis(200) {
+            publish_served(&served_out, &ports, &plugged)?;
+            last_served = Instant::now();
+            changed = false;
+        }
+
+        // Every embedding that has arrived from a plugged module, up to a batch.
         let mut rows: Vec<Row> = Vec::new();
         let mut prompts: Vec<Vec<u32>> = Vec::new();
         let mut obs: Vec<f32> = Vec::new();
         for (space, inbox, errors) in &inputs {
             while rows.len() < cfg.max_batch {
                 let Some(s) = inbox.receive()? else { break };
+                let sender = s.user_header().sender;
+                if retired.contains(&sender) {
+                    continue;
+                }
                 let checked = view(&s, ports.graph, Kind::Embedding, Some(space.index() as u32)).and_then(|v| {
-                    v.expect_data(DType::F32, &[l as u32, d as u32])?;
-                    if v.header.prompt_dtype != DType::U32 as u32 {
-                        return Err(Invalid::Shape("embedding prompts are token ids".into()));
+                    if plugged[space.index()].as_ref().is_none_or(|p| p.sender != sender) {
+                        return Err(Invalid::Shape(format!("sender {sender:#x} is not the registered {space} module; register first")));
                     }
-                    for (r, row) in v.rows().iter().enumerate() {
-                        if row.action_space as usize >= ActionSpace::ALL.len()
-                            || !cfg.action_spaces.contains(&ActionSpace::ALL[row.action_space as usize])
-                        {
-                            return Err(Invalid::Row { row: r, what: format!("action space {} has no head in this graph", row.action_space) });
-                        }
-                        let p = v.prompt_tokens(r);
-                        if p.len() as u32 > v.header.prompt_width || p.iter().any(|&t| t >= vocab) {
-                            return Err(Invalid::Row { row: r, what: "a prompt token outside the vocabulary".into() });
-                        }
-                        if l + p.len() + q > controller.cfg.n_positions {
-                            return Err(Invalid::Row { row: r, what: format!("a prompt of {} tokens is too long", p.len()) });
-                        }
-                    }
-                    v.expect_finite()?;
-                    Ok(v)
+                    model.check(&v).map(|_| v)
                 });
                 match checked {
                     Ok(v) => {
@@ -103,8 +194,9 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
         }
         if !rows.is_empty() {
             let b = rows.len();
-            let x = Tensor::from_vec(obs, (b, l, d), &cfg.device)?;
-            let emb = controller.forward(&x, &Prompts::new(&prompts))?.flatten_all()?.to_vec1::<f32>()?;
+            let (q, d) = (model.q, model.d);
+            let x = Tensor::from_vec(obs, (b, model.l, d), &cfg.device)?;
+            let emb = model.controller.forward(&x, &Prompts::new(&prompts))?.flatten_all()?.to_vec1::<f32>()?;
             for (&space, (out, _)) in &outputs {
                 let mine: Vec<usize> = (0..b).filter(|&r| rows[r].action_space as usize == space.index()).collect();
                 if mine.is_empty() {
@@ -123,15 +215,171 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
                 })?;
             }
         }
+        // One gradient request per inference batch, so the environments keep their pace.
+        if let Some(req) = grad.receive()? {
+            serve_gradient(&grad, &req, &ports, &model)?;
+        }
         for (_, errors) in outputs.values() {
             read_errors(errors, &ports, role)?;
         }
         if control.stop_requested(ports.graph)? {
             return Ok(());
         }
-        let all: Vec<&Inbox> = inputs.iter().map(|(_, i, _)| i).chain([&control.down]).collect();
-        if inputs.iter().all(|(_, i, _)| !i.subscriber.has_samples().unwrap_or(false)) {
-            wait(&waitset, &all, Duration::from_millis(200))?;
+        let busy = inputs.iter().any(|(_, i, _)| i.subscriber.has_samples().unwrap_or(false)) || grad.has_requests() || register.has_requests();
+        if !busy {
+            let all: Vec<&Inbox> = inputs.iter().map(|(_, i, _)| i).chain([&control.down]).collect();
+            wait(&waitset, &all, Duration::from_millis(100))?;
+            register.drain_events();
+            grad.drain_events();
+        }
+    }
+}
+
+/// The ids of the iceoryx2 nodes alive on this machine.
+fn alive_nodes() -> BTreeSet<String> {
+    let mut alive = BTreeSet::new();
+    let _ = Node::<Ipc>::list(Config::global_config(), |state| {
+        if let NodeState::<Ipc>::Alive(v) = state {
+            alive.insert(v.id().to_string());
+        }
+        CallbackProgression::Continue
+    });
+    alive
+}
+
+fn publish_served(out: &Outbox, ports: &Ports, plugged: &[Option<Plugged>; 6]) -> anyhow::Result<()> {
+    let mut h = Header::new(Kind::Served, ports.graph, ports.sender, 0);
+    h.rows = 1;
+    h.dtype = DType::U32 as u32;
+    h.rank = 2;
+    h.shape[..2].copy_from_slice(&[6, 2]);
+    out.send(h, |w| {
+        for (k, p) in plugged.iter().enumerate() {
+            let s = p.as_ref().map_or(0, |p| p.sender);
+            w.data_u32_mut()[2 * k..2 * k + 2].copy_from_slice(&[s as u32, (s >> 32) as u32]);
+        }
+    })?;
+    Ok(())
+}
+
+/// Decides a registration request; never fails (a bad request is answered, not fatal).
+#[allow(clippy::too_many_arguments)]
+fn registration(
+    req: &Request,
+    ports: &Ports,
+    model: &Model,
+    plugged: &mut [Option<Plugged>; 6],
+    retired: &mut BTreeSet<u64>,
+    weights_sha256: &str,
+    run: &str,
+    changed: &mut bool,
+) -> RegistrationReply {
+    let mut reply = RegistrationReply {
+        accepted: false,
+        message: String::new(),
+        previous: None,
+        run: run.to_string(),
+        obs_tokens: model.l,
+        d: model.d,
+        weights_sha256: weights_sha256.to_string(),
+        served: vec![],
+    };
+    let decided = (|| -> Result<String, String> {
+        let v = View::new(req.user_header(), req.payload(), ports.graph, Kind::Register, None).map_err(|e| e.to_string())?;
+        let r: Registration = serde_json::from_slice(v.data_u8()).map_err(|e| format!("a malformed registration: {e}"))?;
+        let space_of = |s: &str| s.parse::<ObservationSpace>().map_err(|e| e.to_string());
+        match r {
+            Registration::Describe => Ok("described".into()),
+            Registration::Remove { space } => {
+                let s = space_of(&space)?;
+                let old = plugged[s.index()].take().ok_or(format!("no module serves {s}"))?;
+                retired.insert(old.sender);
+                reply.previous = Some(old.sender);
+                *changed = true;
+                eprintln!("[controller] unplugged the {s} module ({:#x})", old.sender);
+                Ok(format!("unplugged the {s} module"))
+            }
+            Registration::Plug { space, obs_tokens, d, sender, node, checkpoint_sha256 } => {
+                let s = space_of(&space)?;
+                if (obs_tokens, d) != (model.l, model.d) {
+                    return Err(format!("a module giving [{obs_tokens}, {d}] per row; this controller reads [{}, {}]", model.l, model.d));
+                }
+                if sender == 0 || retired.contains(&sender) {
+                    return Err(format!("sender id {sender:#x} is not usable"));
+                }
+                let old = plugged[s.index()].replace(Plugged { sender, node, checkpoint: checkpoint_sha256.clone() });
+                *changed = true;
+                match old {
+                    Some(o) if o.sender != sender => {
+                        retired.insert(o.sender);
+                        reply.previous = Some(o.sender);
+                        eprintln!("[controller] the {s} module {sender:#x} (checkpoint {}) replaces {:#x} ({})", short(&checkpoint_sha256), o.sender, short(&o.checkpoint));
+                        Ok(format!("replaced the {s} module"))
+                    }
+                    _ => {
+                        eprintln!("[controller] plugged the {s} module {sender:#x} (checkpoint {})", short(&checkpoint_sha256));
+                        Ok(format!("plugged the {s} module"))
+                    }
+                }
+            }
+        }
+    })();
+    match decided {
+        Ok(m) => {
+            reply.accepted = true;
+            reply.message = m;
+        }
+        Err(m) => reply.message = m,
+    }
+    reply.served = plugged.iter().map(|p| p.as_ref().map_or(0, |p| p.sender)).collect();
+    reply
+}
+
+fn short(sha: &str) -> &str {
+    &sha[..sha.len().min(12)]
+}
+
+/// Answers a forward or vector–Jacobian request on the frozen weights, or refuses it.
+fn serve_gradient(server: &Server, req: &Request, ports: &Ports, model: &Model) -> anyhow::Result<()> {
+    let kind = Kind::from_u32(req.user_header().kind);
+    let (q, l, d) = (model.q, model.l, model.d);
+    let answer = (|| -> anyhow::Result<(Kind, Vec<f32>, usize, Vec<Row>)> {
+        let want = match kind {
+            Some(k @ (Kind::GradForward | Kind::GradVjp)) => k,
+            _ => return Err(Invalid::Shape(format!("message kind {} on the controller's gradient service", req.user_header().kind)).into()),
+        };
+        let v = View::new(req.user_header(), req.payload(), ports.graph, want, None)?;
+        model.check(&v)?;
+        let (obs, prompts) = model.inputs(&v)?;
+        let n = v.rows().len();
+        if want == Kind::GradForward {
+            let emb = model.controller.forward(&obs, &prompts)?;
+            return Ok((Kind::GradForwardReply, emb.flatten_all()?.to_vec1()?, q * d, v.rows().to_vec()));
+        }
+        if v.header.aux_len as usize != q * d {
+            return Err(Invalid::Shape(format!("an upstream gradient of {} f32 per row, expected [{q}, {d}]", v.header.aux_len)).into());
+        }
+        let upstream = Tensor::from_slice(v.aux_f32(), (n, q, d), &model.device)?;
+        let g = coin_modules::gradients::controller_vjp(&model.controller, &obs, &prompts, &upstream)?;
+        Ok((Kind::GradVjpReply, g.flatten_all()?.to_vec1()?, l * d, v.rows().to_vec()))
+    })();
+    match answer {
+        Ok((kind, data, per, rows)) => {
+            let mut h = Header::new(kind, ports.graph, ports.sender, 0);
+            h.rows = rows.len() as u32;
+            h.dtype = DType::F32 as u32;
+            h.rank = 2;
+            h.shape[..2].copy_from_slice(&if kind == Kind::GradForwardReply { [q as u32, d as u32] } else { [l as u32, d as u32] });
+            server.respond(req, h, |w| {
+                for (k, r) in rows.iter().enumerate() {
+                    w.rows_mut()[k] = Row { prompt_len: 0, data_len: per as u16, ..*r };
+                }
+                w.data_f32_mut().copy_from_slice(&data);
+            })
+        }
+        Err(e) => {
+            eprintln!("[controller] refused a gradient request: {e:#}");
+            server.refuse(req, ports.graph, ports.sender, &format!("{e:#}"))
         }
     }
 }

@@ -1,6 +1,12 @@
 //! The env worker: hosts many environment instances of any combinations, publishes each
 //! environment's observation on its observation space's stream, and steps it when its action
 //! comes back. Episodes run on evaluation seeds, the same as `coin eval`'s.
+//!
+//! It plays only the spaces the controller says are served (`served/all`): episodes of a space
+//! without a module wait for one (and after `unserved_timeout` end as unserved); when a
+//! space's module goes away its running episodes are interrupted and played again later; when
+//! a module replaces another, the space's pending observations are sent again. Delivery is at
+//! least once, so an action for a step already taken is a duplicate and ignored.
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::time::{Duration, Instant};
@@ -28,6 +34,8 @@ pub struct EnvConfig {
     pub image_size: usize,
     /// Re-send an observation whose action has not come back after this long.
     pub resend_after: Duration,
+    /// Episodes of a space no module serves end as unserved after waiting this long.
+    pub unserved_timeout: Duration,
 }
 
 /// How one episode ended.
@@ -37,6 +45,8 @@ pub struct EpisodeResult {
     pub combo: u32,
     pub episode: u32,
     pub success: bool,
+    /// No module served its observation space in time: it was never played to its end.
+    pub unserved: bool,
     pub steps: u32,
     /// `coin_modules::eval::digest` of the actions taken.
     pub actions: u64,
@@ -47,11 +57,20 @@ pub const DONE_WIDTH: usize = 7;
 
 impl EpisodeResult {
     pub fn encode(&self) -> [u32; DONE_WIDTH] {
-        [self.env, self.combo, self.episode, self.success as u32, self.steps, self.actions as u32, (self.actions >> 32) as u32]
+        let status = if self.unserved { 2 } else { self.success as u32 };
+        [self.env, self.combo, self.episode, status, self.steps, self.actions as u32, (self.actions >> 32) as u32]
     }
 
     pub fn decode(e: &[u32]) -> EpisodeResult {
-        EpisodeResult { env: e[0], combo: e[1], episode: e[2], success: e[3] == 1, steps: e[4], actions: e[5] as u64 | (e[6] as u64) << 32 }
+        EpisodeResult {
+            env: e[0],
+            combo: e[1],
+            episode: e[2],
+            success: e[3] == 1,
+            unserved: e[3] == 2,
+            steps: e[4],
+            actions: e[5] as u64 | (e[6] as u64) << 32,
+        }
     }
 }
 
@@ -75,7 +94,6 @@ struct Live {
 }
 
 struct Worker<'a> {
-    cfg: &'a EnvConfig,
     ports: &'a Ports,
     observer: Observer,
     obs_out: BTreeMap<ObservationSpace, Outbox>,
@@ -207,17 +225,20 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
         let errors = ports.outbox(&ports.open("error", &format!("action-{}", a.name()), patience)?, 4096)?;
         actions.push((a, inbox, errors));
     }
+    let served_in = ports.inbox(&ports.open("served", "all", patience)?)?;
     let observer = Observer::new(cfg.image_size).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let mut w = Worker { cfg: &cfg, ports: &ports, observer, obs_out, live: HashMap::new() };
+    let mut w = Worker { ports: &ports, observer, obs_out, live: HashMap::new() };
 
     let waitset = WaitSetBuilder::new().create::<Ipc>().map_err(|e| anyhow::anyhow!("a wait set: {e:?}"))?;
     let mut guards = Vec::new();
     for (_, inbox, _) in &actions {
         guards.push(waitset.attach_notification(&inbox.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?);
     }
-    guards.push(waitset.attach_notification(&control.down.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?);
+    for i in [&control.down, &served_in] {
+        guards.push(waitset.attach_notification(&i.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?);
+    }
     let mut inboxes: Vec<&Inbox> = actions.iter().map(|(_, i, _)| i).collect();
-    inboxes.push(&control.down);
+    inboxes.extend([&control.down, &served_in]);
 
     control.ready(&ports, role)?;
     // Wait for the launcher's go.
@@ -235,87 +256,149 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
     let total = queue.len();
     let mut next_id = 0u32;
     let mut results: Vec<EpisodeResult> = Vec::with_capacity(total);
-    let mut steps = 0u64;
-    let mut rejected = 0u64;
-    let start_env = |w: &mut Worker, combo: u32, episode: u32, id: u32| {
-        let env = Env::new(w.cfg.combos[combo as usize], Split::Eval.seed(episode as u64));
-        w.live.insert(id, Live { env, actions: Vec::new(), combo, episode, sent: Instant::now() });
-    };
-    let mut fresh = Vec::new();
-    while w.live.len() < cfg.envs.max(1) {
-        let Some((c, i)) = queue.pop_front() else { break };
-        start_env(&mut w, c, i, next_id);
-        fresh.push(next_id);
-        next_id += 1;
-    }
-    w.publish(&fresh)?;
+    let mut n = Counts::default();
+    let mut served = [0u64; 6];
+    let mut unserved_since = [Instant::now(); 6];
     let mut last_progress = Instant::now();
     let mut done_sent = false;
     loop {
+        let mut to_publish = Vec::new();
+        if let Some(now) = super::latest_served(&served_in, ports.graph)? {
+            for (k, &space) in ObservationSpace::ALL.iter().enumerate() {
+                let (was, is) = (served[k], now[k]);
+                if was == is {
+                    continue;
+                }
+                let mine: Vec<u32> = w.live.iter().filter(|(_, l)| l.env.combo().obs == space).map(|(id, _)| *id).collect();
+                if is == 0 {
+                    // Its module went away: its episodes stop here and are played again later.
+                    for id in &mine {
+                        let l = w.live.remove(id).expect("listed");
+                        queue.push_front((l.combo, l.episode));
+                    }
+                    n.interrupted += mine.len() as u32;
+                    unserved_since[k] = Instant::now();
+                    if !mine.is_empty() {
+                        eprintln!("[{role}] {space} is no longer served: {} running episodes interrupted, to be played again", mine.len());
+                    }
+                } else if was != 0 {
+                    // A new module: what the old one had not answered goes to the new one.
+                    to_publish.extend(mine);
+                }
+            }
+            served = now;
+        }
+        let is_served = |c: u32| served[cfg.combos[c as usize].obs.index()] != 0;
         let mut ready = Vec::new();
         for (space, inbox, errors) in &actions {
             while let Some(s) = inbox.receive()? {
                 let checked = view(&s, ports.graph, Kind::Action, Some(space.index() as u32)).and_then(|v| {
                     v.expect_data(DType::U32, &[1])?;
-                    // Every row must be an environment waiting for this very step's action.
+                    let mut fresh = Vec::new();
                     for (r, row) in v.rows().iter().enumerate() {
-                        let l = w.live.get(&row.env).ok_or(Invalid::UnknownEnv(row.env))?;
-                        if row.step as usize != l.env.steps() {
-                            return Err(Invalid::StepOrder { env: row.env, found: row.step, expected: l.env.steps() as u32 });
-                        }
                         if v.data_u32()[r] as usize >= space.num_actions() {
                             return Err(Invalid::Row { row: r, what: format!("action {} is not in {space}", v.data_u32()[r]) });
                         }
+                        let Some(l) = w.live.get(&row.env) else {
+                            // An environment that has ended (ids are never reused) or was interrupted.
+                            if row.env < next_id {
+                                n.duplicates += 1;
+                                continue;
+                            }
+                            return Err(Invalid::UnknownEnv(row.env));
+                        };
+                        match (row.step as usize).cmp(&l.env.steps()) {
+                            std::cmp::Ordering::Less => n.duplicates += 1,
+                            std::cmp::Ordering::Equal => fresh.push((row.env, row.step, v.data_u32()[r] as u8)),
+                            std::cmp::Ordering::Greater => {
+                                return Err(Invalid::StepOrder { env: row.env, found: row.step, expected: l.env.steps() as u32 });
+                            }
+                        }
                     }
-                    Ok(v.rows().iter().zip(v.data_u32()).map(|(row, &a)| (row.env, a as u8)).collect::<Vec<_>>())
+                    Ok(fresh)
                 });
                 match checked {
                     Ok(rows) => ready.extend(rows),
                     Err(why) => {
-                        rejected += 1;
+                        n.rejected += 1;
                         reject(errors, &ports, role, &s, &why)?;
                     }
                 }
             }
         }
-        let mut to_publish = Vec::new();
-        for (id, a) in ready {
+        let mut finished = Vec::new();
+        for (id, step, a) in ready {
             let Some(l) = w.live.get_mut(&id) else { continue };
-            steps += 1;
+            if step as usize != l.env.steps() {
+                // Two copies of one action came in this very round.
+                n.duplicates += 1;
+                continue;
+            }
+            n.steps += 1;
+            n.steps_by_space[l.env.combo().obs.index()] += 1;
             let status = l.env.step(a).map_err(|e| anyhow::anyhow!("environment {id}: {e}"))?;
             l.actions.push(a);
             if status == Status::Running {
                 to_publish.push(id);
-                continue;
+            } else {
+                finished.push((id, status));
             }
+        }
+        for (id, status) in finished {
             let l = w.live.remove(&id).expect("present");
+            to_publish.retain(|&e| e != id);
             results.push(EpisodeResult {
                 env: id,
                 combo: l.combo,
                 episode: l.episode,
                 success: status == Status::Succeeded,
+                unserved: false,
                 steps: l.env.steps() as u32,
                 actions: coin_modules::eval::digest(&l.actions),
             });
-            if let Some((c, i)) = queue.pop_front() {
-                start_env(&mut w, c, i, next_id);
-                to_publish.push(next_id);
-                next_id += 1;
+        }
+        // Episodes of spaces that have waited too long for a module end as unserved.
+        let now = Instant::now();
+        queue.retain(|&(c, i)| {
+            let k = cfg.combos[c as usize].obs.index();
+            if served[k] != 0 || now - unserved_since[k] < cfg.unserved_timeout {
+                return true;
             }
+            results.push(EpisodeResult { env: u32::MAX, combo: c, episode: i, success: false, unserved: true, steps: 0, actions: 0 });
+            false
+        });
+        // New episodes fill the free places, from the served spaces only.
+        let mut k = 0;
+        while w.live.len() < cfg.envs.max(1) && k < queue.len() {
+            let (c, i) = queue[k];
+            if !is_served(c) {
+                k += 1;
+                continue;
+            }
+            queue.remove(k);
+            let env = Env::new(cfg.combos[c as usize], Split::Eval.seed(i as u64));
+            w.live.insert(next_id, Live { env, actions: Vec::new(), combo: c, episode: i, sent: now });
+            to_publish.push(next_id);
+            next_id += 1;
         }
         // An observation whose action never came back (a module restarted) is sent again.
-        let now = Instant::now();
-        let stale: Vec<u32> =
-            w.live.iter().filter(|(id, l)| now - l.sent > cfg.resend_after && !to_publish.contains(id)).map(|(id, _)| *id).collect();
+        let stale: Vec<u32> = w
+            .live
+            .iter()
+            .filter(|(id, l)| now - l.sent > cfg.resend_after && !to_publish.contains(id))
+            .map(|(id, _)| *id)
+            .collect();
+        n.resent += stale.len() as u32;
         to_publish.extend(stale);
         if !to_publish.is_empty() {
             w.publish(&to_publish)?;
         }
         for e in &obs_errors {
-            rejected += read_errors(e, &ports, role)?;
+            n.rejected += read_errors(e, &ports, role)? as u32;
         }
+        n.waiting = queue.iter().filter(|&&(c, _)| !is_served(c)).count() as u32;
         if last_progress.elapsed() > Duration::from_millis(200) || (results.len() == total && !done_sent) {
-            send_progress(&control, &ports, steps, &results, total, rejected)?;
+            send_progress(&control, &ports, &n, &results, total)?;
             last_progress = Instant::now();
         }
         if results.len() == total && !done_sent {
@@ -329,18 +412,20 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
     }
 }
 
-fn send_progress(control: &Control, ports: &Ports, steps: u64, results: &[EpisodeResult], total: usize, rejected: u64) -> anyhow::Result<()> {
+/// The counters of a [`Progress`] message the worker keeps as it goes.
+type Counts = Progress;
+
+fn send_progress(control: &Control, ports: &Ports, counts: &Counts, results: &[EpisodeResult], total: usize) -> anyhow::Result<()> {
     let mut h = Header::new(Kind::Progress, ports.graph, ports.sender, 0);
     h.rows = 1;
     h.dtype = DType::U32 as u32;
     h.rank = 1;
     h.shape[0] = Progress::WIDTH as u32;
     let p = Progress {
-        steps,
         finished: results.len() as u32,
         succeeded: results.iter().filter(|r| r.success).count() as u32,
         total: total as u32,
-        rejected: rejected as u32,
+        ..*counts
     };
     control.up.send(h, |w| w.data_u32_mut().copy_from_slice(&p.encode()))?;
     Ok(())

@@ -10,8 +10,8 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 
-use crate::schema::{DType, Header, Invalid, Kind};
-use crate::transport::{Inbox, Ipc, Outbox, Ports, Received, view};
+use crate::schema::{DType, Header, Invalid, Kind, Registration, RegistrationReply, View};
+use crate::transport::{Client, Inbox, Ipc, Outbox, Ports, Received, view};
 
 /// Streams every role has, besides its data streams.
 pub struct Control {
@@ -117,4 +117,41 @@ impl Control {
         self.poll(graph)?;
         Ok(self.is_stopped())
     }
+}
+
+/// Sends a registration request to the controller and returns its answer, trying again while
+/// the controller is not up yet (it may still be loading) for up to `patience`.
+pub fn register(client: &Client, ports: &Ports, r: &Registration, patience: Duration) -> anyhow::Result<RegistrationReply> {
+    let text = serde_json::to_string(r)?;
+    let mut h = Header::new(Kind::Register, ports.graph, ports.sender, 0);
+    h.rows = 1;
+    h.dtype = DType::U8 as u32;
+    h.rank = 1;
+    h.shape[0] = text.len() as u32;
+    let start = std::time::Instant::now();
+    loop {
+        match client.call(h, |w| w.data_u8_mut().copy_from_slice(text.as_bytes()), Duration::from_secs(10)) {
+            Ok(reply) => {
+                let v = View::new(reply.user_header(), reply.payload(), ports.graph, Kind::RegisterReply, None)?;
+                return serde_json::from_slice(v.data_u8()).map_err(|e| anyhow::anyhow!("the controller's answer is not a registration reply: {e}"));
+            }
+            Err(e) if start.elapsed() < patience && e.to_string().contains("nothing serves") => std::thread::sleep(Duration::from_millis(50)),
+            Err(e) => return Err(e),
+        }
+    }
+}
+
+/// The newest served table on `served/all` (the sender serving each observation space, 0 for
+/// none), if one has come since the last call.
+pub fn latest_served(inbox: &Inbox, graph: u64) -> anyhow::Result<Option<[u64; 6]>> {
+    let mut latest = None;
+    while let Some(s) = inbox.receive()? {
+        let Ok(v) = view(&s, graph, Kind::Served, None) else { continue };
+        if v.expect_data(DType::U32, &[6, 2]).is_err() {
+            continue;
+        }
+        let d = v.data_u32();
+        latest = Some(std::array::from_fn(|k| d[2 * k] as u64 | (d[2 * k + 1] as u64) << 32));
+    }
+    Ok(latest)
 }

@@ -1,6 +1,9 @@
 //! A perception process: one observation space's module (with its adapter), loaded alone from
-//! a run. It batches every observation message waiting, embeds them in one forward, and
-//! publishes the embeddings with each row's prompt turned into token ids for the controller.
+//! a run. It registers with the controller (which checks its output shape), batches every
+//! observation message waiting, embeds them in one forward, and publishes the embeddings with
+//! each row's prompt turned into token ids for the controller. It ends when the graph stops,
+//! or when the controller no longer takes its embeddings (replaced by another module of its
+//! space, or unplugged).
 
 use std::time::Duration;
 
@@ -14,7 +17,7 @@ use coin_modules::train::RunManifest;
 use iceoryx2::prelude::*;
 
 use super::{Control, read_errors, reject, wait};
-use crate::schema::{DType, Header, Invalid, Kind, Row, View};
+use crate::schema::{DType, Header, Invalid, Kind, Registration, Row, View};
 use crate::transport::{Ipc, Ports, view};
 
 pub struct PerceptionConfig {
@@ -102,12 +105,39 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
     let errors = ports.outbox(&ports.open("error", &format!("obs-{}", cfg.space.name()), patience)?, 4096)?;
     let out = ports.outbox(&ports.open("emb", cfg.space.name(), patience)?, 256 * (l * d * 4 + 512))?;
     let emb_errors = ports.inbox(&ports.open("error", &format!("emb-{}", cfg.space.name()), patience)?)?;
+    let served = ports.inbox(&ports.open("served", "all", patience)?)?;
+    let register = ports.client(&ports.open_service("register", "controller", patience)?)?;
     let waitset = WaitSetBuilder::new().create::<Ipc>().map_err(|e| anyhow::anyhow!("a wait set: {e:?}"))?;
     let _g1 = waitset.attach_notification(&inbox.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let _g2 = waitset.attach_notification(&control.down.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let checkpoint = modules.module("perception", Some(cfg.space.name())).join("model.safetensors");
+    let registration = Registration::Plug {
+        space: cfg.space.name().into(),
+        obs_tokens: l,
+        d,
+        sender: ports.sender,
+        node: ports.node.id().to_string(),
+        checkpoint_sha256: coin_modules::checkpoint::sha256_file(&checkpoint)?,
+    };
+    let reply = super::register(&register, &ports, &registration, patience)?;
+    if !reply.accepted {
+        anyhow::bail!("the controller refused the {} module of {}: {}", cfg.space, cfg.run.display(), reply.message);
+    }
+    eprintln!("[{role}] {} ({:#x})", reply.message, ports.sender);
     control.ready(&ports, &role)?;
+    let accepted = std::time::Instant::now();
+    let mut seen_serving = false;
 
     loop {
+        // Once the controller has named this module for its space, another name means it is out.
+        if let Some(now) = super::latest_served(&served, ports.graph)? {
+            let mine = now[cfg.space.index()] == ports.sender;
+            seen_serving |= mine;
+            if !mine && (seen_serving || accepted.elapsed() > Duration::from_secs(5)) {
+                eprintln!("[{role}] the controller no longer takes this module's embeddings (replaced or unplugged); ending");
+                return Ok(());
+            }
+        }
         let mut g = Gather { size: image_size, pad: tokenizer.pad_id(), ..Default::default() };
         while let Some(s) = inbox.receive()? {
             let v = match view(&s, ports.graph, Kind::Observation, Some(cfg.space.index() as u32)).and_then(|v| check(&v, cfg.space, image_size).map(|_| v)) {

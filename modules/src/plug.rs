@@ -1,0 +1,229 @@
+//! Training one new perception module against a controller and action heads that live
+//! elsewhere and only answer questions (paper §5.3; DESIGN.md "Hot-plug"). The rest of the
+//! agent is a [`FrozenRest`]: in another process ([`coin-runtime`'s gradient services]) or, as
+//! the reference the services are tested against, in this one ([`LocalRest`]).
+//!
+//! A training step chains the answers ([`loss_grad`]): the module embeds the observations, the
+//! controller gives the action embeddings, each action head its rows' losses and `∂loss/∂emb`,
+//! the controller turns that into `∂loss/∂obs`, and the module back-propagates it alone.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+
+use candle_core::{Device, Tensor};
+use coin_env::dataset::Dataset;
+use coin_env::{ActionSpace, Combination, ObservationSpace};
+
+use crate::action_head::ActionHead;
+use crate::batch::{Batch, BatchEncoder};
+use crate::checkpoint::{ModuleDir, RunDir, sha256_file, write_json};
+use crate::config::RunConfig;
+use crate::controller::{Controller, Prompts};
+use crate::data::SampleSet;
+use crate::error::{ModelError, Result};
+use crate::gradients::{controller_vjp, head_loss_grad};
+use crate::model::{ModuleId, PerceptionConfig};
+use crate::optim::AdamW;
+use crate::params::ParamStore;
+use crate::perception::PerceptionModule;
+use crate::tokenizer::CoinTokenizer;
+use crate::train::{DatasetRef, Event, RUN_FORMAT_VERSION, RunManifest, Trainee, fit};
+
+/// What a head answers for its rows: per-row losses, greedy actions, and `∂(summed loss)/∂emb`.
+pub struct HeadAnswer {
+    pub losses: Vec<f32>,
+    pub greedy: Vec<u32>,
+    pub grad: Tensor,
+}
+
+/// The frozen controller and action heads, as questions a trainer may ask.
+pub trait FrozenRest {
+    /// The action embeddings `[n, q, d]` of observation embeddings `obs` `[n, L, d]`.
+    fn forward(&mut self, obs: &Tensor, prompts: &Prompts) -> Result<Tensor>;
+    /// The head of `space` on action embeddings `emb` `[n, q, d]` with the expert's `targets`.
+    fn head(&mut self, space: ActionSpace, emb: &Tensor, targets: &[u32]) -> Result<HeadAnswer>;
+    /// `∂⟨C(obs, prompts), upstream⟩/∂obs`, `[n, L, d]`.
+    fn vjp(&mut self, obs: &Tensor, prompts: &Prompts, upstream: &Tensor) -> Result<Tensor>;
+}
+
+/// The controller and heads in this process.
+pub struct LocalRest<'a> {
+    pub controller: &'a Controller,
+    pub heads: &'a BTreeMap<ActionSpace, ActionHead>,
+}
+
+impl FrozenRest for LocalRest<'_> {
+    fn forward(&mut self, obs: &Tensor, prompts: &Prompts) -> Result<Tensor> {
+        self.controller.forward(obs, prompts)
+    }
+
+    fn head(&mut self, space: ActionSpace, emb: &Tensor, targets: &[u32]) -> Result<HeadAnswer> {
+        let head = self.heads.get(&space).ok_or_else(|| ModelError::Invalid(format!("no action head for {space}")))?;
+        head_loss_grad(head, emb, targets)
+    }
+
+    fn vjp(&mut self, obs: &Tensor, prompts: &Prompts, upstream: &Tensor) -> Result<Tensor> {
+        controller_vjp(self.controller, obs, prompts, upstream)
+    }
+}
+
+/// For observation embeddings `obs` `[n, L, d]` of `batch`'s rows (in row order): the summed
+/// cross-entropy of the expert's actions, the rows whose greedy action is right, and
+/// `∂(summed loss)/∂obs`.
+pub fn loss_grad(rest: &mut dyn FrozenRest, obs: &Tensor, batch: &Batch) -> Result<(f64, usize, Tensor)> {
+    let n = batch.rows();
+    let emb = rest.forward(obs, &batch.prompts)?;
+    let per = emb.elem_count() / n.max(1);
+    let mut upstream = vec![0f32; emb.elem_count()];
+    let (mut total, mut correct) = (0f64, 0usize);
+    let spaces: BTreeSet<ActionSpace> = batch.action_spaces.iter().copied().collect();
+    for space in spaces {
+        let mine: Vec<usize> = (0..n).filter(|&r| batch.action_spaces[r] == space).collect();
+        let idx = Tensor::from_vec(mine.iter().map(|&r| r as u32).collect::<Vec<_>>(), mine.len(), obs.device())?;
+        let targets: Vec<u32> = mine.iter().map(|&r| batch.targets[r]).collect();
+        let a = rest.head(space, &emb.index_select(&idx, 0)?, &targets)?;
+        total += a.losses.iter().map(|&l| l as f64).sum::<f64>();
+        correct += a.greedy.iter().zip(&targets).filter(|(g, t)| g == t).count();
+        let g = a.grad.flatten_all()?.to_vec1::<f32>()?;
+        for (k, &r) in mine.iter().enumerate() {
+            upstream[r * per..(r + 1) * per].copy_from_slice(&g[k * per..(k + 1) * per]);
+        }
+    }
+    let upstream = Tensor::from_vec(upstream, emb.dims(), obs.device())?;
+    Ok((total, correct, rest.vjp(obs, &batch.prompts, &upstream)?))
+}
+
+/// A new perception module learning against a [`FrozenRest`].
+pub struct PluggedModule<'a> {
+    pub module: PerceptionModule,
+    pub store: ParamStore,
+    pub config: PerceptionConfig,
+    pub rest: &'a mut dyn FrozenRest,
+}
+
+impl Trainee for PluggedModule<'_> {
+    fn loss(&mut self, batch: &Batch) -> Result<(Tensor, usize)> {
+        let [(space, input)] = batch.groups.as_slice() else {
+            return Err(ModelError::Invalid(format!("a batch for the {} module holds {} observation spaces", self.config.space, batch.groups.len())));
+        };
+        if *space != self.config.space {
+            return Err(ModelError::Invalid(format!("a batch of {space} for the {} module", self.config.space)));
+        }
+        let dev = self.store.var_builder().device().clone();
+        let obs = self.module.forward(input, &dev)?;
+        let n = batch.rows() as f64;
+        let (total, correct, d_obs) = loss_grad(self.rest, &obs.detach(), batch)?;
+        // A scalar whose value is the mean loss and whose gradient is the chained one.
+        let surrogate = (obs * (d_obs / n)?)?.sum_all()?;
+        let loss = ((&surrogate - surrogate.detach())? + total / n)?;
+        Ok((loss, correct))
+    }
+
+    fn save(&self, dir: &ModuleDir) -> Result<()> {
+        let target = dir.module("perception", Some(self.config.space.name()));
+        self.store.save(&target.join("model.safetensors"))?;
+        write_json(&self.config, &target.join("config.json"))
+    }
+}
+
+/// What `coin plug train` trains.
+pub struct PlugSpec {
+    pub space: ObservationSpace,
+    pub data: PathBuf,
+    /// The combinations of `space` to learn from.
+    pub combos: Vec<Combination>,
+    /// The first this many episodes of each (all, if `None`).
+    pub episodes: Option<usize>,
+    /// The controller's run configuration (model sizes, training settings).
+    pub config: RunConfig,
+    /// The controller's tokenizer.
+    pub tokenizer: PathBuf,
+    pub out: PathBuf,
+    pub resume: bool,
+    pub device: Device,
+}
+
+/// Trains a fresh perception module of `spec.space` against `rest`; its run folder holds that
+/// module alone (with the tokenizer and a manifest), checkpointed every epoch.
+pub fn train_plugged(spec: &PlugSpec, rest: &mut dyn FrozenRest, on_event: &mut dyn FnMut(Event), stop: &AtomicBool) -> Result<RunManifest> {
+    if let Some(c) = spec.combos.iter().find(|c| c.obs != spec.space) {
+        return Err(ModelError::Invalid(format!("{c} is not a combination of {}", spec.space)));
+    }
+    let data = Dataset::open(&spec.data)?;
+    let data_sha = sha256_file(&data.dir.join(coin_env::dataset::MANIFEST))?;
+    let run = RunDir(spec.out.clone());
+    let cfg = spec.config.clone();
+    let tokenizer = CoinTokenizer::from_file(&spec.tokenizer)?;
+    let mut manifest = if spec.resume {
+        let m = RunManifest::read(&run)?;
+        if m.dataset.manifest_sha256 != data_sha || m.observation_spaces != [spec.space] {
+            return Err(ModelError::Invalid(format!(
+                "the run in {} is not a {} module trained on {}; resume with the same --space and --data",
+                run.0.display(),
+                spec.space,
+                data.dir.display()
+            )));
+        }
+        m
+    } else {
+        if run.manifest().exists() {
+            return Err(ModelError::Invalid(format!("{} already holds a run; add --resume to go on with it, or choose another --out", run.0.display())));
+        }
+        RunManifest {
+            format_version: RUN_FORMAT_VERSION,
+            coin_version: env!("CARGO_PKG_VERSION").into(),
+            config: cfg.clone(),
+            combos: spec.combos.iter().map(|c| c.to_string()).collect(),
+            inherited: vec![],
+            observation_spaces: vec![spec.space],
+            action_spaces: vec![],
+            dataset: DatasetRef { dir: data.dir.display().to_string(), manifest_sha256: data_sha, training_samples: 0, validation_samples: 0 },
+            init: None,
+            train_parts: Some(vec![format!("perception:{}", spec.space), format!("adapter:{}", spec.space)]),
+            freeze_parts: vec![],
+            parameters: 0,
+            trainable_parameters: 0,
+            epochs_done: 0,
+            checkpoint: None,
+            history: vec![],
+        }
+    };
+    let id = ModuleId::Perception(spec.space);
+    let store = match &manifest.checkpoint {
+        Some(_) => {
+            let dir = manifest.modules(&run)?.module("perception", Some(spec.space.name()));
+            ParamStore::from_safetensors(&id.name(), &dir.join("model.safetensors"), &[], &spec.device)?
+        }
+        None => match (&cfg.model.resnet18_weights, spec.space.is_image()) {
+            (Some(path), true) => ParamStore::from_safetensors(&id.name(), std::path::Path::new(path), &[], &spec.device)?
+                .renamed(crate::perception::image::BACKBONE_PREFIX)
+                .drawing_missing(cfg.train.seed, &[""]),
+            _ => ParamStore::seeded(&id.name(), cfg.train.seed, &spec.device),
+        },
+    }
+    .freezing(&[crate::perception::image::BACKBONE_PREFIX]);
+    let config = PerceptionConfig { space: spec.space, d: cfg.d(), vocab_size: cfg.controller.vocab_size, model: cfg.model.clone() };
+    let module = PerceptionModule::new(store.var_builder(), spec.space, config.d, config.vocab_size, &config.model)?;
+
+    let encoder = BatchEncoder::new(tokenizer.clone(), cfg.model.image_size)?;
+    let set = SampleSet::load_first(&data, &spec.combos, &encoder, spec.episodes)?;
+    let (train_idx, val_idx) = set.split(cfg.train.validation, cfg.train.seed);
+    if train_idx.is_empty() {
+        return Err(ModelError::Invalid("no training samples: every episode went to validation".into()));
+    }
+    let mut opt = AdamW::new(store.trainable(), cfg.train.weight_decay)?;
+    if let Some(c) = &manifest.checkpoint {
+        opt.load(&run.0.join(c).join("optimizer.safetensors"))?;
+    }
+    std::fs::create_dir_all(&run.0).map_err(|e| ModelError::io("create", &run.0, e))?;
+    tokenizer.save(&run.tokenizer())?;
+    manifest.dataset.training_samples = train_idx.len();
+    manifest.dataset.validation_samples = val_idx.len();
+    manifest.parameters = store.count();
+    manifest.trainable_parameters = store.trainable().iter().map(|(_, v)| v.elem_count()).sum();
+    write_json(&manifest, &run.manifest())?;
+    let mut trainee = PluggedModule { module, store, config, rest };
+    fit(&mut trainee, &mut opt, &mut manifest, &run, &encoder, &set, (&train_idx, &val_idx), on_event, stop)?;
+    Ok(manifest)
+}
