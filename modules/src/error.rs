@@ -26,6 +26,9 @@ pub enum ModelError {
     Tokenizer(String),
     #[error(transparent)]
     Dataset(#[from] coin_env::dataset::DatasetError),
+    /// A frozen module answering from another process failed to (see `plug::FrozenRest`).
+    #[error("the frozen modules' service: {0}")]
+    Service(String),
     #[error("interrupted; the last complete epoch is saved, and `--resume` goes on from it")]
     Interrupted,
 }

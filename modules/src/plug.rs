@@ -39,12 +39,13 @@ pub struct HeadAnswer {
 
 /// The frozen controller and action heads, as questions a trainer may ask.
 pub trait FrozenRest {
-    /// The action embeddings `[n, q, d]` of observation embeddings `obs` `[n, L, d]`.
-    fn forward(&mut self, obs: &Tensor, prompts: &Prompts) -> Result<Tensor>;
+    /// The action embeddings `[n, q, d]` of observation embeddings `obs` `[n, L, d]`, for rows
+    /// acting in `spaces` (one per row).
+    fn forward(&mut self, obs: &Tensor, prompts: &Prompts, spaces: &[ActionSpace]) -> Result<Tensor>;
     /// The head of `space` on action embeddings `emb` `[n, q, d]` with the expert's `targets`.
     fn head(&mut self, space: ActionSpace, emb: &Tensor, targets: &[u32]) -> Result<HeadAnswer>;
     /// `∂⟨C(obs, prompts), upstream⟩/∂obs`, `[n, L, d]`.
-    fn vjp(&mut self, obs: &Tensor, prompts: &Prompts, upstream: &Tensor) -> Result<Tensor>;
+    fn vjp(&mut self, obs: &Tensor, prompts: &Prompts, spaces: &[ActionSpace], upstream: &Tensor) -> Result<Tensor>;
 }
 
 /// The controller and heads in this process.
@@ -54,7 +55,7 @@ pub struct LocalRest<'a> {
 }
 
 impl FrozenRest for LocalRest<'_> {
-    fn forward(&mut self, obs: &Tensor, prompts: &Prompts) -> Result<Tensor> {
+    fn forward(&mut self, obs: &Tensor, prompts: &Prompts, _: &[ActionSpace]) -> Result<Tensor> {
         self.controller.forward(obs, prompts)
     }
 
@@ -63,7 +64,7 @@ impl FrozenRest for LocalRest<'_> {
         head_loss_grad(head, emb, targets)
     }
 
-    fn vjp(&mut self, obs: &Tensor, prompts: &Prompts, upstream: &Tensor) -> Result<Tensor> {
+    fn vjp(&mut self, obs: &Tensor, prompts: &Prompts, _: &[ActionSpace], upstream: &Tensor) -> Result<Tensor> {
         controller_vjp(self.controller, obs, prompts, upstream)
     }
 }
@@ -73,7 +74,7 @@ impl FrozenRest for LocalRest<'_> {
 /// `∂(summed loss)/∂obs`.
 pub fn loss_grad(rest: &mut dyn FrozenRest, obs: &Tensor, batch: &Batch) -> Result<(f64, usize, Tensor)> {
     let n = batch.rows();
-    let emb = rest.forward(obs, &batch.prompts)?;
+    let emb = rest.forward(obs, &batch.prompts, &batch.action_spaces)?;
     let per = emb.elem_count() / n.max(1);
     let mut upstream = vec![0f32; emb.elem_count()];
     let (mut total, mut correct) = (0f64, 0usize);
@@ -91,7 +92,7 @@ pub fn loss_grad(rest: &mut dyn FrozenRest, obs: &Tensor, batch: &Batch) -> Resu
         }
     }
     let upstream = Tensor::from_vec(upstream, emb.dims(), obs.device())?;
-    Ok((total, correct, rest.vjp(obs, &batch.prompts, &upstream)?))
+    Ok((total, correct, rest.vjp(obs, &batch.prompts, &batch.action_spaces, &upstream)?))
 }
 
 /// A new perception module learning against a [`FrozenRest`].

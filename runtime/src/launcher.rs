@@ -137,7 +137,7 @@ pub struct Services {
 /// and the gradient services. Room is left for processes plugged in and tools.
 pub fn create_services(ports: &Ports, graph: &Graph) -> anyhow::Result<Services> {
     let limits = Limits::for_graph(graph.processes.len() + 1 + 12);
-    let mut s = vec![ports.create("control", "down", limits)?, ports.create("control", "up", limits)?, ports.create_state("served", "all", limits)?];
+    let mut s = vec![ports.create("control", "down", limits)?, ports.create("control", "up", limits)?, ports.create_state("served", "all", limits)?, ports.create_state("progress", "all", limits)?];
     for o in coin_env::ObservationSpace::ALL {
         for stream in ["obs", "emb"] {
             s.push(ports.create(stream, o.name(), limits)?);

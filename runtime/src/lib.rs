@@ -1,10 +1,12 @@
 //! COIN's runtime: every module its own process, tensors between them over iceoryx2 shared
 //! memory. [`schema`] is what the processes agree on, [`transport`] the only code that talks
-//! to iceoryx2's ports, [`roles`] one file per process role, [`graph`] the graph file, and
-//! [`launcher`] starts, watches and stops a graph.
+//! to iceoryx2's ports, [`roles`] one file per process role, [`graph`] the graph file,
+//! [`launcher`] starts, watches and stops a graph, and [`plug`] trains and plugs modules into
+//! a running one.
 
 pub mod graph;
 pub mod launcher;
+pub mod plug;
 pub mod roles;
 pub mod schema;
 pub mod transport;

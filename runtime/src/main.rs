@@ -35,6 +35,9 @@ enum Command {
     Serve(cli::serve::ServeCommand),
     /// Start a graph of processes, play its episodes and stop it cleanly.
     Launch(cli::launch::LaunchArgs),
+    /// Hot-plug: train a perception module against a running graph, plug it in, remove it.
+    #[command(subcommand)]
+    Plug(cli::plug::PlugCommand),
     /// The main job: the world, its expert and its datasets, end to end.
     Demo(cli::demo::DemoArgs),
 }
@@ -50,6 +53,7 @@ fn main() -> ExitCode {
         Command::Eval(a) => cli::train::run_eval(a),
         Command::Serve(c) => cli::serve::run(c),
         Command::Launch(a) => cli::launch::run(a),
+        Command::Plug(c) => cli::plug::run(c),
         Command::Demo(a) => cli::demo::run(a),
     };
     match result {

@@ -21,6 +21,10 @@
 //! | `control/all` | launcher ↔ every process | none: kind says it (ready, start, stop, progress, done) |
 //! | `error/<stream>` | a receiver → the senders of `<stream>` | UTF-8 text saying what was wrong |
 //! | `served/all` | controller → env worker, tools | u32 `[6, 2]`: per observation space, the sender id of its module (0: none) |
+//! | `progress/all` | env worker → tools | the env worker's [`Progress`], as on `control/up` |
+//!
+//! `served` and `progress` are streams of state: a subscriber that does not read loses the
+//! oldest messages instead of holding up the publisher.
 //!
 //! Every stream has an event service of the same name beside it, notified after each send,
 //! so receivers block instead of spinning.
@@ -223,12 +227,15 @@ pub struct Progress {
     pub duplicates: u32,
     /// Observations sent again because their action had not come back in time.
     pub resent: u32,
-    /// Steps taken per observation space (in `ObservationSpace::ALL` order).
+    /// Per observation space (in `ObservationSpace::ALL` order): steps taken, episodes
+    /// finished (unserved ones not counted) and of them succeeded.
     pub steps_by_space: [u32; 6],
+    pub finished_by_space: [u32; 6],
+    pub succeeded_by_space: [u32; 6],
 }
 
 impl Progress {
-    pub const WIDTH: usize = 16;
+    pub const WIDTH: usize = 28;
 
     pub fn encode(&self) -> [u32; Progress::WIDTH] {
         let mut out = [0u32; Progress::WIDTH];
@@ -244,7 +251,9 @@ impl Progress {
             self.duplicates,
             self.resent,
         ]);
-        out[10..].copy_from_slice(&self.steps_by_space);
+        out[10..16].copy_from_slice(&self.steps_by_space);
+        out[16..22].copy_from_slice(&self.finished_by_space);
+        out[22..].copy_from_slice(&self.succeeded_by_space);
         out
     }
 
@@ -260,6 +269,8 @@ impl Progress {
             duplicates: d[8],
             resent: d[9],
             steps_by_space: std::array::from_fn(|k| d[10 + k]),
+            finished_by_space: std::array::from_fn(|k| d[16 + k]),
+            succeeded_by_space: std::array::from_fn(|k| d[22 + k]),
         })
     }
 }

@@ -148,48 +148,62 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         device: dev,
     };
     let stop = super::stop_on_ctrl_c();
-    let bar = ProgressBar::new(0);
-    bar.set_style(
-        ProgressStyle::with_template("epoch {prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} steps ({per_sec}) {msg}")
-            .expect("a valid template"),
-    );
-    let mut smooth: Option<(f64, f64)> = None;
-    let mut on_event = |e: Event| match e {
-        Event::Started { epochs, steps_per_epoch, first_epoch, samples, parameters, trainable } => {
-            eprintln!(
-                "{} training samples, {parameters} parameters ({trainable} learning), epochs {first_epoch}..={epochs} of {steps_per_epoch} steps",
-                samples
-            );
-            bar.set_length(steps_per_epoch as u64);
-        }
-        Event::Step { epoch, step, loss, accuracy, learning_rate } => {
-            let (l, acc) = smooth.map_or((loss, accuracy), |(l, a)| (0.95 * l + 0.05 * loss, 0.95 * a + 0.05 * accuracy));
-            smooth = Some((l, acc));
-            bar.set_prefix(epoch.to_string());
-            bar.set_position(step as u64);
-            bar.set_message(format!("loss {l:.3} acc {:.1}% lr {learning_rate:.1e}", 100.0 * acc));
-        }
-        Event::Epoch(r) => {
-            let line = format!(
-                "epoch {}: train loss {:.4} acc {:.1}%, validation loss {:.4} acc {:.1}%, {:.0} s ({:.0} samples/s)",
-                r.epoch,
-                r.train_loss,
-                100.0 * r.train_accuracy,
-                r.validation_loss,
-                100.0 * r.validation_accuracy,
-                r.seconds,
-                r.samples_per_second
-            );
-            // A hidden bar (no terminal) prints nothing, so say it plainly then.
-            if bar.is_hidden() { eprintln!("{line}") } else { bar.println(line) }
-            bar.reset();
-        }
-    };
+    let mut progress = TrainProgress::new();
+    let mut on_event = |e: Event| progress.on(e);
     let result = train(&spec, &mut on_event, &stop);
-    bar.finish_and_clear();
+    progress.bar.finish_and_clear();
     let m = result.with_context(|| format!("training into {}", a.out.display()))?;
     eprintln!("{}: {} epochs done", a.out.display(), m.epochs_done);
     Ok(())
+}
+
+/// A progress bar over an epoch's steps, a line per epoch.
+pub struct TrainProgress {
+    pub bar: ProgressBar,
+    smooth: Option<(f64, f64)>,
+}
+
+impl TrainProgress {
+    pub fn new() -> TrainProgress {
+        let bar = ProgressBar::new(0);
+        bar.set_style(
+            ProgressStyle::with_template("epoch {prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} steps ({per_sec}) {msg}")
+                .expect("a valid template"),
+        );
+        TrainProgress { bar, smooth: None }
+    }
+
+    pub fn on(&mut self, e: Event) {
+        let bar = &self.bar;
+        match e {
+            Event::Started { epochs, steps_per_epoch, first_epoch, samples, parameters, trainable } => {
+                eprintln!("{samples} training samples, {parameters} parameters ({trainable} learning), epochs {first_epoch}..={epochs} of {steps_per_epoch} steps");
+                bar.set_length(steps_per_epoch as u64);
+            }
+            Event::Step { epoch, step, loss, accuracy, learning_rate } => {
+                let (l, acc) = self.smooth.map_or((loss, accuracy), |(l, a)| (0.95 * l + 0.05 * loss, 0.95 * a + 0.05 * accuracy));
+                self.smooth = Some((l, acc));
+                bar.set_prefix(epoch.to_string());
+                bar.set_position(step as u64);
+                bar.set_message(format!("loss {l:.3} acc {:.1}% lr {learning_rate:.1e}", 100.0 * acc));
+            }
+            Event::Epoch(r) => {
+                let line = format!(
+                    "epoch {}: train loss {:.4} acc {:.1}%, validation loss {:.4} acc {:.1}%, {:.0} s ({:.0} samples/s)",
+                    r.epoch,
+                    r.train_loss,
+                    100.0 * r.train_accuracy,
+                    r.validation_loss,
+                    100.0 * r.validation_accuracy,
+                    r.seconds,
+                    r.samples_per_second
+                );
+                // A hidden bar (no terminal) prints nothing, so say it plainly then.
+                if bar.is_hidden() { eprintln!("{line}") } else { bar.println(line) }
+                bar.reset();
+            }
+        }
+    }
 }
 
 pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {

@@ -226,6 +226,7 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
         actions.push((a, inbox, errors));
     }
     let served_in = ports.inbox(&ports.open("served", "all", patience)?)?;
+    let progress_out = ports.outbox(&ports.open("progress", "all", patience)?, 4096)?;
     let observer = Observer::new(cfg.image_size).map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut w = Worker { ports: &ports, observer, obs_out, live: HashMap::new() };
 
@@ -398,7 +399,7 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
         }
         n.waiting = queue.iter().filter(|&&(c, _)| !is_served(c)).count() as u32;
         if last_progress.elapsed() > Duration::from_millis(200) || (results.len() == total && !done_sent) {
-            send_progress(&control, &ports, &n, &results, total)?;
+            send_progress(&[&control.up, &progress_out], &ports, &cfg.combos, &n, &results, total)?;
             last_progress = Instant::now();
         }
         if results.len() == total && !done_sent {
@@ -415,19 +416,26 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
 /// The counters of a [`Progress`] message the worker keeps as it goes.
 type Counts = Progress;
 
-fn send_progress(control: &Control, ports: &Ports, counts: &Counts, results: &[EpisodeResult], total: usize) -> anyhow::Result<()> {
+fn send_progress(to: &[&Outbox], ports: &Ports, combos: &[Combination], counts: &Counts, results: &[EpisodeResult], total: usize) -> anyhow::Result<()> {
     let mut h = Header::new(Kind::Progress, ports.graph, ports.sender, 0);
     h.rows = 1;
     h.dtype = DType::U32 as u32;
     h.rank = 1;
     h.shape[0] = Progress::WIDTH as u32;
-    let p = Progress {
+    let mut p = Progress {
         finished: results.len() as u32,
         succeeded: results.iter().filter(|r| r.success).count() as u32,
         total: total as u32,
         ..*counts
     };
-    control.up.send(h, |w| w.data_u32_mut().copy_from_slice(&p.encode()))?;
+    for r in results.iter().filter(|r| !r.unserved) {
+        let k = combos[r.combo as usize].obs.index();
+        p.finished_by_space[k] += 1;
+        p.succeeded_by_space[k] += r.success as u32;
+    }
+    for out in to {
+        out.send(h, |w| w.data_u32_mut().copy_from_slice(&p.encode()))?;
+    }
     Ok(())
 }
 
