@@ -25,8 +25,6 @@ pub struct Remote {
     heads: BTreeMap<ActionSpace, Client>,
     served: Inbox,
     progress: Inbox,
-    /// The newest served table seen.
-    last_served: [u64; 6],
     /// Longest wait for one gradient answer.
     pub timeout: Duration,
 }
@@ -46,7 +44,7 @@ impl Remote {
         }
         let served = ports.inbox(&ports.open("served", "all", patience)?)?;
         let progress = ports.inbox(&ports.open("progress", "all", patience)?)?;
-        Ok(Remote { ports, register, controller, heads, served, progress, last_served: [0; 6], timeout: Duration::from_secs(60) })
+        Ok(Remote { ports, register, controller, heads, served, progress, timeout: Duration::from_secs(60) })
     }
 
     /// The action spaces the graph has heads for.
@@ -68,12 +66,20 @@ impl Remote {
         Ok(r)
     }
 
-    /// The sender serving each observation space, as the controller last published it.
+    /// The sender serving each observation space, from a table the controller publishes after
+    /// this call (it does every 200 ms).
     pub fn served(&mut self) -> anyhow::Result<[u64; 6]> {
-        if let Some(s) = latest_served(&self.served, self.ports.graph)? {
-            self.last_served = s;
+        latest_served(&self.served, self.ports.graph)?;
+        let deadline = Instant::now() + Duration::from_secs(2);
+        loop {
+            if let Some(s) = latest_served(&self.served, self.ports.graph)? {
+                return Ok(s);
+            }
+            if Instant::now() > deadline {
+                anyhow::bail!("the controller of graph '{}' publishes no served table (is it running?)", self.ports.graph_name);
+            }
+            let _ = self.served.listener.timed_wait(|_| {}, Duration::from_millis(50));
         }
-        Ok(self.last_served)
     }
 
     /// The env worker's newest counters, if any came since the last call.

@@ -1,7 +1,9 @@
 //! Helpers for the end-to-end tests: find the real `coin` binary and run it.
 
+use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
 use std::sync::OnceLock;
 
 /// The `coin` binary that `cargo test` built beside this test binary.
@@ -116,3 +118,53 @@ pub fn assert_graph_gone(graph: &str) {
     let services = coin_runtime::launcher::services_of(graph);
     assert!(services.is_empty(), "iceoryx2 services of graph {graph} left: {services:?}");
 }
+
+/// A graph id unique to this test and run.
+pub fn graph_name(test: &str) -> String {
+    format!("t-{test}-{}", std::process::id())
+}
+
+/// Reads the child's stderr on a thread; `wait_for` blocks until a line holds `text`.
+pub struct Log {
+    lines: std::sync::mpsc::Receiver<String>,
+    seen: Vec<String>,
+}
+
+/// Starts `c` with its stderr read by a [`Log`].
+pub fn spawn_logged(c: &mut Command) -> (Child, Log) {
+    let mut child = c.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    let log = Log::of(&mut child);
+    (child, log)
+}
+
+impl Log {
+    pub fn of(child: &mut Child) -> Log {
+        let (tx, lines) = std::sync::mpsc::channel();
+        let err = child.stderr.take().unwrap();
+        std::thread::spawn(move || {
+            for line in BufReader::new(err).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        Log { lines, seen: Vec::new() }
+    }
+
+    pub fn wait_for(&mut self, text: &str, patience: Duration) {
+        let deadline = Instant::now() + patience;
+        while !self.seen.iter().any(|l| l.contains(text)) {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(l) => self.seen.push(l),
+                Err(_) => panic!("no line with '{text}' within {patience:?}; the log so far:\n{}", self.seen.join("\n")),
+            }
+        }
+    }
+
+    pub fn rest(mut self) -> String {
+        self.seen.extend(self.lines.iter());
+        self.seen.join("\n")
+    }
+}
+

@@ -4,16 +4,11 @@
 //! policy; malformed messages from a rogue process are refused while the graph keeps going.
 //! Every test ends by checking that no process and no iceoryx2 service of its graph is left.
 
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use coin_tests::{TRAINED, assert_graph_gone, coin, every_space, graph_process, signal, tiny_run};
-
-fn graph_name(test: &str) -> String {
-    format!("t-{test}-{}", std::process::id())
-}
+use coin_tests::{TRAINED, assert_graph_gone, coin, every_space, graph_name, graph_process, signal, spawn_logged, tiny_run};
 
 fn launch(graph: &str, combos: &str, episodes: usize, envs: usize, episodes_out: &Path) -> Command {
     let mut c = coin();
@@ -37,50 +32,6 @@ fn eval_episodes(combos: &str, episodes: usize, out: &Path) -> String {
         .unwrap();
     assert!(status.success());
     std::fs::read_to_string(out).unwrap()
-}
-
-/// Reads the child's stderr on a thread; `wait_for` blocks until a line holds `text`.
-struct Log {
-    lines: std::sync::mpsc::Receiver<String>,
-    seen: Vec<String>,
-}
-
-/// Starts `c` with its stderr read by a [`Log`].
-fn spawn_logged(c: &mut Command) -> (Child, Log) {
-    let mut child = c.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
-    let log = Log::of(&mut child);
-    (child, log)
-}
-
-impl Log {
-    fn of(child: &mut Child) -> Log {
-        let (tx, lines) = std::sync::mpsc::channel();
-        let err = child.stderr.take().unwrap();
-        std::thread::spawn(move || {
-            for line in BufReader::new(err).lines().map_while(Result::ok) {
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        Log { lines, seen: Vec::new() }
-    }
-
-    fn wait_for(&mut self, text: &str, patience: Duration) {
-        let deadline = Instant::now() + patience;
-        while !self.seen.iter().any(|l| l.contains(text)) {
-            let left = deadline.saturating_duration_since(Instant::now());
-            match self.lines.recv_timeout(left) {
-                Ok(l) => self.seen.push(l),
-                Err(_) => panic!("no line with '{text}' within {patience:?}; the log so far:\n{}", self.seen.join("\n")),
-            }
-        }
-    }
-
-    fn rest(mut self) -> String {
-        self.seen.extend(self.lines.iter());
-        self.seen.join("\n")
-    }
 }
 
 #[test]

@@ -89,10 +89,7 @@ pub fn run(a: LaunchArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let r = result.with_context(|| format!("running graph '{}'", graph.name))?;
     print!("{}", table(&r.report));
-    let unserved = r.episodes.iter().filter(|e| e.unserved).count();
-    if unserved > 0 {
-        eprintln!("{unserved} episodes were never served: no module of their observation space was plugged in within {:?}", opts.unserved_timeout);
-    }
+
     eprintln!("{} episodes, {} steps in {:.1} s ({:.0} steps/s) through the process graph", r.episodes.len(), r.steps, r.seconds, r.steps as f64 / r.seconds);
     if let Some(path) = &a.episodes_out {
         let records: Vec<EpisodeRecord> = r
@@ -104,6 +101,13 @@ pub fn run(a: LaunchArgs) -> anyhow::Result<()> {
     }
     if let Some(path) = graph.json.as_ref().or(a.json.as_ref()) {
         std::fs::write(path, serde_json::to_string_pretty(&r.report)?).with_context(|| format!("writing {}", path.display()))?;
+    }
+    let unserved = r.episodes.iter().filter(|e| e.unserved).count();
+    if unserved > 0 {
+        anyhow::bail!(
+            "{unserved} episodes were never served (counted as failed above): no module of their observation space was plugged in within {:?}",
+            opts.unserved_timeout
+        );
     }
     Ok(())
 }

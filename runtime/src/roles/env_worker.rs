@@ -252,8 +252,9 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
         }
         wait(&waitset, &inboxes, Duration::from_millis(100))?;
     }
-    let mut queue: VecDeque<(u32, u32)> =
-        (0..cfg.combos.len() as u32).flat_map(|c| (0..cfg.episodes as u32).map(move |i| (c, i))).collect();
+    // Episode-major, so every combination is under way from the start.
+    let combos = cfg.combos.len() as u32;
+    let mut queue: VecDeque<(u32, u32)> = (0..cfg.episodes as u32).flat_map(|i| (0..combos).map(move |c| (c, i))).collect();
     let total = queue.len();
     let mut next_id = 0u32;
     let mut results: Vec<EpisodeResult> = Vec::with_capacity(total);

@@ -1,0 +1,271 @@
+//! Hot-plug end to end, with the real `coin` processes: the gradient services of a running
+//! graph's frozen controller and heads equal in-process autograd; a module trained against the
+//! live graph plugs in while the other spaces keep stepping, and no weight of the controller
+//! changes; replacing, removing and killing a module under load lose no episode; a space left
+//! without a module ends its episodes with an explicit status, not a hang.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use candle_core::{Device, Tensor, Var};
+use coin_env::dataset::Dataset;
+use coin_env::{ActionSpace, Combination, ObservationSpace};
+use coin_modules::batch::BatchEncoder;
+use coin_modules::checkpoint::RunDir;
+use coin_modules::data::SampleSet;
+use coin_modules::plug::loss_grad;
+use coin_modules::train::RunManifest;
+use coin_runtime::plug::Remote;
+use coin_runtime::schema::Progress;
+use coin_tests::{Log, assert_graph_gone, coin, graph_name, graph_process, signal, spawn_logged, tiny_run};
+
+/// The GoTo dataset the tiny agent learned from (grid, text and list with cardinals).
+fn goto_data() -> PathBuf {
+    tiny_run().parent().unwrap().join("goto")
+}
+
+fn launch(graph: &str, combos: &str, episodes: usize, extra: &[&str], episodes_out: &Path) -> Command {
+    let mut c = coin();
+    c.args(["launch", "--graph", graph, "--combos", combos, "--episodes", &episodes.to_string(), "--envs", "32"])
+        .args(extra)
+        .arg("--run")
+        .arg(tiny_run())
+        .arg("--episodes-out")
+        .arg(episodes_out);
+    c
+}
+
+fn started(graph: &str, combos: &str, episodes: usize, extra: &[&str], out: &Path) -> (std::process::Child, Log, Remote) {
+    let (child, mut log) = spawn_logged(&mut launch(graph, combos, episodes, extra, out));
+    log.wait_for("steps/s", Duration::from_secs(120));
+    let remote = Remote::connect(graph, Duration::from_secs(10)).unwrap();
+    (child, log, remote)
+}
+
+fn eval_episodes(combos: &str, episodes: usize, out: &Path) -> String {
+    let status = coin()
+        .args(["eval", "--combos", combos, "--episodes", &episodes.to_string()])
+        .arg("--run")
+        .arg(tiny_run())
+        .arg("--episodes-out")
+        .arg(out)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    std::fs::read_to_string(out).unwrap()
+}
+
+/// Runs `coin plug ...` to its end and returns its stderr; it must succeed.
+fn plug(args: &[&str]) -> String {
+    let out = coin().arg("plug").args(args).stdout(Stdio::null()).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "coin plug {args:?}: {err}");
+    err
+}
+
+/// The newest progress of the env worker, waiting for one.
+fn progress(remote: &Remote) -> Progress {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        if let Some(p) = remote.progress().unwrap() {
+            return p;
+        }
+        assert!(Instant::now() < deadline, "no progress from the env worker");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Waits until `ok` holds for the newest progress.
+fn progress_until(remote: &Remote, what: &str, ok: impl Fn(&Progress) -> bool) -> Progress {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let p = progress(remote);
+        if ok(&p) {
+            return p;
+        }
+        assert!(Instant::now() < deadline, "{what}: never happened; last progress {p:?}");
+    }
+}
+
+fn relative_error(want: &[f32], got: &[f32]) -> f32 {
+    assert_eq!(want.len(), got.len());
+    let diff: f32 = want.iter().zip(got).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
+    let norm: f32 = want.iter().map(|a| a * a).sum::<f32>().sqrt();
+    diff / norm.max(1e-12)
+}
+
+#[test]
+fn the_gradient_services_equal_in_process_autograd_through_the_same_frozen_modules() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = graph_name("grad");
+    // Untrained combinations play all their steps: the graph serves inference meanwhile.
+    let (mut child, log, mut remote) = started(&graph, "grid:cardinals:bring_shape,grid:rotations:pickup_n", 400, &[], &dir.path().join("e.jsonl"));
+
+    // The same frozen modules, in this process.
+    let run = RunDir(tiny_run().to_path_buf());
+    let manifest = RunManifest::read(&run).unwrap();
+    let modules = manifest.modules(&run).unwrap();
+    let m = &manifest.config.model;
+    let (controller, store) =
+        coin_modules::model::load_controller(&modules.module("controller", None), &Device::Cpu, true, m.action_tokens, m.obs_tokens, 0).unwrap();
+    let (head, _) = coin_modules::model::load_action_head(&modules.module("action_head", Some("cardinals")), &Device::Cpu, true).unwrap();
+    let (list, _) = coin_modules::model::load_perception(&modules.module("perception", Some("list")), &Device::Cpu, true).unwrap();
+    assert_eq!(remote.describe().unwrap().weights_sha256, store.digest(), "the controller serves the weights of its checkpoint");
+
+    let encoder = BatchEncoder::new(coin_modules::CoinTokenizer::from_file(&run.tokenizer()).unwrap(), m.image_size).unwrap();
+    let combo: Combination = "list:cardinals:go_to".parse().unwrap();
+    let set = SampleSet::load_first(&Dataset::open(&goto_data()).unwrap(), &[combo], &encoder, Some(8)).unwrap();
+    let items: Vec<_> = (0..set.samples.len().min(24)).map(|i| set.item(i)).collect();
+    let batch = encoder.encode(&items).unwrap();
+    let obs = list.forward(&batch.groups[0].1, &Device::Cpu).unwrap();
+
+    // Autograd through the frozen controller and head.
+    let x = Var::from_tensor(&obs).unwrap();
+    let logits = head.forward(&controller.forward(x.as_tensor(), &batch.prompts).unwrap()).unwrap();
+    let targets = Tensor::from_slice(&batch.targets, batch.rows(), &Device::Cpu).unwrap();
+    let loss = (candle_nn::loss::cross_entropy(&logits, &targets).unwrap() * batch.rows() as f64).unwrap();
+    let want = loss.backward().unwrap().get(x.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let want_loss = loss.to_scalar::<f32>().unwrap() as f64;
+
+    // The same through the graph's services: forward, head, vector–Jacobian product.
+    let (total, _, got) = loss_grad(&mut remote, &obs, &batch).unwrap();
+    let got = got.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!((total - want_loss).abs() <= 1e-5 * want_loss.abs(), "loss {total} vs {want_loss}");
+    let err = relative_error(&want, &got);
+    assert!(err <= 1e-5, "∂loss/∂obs: relative error {err}");
+    assert!(want.iter().any(|v| v.abs() > 1e-6), "the gradient is not trivially zero");
+
+    // Bad requests are answered with the reason, and the services go on.
+    use coin_modules::plug::FrozenRest;
+    let emb = remote.forward(&obs, &batch.prompts, &batch.action_spaces).unwrap();
+    let e = remote.head(ActionSpace::Cardinals, &emb, &vec![99; batch.rows()]).err().unwrap().to_string();
+    assert!(e.contains("action 99"), "{e}");
+    let e = remote.head(ActionSpace::MoveNw, &emb, &batch.targets).err().unwrap().to_string();
+    assert!(e.contains("no action head for move_nw"), "{e}");
+    let wrong = Tensor::zeros((batch.rows(), 1, 1), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let e = remote.vjp(&obs, &batch.prompts, &batch.action_spaces, &wrong).err().unwrap().to_string();
+    assert!(e.contains("upstream gradient"), "{e}");
+    assert!(loss_grad(&mut remote, &obs, &batch).is_ok());
+
+    signal(child.id(), "INT");
+    let _ = child.wait().unwrap();
+    drop(log);
+    drop(remote);
+    assert_graph_gone(&graph);
+}
+
+#[test]
+fn a_module_trained_against_the_live_graph_plugs_in_while_the_other_spaces_keep_stepping() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = graph_name("train");
+    // Untrained grid and text combinations play all 100 steps of each episode: they keep the
+    // graph busy while the list module trains.
+    let others = "grid:rotations:bring_shape,text:move_nw:pickup_n";
+    let combos = format!("{others},list:cardinals:go_to");
+    let extra = ["--unplugged", "list", "--unserved-timeout", "600"];
+    let (mut child, log, mut remote) = started(&graph, &combos, 150, &extra, &dir.path().join("graph.jsonl"));
+    let weights = remote.describe().unwrap().weights_sha256;
+    assert_eq!(remote.served().unwrap()[ObservationSpace::List.index()], 0, "list starts unplugged");
+
+    let (grid, text, list) = (ObservationSpace::Grid.index(), ObservationSpace::Text.index(), ObservationSpace::List.index());
+    let before = progress(&remote);
+    assert_eq!(before.waiting, 150, "the list episodes wait for a module: {before:?}");
+    let mut trainer = coin()
+        .args(["plug", "train", "--space", "list", "--graph", &graph, "--epochs", "2", "--episodes", "100", "--watch", "0"])
+        .arg("--data")
+        .arg(goto_data())
+        .arg("--out")
+        .arg(dir.path().join("plug-list"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut trainer_log = Log::of(&mut trainer);
+    trainer_log.wait_for("epoch 2:", Duration::from_secs(300));
+    let trained = progress(&remote);
+    trainer_log.wait_for("plugged in: list", Duration::from_secs(60));
+    assert!(trainer.wait().unwrap().success(), "{}", trainer_log.rest());
+    assert!(trained.steps_by_space[grid] > before.steps_by_space[grid] + 200, "grid kept stepping during training: {before:?} → {trained:?}");
+    assert!(trained.steps_by_space[text] > before.steps_by_space[text] + 200, "text kept stepping during training: {before:?} → {trained:?}");
+    assert_eq!(trained.steps_by_space[list], 0, "no list step before the plug");
+
+    progress_until(&remote, "list episodes play", |p| p.steps_by_space[list] > 0);
+    assert_eq!(remote.describe().unwrap().weights_sha256, weights, "the controller's weights are bit-identical after serving the trainer");
+    let status = child.wait().unwrap();
+    let text_log = log.rest();
+    assert!(status.success(), "{text_log}");
+    let last = text_log.lines().rev().find(|l| l.contains("episodes,")).unwrap_or("");
+    assert!(!text_log.contains("messages refused"), "{text_log}");
+    // The grid and text episodes are exactly the in-process evaluator's: no step was lost.
+    let got = std::fs::read_to_string(dir.path().join("graph.jsonl")).unwrap();
+    let expected = eval_episodes(others, 150, &dir.path().join("eval.jsonl"));
+    let played: String = got.lines().filter(|l| !l.contains("list:")).map(|l| format!("{l}\n")).collect();
+    assert_eq!(played, expected, "the training changed the other spaces' episodes ({last})");
+    assert_eq!(got.lines().filter(|l| l.contains("list:")).count(), 150, "every list episode was played");
+    drop(remote);
+    assert_graph_gone(&graph);
+}
+
+#[test]
+fn replacing_removing_and_killing_a_module_under_load_lose_no_episode() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = graph_name("swap");
+    let combos = "grid:cardinals:go_to,grid:rotations:bring_shape,text:move_nw:pickup_n";
+    let (mut child, mut log, mut remote) = started(&graph, combos, 150, &["--unserved-timeout", "600"], &dir.path().join("graph.jsonl"));
+    let grid = ObservationSpace::Grid.index();
+    let run = tiny_run().display().to_string();
+    let load = ["load", "--space", "grid", "--graph", &graph, "--watch", "0", "--run", &run];
+
+    // Replace: the launcher's grid module hands over to a new one and ends.
+    let first = remote.served().unwrap()[grid];
+    assert_ne!(first, 0);
+    plug(&load);
+    let second = remote.served().unwrap()[grid];
+    assert!(second != 0 && second != first, "replaced: {first:#x} → {second:#x}");
+    log.wait_for("process 'perception-grid' ended: exit status: 0", Duration::from_secs(30));
+    let p = progress_until(&remote, "grid steps from the new module", |p| p.steps_by_space[grid] > 0);
+
+    // Remove: the grid episodes stop and wait.
+    plug(&["remove", "--space", "grid", "--graph", &graph]);
+    let stopped = progress_until(&remote, "grid episodes waiting", |q| q.waiting > 0 && q.steps > p.steps);
+    std::thread::sleep(Duration::from_millis(800));
+    let later = progress(&remote);
+    assert!(later.steps_by_space[grid] <= stopped.steps_by_space[grid] + 64, "grid stops stepping once removed: {stopped:?} → {later:?}");
+    assert_eq!(remote.served().unwrap()[grid], 0);
+
+    // Plugged in again, then killed mid-step: its space is unplugged and its episodes wait.
+    plug(&load);
+    progress_until(&remote, "grid steps again", |q| q.steps_by_space[grid] > later.steps_by_space[grid] + 100);
+    let pid = graph_process(&graph, &["perception", "grid"]).expect("the plugged grid module");
+    signal(pid, "KILL");
+    progress_until(&remote, "the dead module's space unplugged", |q| q.interrupted > stopped.interrupted && q.waiting > 0);
+    assert_eq!(remote.served().unwrap()[grid], 0, "a dead module's space is unplugged");
+    plug(&load);
+
+    let status = child.wait().unwrap();
+    let text = log.rest();
+    assert!(status.success(), "{text}");
+    let got = std::fs::read_to_string(dir.path().join("graph.jsonl")).unwrap();
+    let expected = eval_episodes(combos, 150, &dir.path().join("eval.jsonl"));
+    assert_eq!(got, expected, "replacing, removing and killing the module changed the episodes");
+    drop(remote);
+    assert_graph_gone(&graph);
+}
+
+#[test]
+fn a_space_without_a_module_ends_its_episodes_as_unserved_not_in_a_hang() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = graph_name("unserved");
+    let out = launch(&graph, "grid:cardinals:go_to,text:cardinals:go_to", 20, &["--unplugged", "text", "--unserved-timeout", "3"], &dir.path().join("e.jsonl"))
+        .stdout(Stdio::null())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("20 episodes were never served"), "{err}");
+    let got = std::fs::read_to_string(dir.path().join("e.jsonl")).unwrap();
+    assert_eq!(got.lines().filter(|l| l.contains("grid:")).count(), 20, "the served space played every episode");
+    assert_graph_gone(&graph);
+}
