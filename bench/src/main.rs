@@ -3,6 +3,7 @@
 
 mod env;
 mod graph;
+mod hotplug;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -23,6 +24,9 @@ enum Command {
     /// The process graph: per-hop latency beside raw iceoryx2 and a Unix socket; steps/s beside
     /// the in-process evaluator.
     Graph(graph::GraphArgs),
+    /// Hot-plug: a module's start to its first served step, the gradient round trip beside
+    /// in-process autograd, the other environments' step rate with a trainer beside without.
+    Hotplug(hotplug::HotplugArgs),
     /// (Internal) the far end of the per-hop measurement.
     #[command(hide = true)]
     GraphEcho(graph::EchoArgs),
@@ -34,6 +38,7 @@ fn main() -> anyhow::Result<()> {
         Command::Env(a) => env::run(a),
         Command::Train(a) => train::run(a),
         Command::Graph(a) => graph::run(a),
+        Command::Hotplug(a) => hotplug::run(a),
         Command::GraphEcho(a) => graph::echo(a),
     }
 }

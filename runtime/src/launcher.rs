@@ -114,12 +114,13 @@ fn command(graph: &Graph, p: &ProcessSpec, opts: &LaunchOptions, image_size: usi
     // `COIN_PROCESS_THREADS` overrides it.
     c.env("RAYON_NUM_THREADS", std::env::var("COIN_PROCESS_THREADS").unwrap_or_else(|_| "1".into()));
     // Its own process group: a terminal's Ctrl-C reaches only the launcher, which stops the
-    // graph in order; and the child ends if the launcher dies.
+    // graph in order; and the child ends if the launcher dies (SIGKILL: a handler someone
+    // installs for SIGTERM could keep it waiting for a Stop that never comes).
     c.process_group(0);
     // SAFETY: prctl is async-signal-safe; this runs in the child between fork and exec.
     unsafe {
         c.pre_exec(|| {
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
             Ok(())
         });
     }

@@ -35,12 +35,11 @@ impl Remote {
         let ports = Ports::new(graph, &format!("plug-{}", std::process::id()))?;
         let register = ports.client(&ports.open_service("register", "controller", patience)?)?;
         let controller = ports.client(&ports.open_service("grad", "controller", patience)?)?;
+        let described = crate::roles::register(&register, &ports, &Registration::Describe, patience)?;
         let mut heads = BTreeMap::new();
-        for &a in ActionSpace::ALL {
-            // A graph has heads for the action spaces of its combinations only.
-            if let Ok(s) = ports.open_service("grad", &format!("head/{}", a.name()), Duration::ZERO) {
-                heads.insert(a, ports.client(&s)?);
-            }
+        for name in &described.action_spaces {
+            let a: ActionSpace = name.parse().map_err(|e| anyhow::anyhow!("the controller names an unknown action space: {e}"))?;
+            heads.insert(a, ports.client(&ports.open_service("grad", &format!("head/{name}"), patience)?)?);
         }
         let served = ports.inbox(&ports.open("served", "all", patience)?)?;
         let progress = ports.inbox(&ports.open("progress", "all", patience)?)?;

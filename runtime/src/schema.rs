@@ -315,6 +315,8 @@ pub struct RegistrationReply {
     pub weights_sha256: String,
     /// Per observation space (in `ObservationSpace::ALL` order), the sender serving it or 0.
     pub served: Vec<u64>,
+    /// The action spaces the graph has heads for (each answers on `grad/head/<space>`).
+    pub action_spaces: Vec<String>,
 }
 
 fn align(n: usize) -> usize {

@@ -18,7 +18,7 @@ use coin_modules::plug::loss_grad;
 use coin_modules::train::RunManifest;
 use coin_runtime::plug::Remote;
 use coin_runtime::schema::Progress;
-use coin_tests::{Log, assert_graph_gone, coin, graph_name, graph_process, signal, spawn_logged, tiny_run};
+use coin_tests::{KillOnDrop, Log, assert_graph_gone, coin, graph_name, graph_process, signal, spawn_logged, tiny_run};
 
 /// The GoTo dataset the tiny agent learned from (grid, text and list with cardinals).
 fn goto_data() -> PathBuf {
@@ -36,8 +36,9 @@ fn launch(graph: &str, combos: &str, episodes: usize, extra: &[&str], episodes_o
     c
 }
 
-fn started(graph: &str, combos: &str, episodes: usize, extra: &[&str], out: &Path) -> (std::process::Child, Log, Remote) {
+fn started(graph: &str, combos: &str, episodes: usize, extra: &[&str], out: &Path) -> (KillOnDrop, Log, Remote) {
     let (child, mut log) = spawn_logged(&mut launch(graph, combos, episodes, extra, out));
+    let child = KillOnDrop(child);
     log.wait_for("steps/s", Duration::from_secs(120));
     let remote = Remote::connect(graph, Duration::from_secs(10)).unwrap();
     (child, log, remote)
@@ -183,6 +184,7 @@ fn a_module_trained_against_the_live_graph_plugs_in_while_the_other_spaces_keep_
         .spawn()
         .unwrap();
     let mut trainer_log = Log::of(&mut trainer);
+    let mut trainer = KillOnDrop(trainer);
     trainer_log.wait_for("epoch 2:", Duration::from_secs(300));
     let trained = progress(&remote);
     trainer_log.wait_for("plugged in: list", Duration::from_secs(60));

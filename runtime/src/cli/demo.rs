@@ -2,11 +2,13 @@
 //! the very commands a user would type, printing each: a dataset of expert episodes, a `tiny`
 //! COIN agent trained on four GoTo combinations, then the real process graph (an env worker, a
 //! perception process per observation space, the controller, an action head per action space,
-//! talking over iceoryx2) playing those four and three combinations the agent never saw.
+//! talking over iceoryx2) playing those four, two combinations the agent never saw, and one of
+//! an observation space it has no module for: a Symbol module is trained against the running
+//! graph's frozen controller and plugged in, and its environments start to succeed.
 //! Run it again and it reuses what it has made.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Child, Command};
 
 use anyhow::{Context, bail};
 use clap::Args;
@@ -27,12 +29,17 @@ pub struct DemoArgs {
     /// Episodes per combination played by the process graph.
     #[arg(long, default_value_t = 100)]
     play: usize,
+    /// Training epochs of the hot-plugged Symbol module.
+    #[arg(long, default_value_t = 12)]
+    plug_epochs: usize,
 }
 
 /// What the agent learns from: two observation spaces with two action spaces, and a third
 /// observation space with one. The graph also plays the combinations they leave out.
 const TRAINED: &str = "grid:cardinals:go_to,text:cardinals:go_to,list:cardinals:go_to,grid:move_nw:go_to";
 const UNSEEN: &str = "text:move_nw:go_to,list:move_nw:go_to";
+/// The observation space hot-plugged into the running graph, and its combination.
+const PLUGGED: &str = "symbol:cardinals:go_to";
 
 fn coin(args: &[&str]) -> anyhow::Result<()> {
     println!("$ coin {}", args.join(" "));
@@ -41,6 +48,13 @@ fn coin(args: &[&str]) -> anyhow::Result<()> {
         bail!("`coin {}` failed ({status})", args.join(" "));
     }
     Ok(())
+}
+
+/// Starts `coin ARGS` in the background, its standard error (progress) into `log`.
+fn coin_in_background(args: &[&str], log: &Path) -> anyhow::Result<Child> {
+    println!("$ coin {} 2> {} &", args.join(" "), log.display());
+    let log = std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
+    Command::new(std::env::current_exe()?).args(args).stderr(log).spawn().context("running coin")
 }
 
 fn trained(run: &Path, epochs: usize) -> bool {
@@ -68,11 +82,43 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     }
 
     println!("\n== 3. The process graph: every module its own process, tensors over iceoryx2");
-    println!("It plays the four combinations above and {UNSEEN}, which the agent never saw:");
-    println!("their observation and action modules were trained, but never together.");
-    let combos = format!("{TRAINED},{UNSEEN}");
+    println!("It plays the four combinations above; {UNSEEN}, which the agent never saw");
+    println!("(their observation and action modules were trained, but never together); and {PLUGGED},");
+    println!("whose observation space the agent has no module for: those episodes wait for one.");
+    let combos = format!("{TRAINED},{UNSEEN},{PLUGGED}");
     let play = a.play.to_string();
-    coin(&["launch", "--run", &run, "--combos", &combos, "--episodes", &play, "--envs", "32", "--graph", "demo", "--json", &results])?;
-    println!("\nThe results are in {results}; `coin eval --run {run} --combos {combos} --episodes {play}` gives the same, in one process.");
+    let log = a.out.join("launch.log");
+    let launch_args = ["launch", "--run", &run, "--combos", &combos, "--episodes", &play, "--envs", "32", "--graph", "demo"];
+    let mut graph = coin_in_background(&[&launch_args[..], &["--unplugged", "symbol", "--unserved-timeout", "900", "--json", &results]].concat(), &log)?;
+
+    println!("\n== 4. Hot-plug: a Symbol module trained against the live graph, then plugged in");
+    println!("The trainer holds only its own module; the running controller and action heads answer its");
+    println!("gradient requests between inference batches, their weights frozen.");
+    let plugged_run = path("run-symbol");
+    let outcome = (|| -> anyhow::Result<()> {
+        if trained(Path::new(&plugged_run), a.plug_epochs) {
+            coin(&["plug", "load", "--space", "symbol", "--run", &plugged_run, "--graph", "demo", "--watch", "600"])
+        } else {
+            let symbol_data = path("data-symbol");
+            coin(&["data", "gen", "--out", &symbol_data, "--combos", PLUGGED, "--episodes", &a.episodes.to_string()])?;
+            let epochs = a.plug_epochs.to_string();
+            let mut args = vec!["plug", "train", "--space", "symbol", "--graph", "demo", "--data", &symbol_data, "--epochs", &epochs];
+            args.extend(["--out", &plugged_run, "--watch", "600"]);
+            if Path::new(&plugged_run).join("run.json").exists() {
+                args.push("--resume");
+            }
+            coin(&args)
+        }
+    })();
+    if let Err(e) = outcome {
+        let _ = graph.kill();
+        let _ = graph.wait();
+        return Err(e);
+    }
+    let status = graph.wait().context("waiting for the graph")?;
+    if !status.success() {
+        bail!("the graph failed ({status}); its log is {}", log.display());
+    }
+    println!("\nThe results are in {results} (the graph's progress in {}); `coin eval --run {run} --combos {TRAINED},{UNSEEN} --episodes {play}` gives the same for the first six, in one process.", log.display());
     Ok(())
 }

@@ -113,7 +113,7 @@ pub fn run(c: PlugCommand) -> anyhow::Result<()> {
 }
 
 fn connect(graph: &str) -> anyhow::Result<Remote> {
-    Remote::connect(graph, Duration::from_secs(5)).with_context(|| format!("connecting to graph '{graph}'"))
+    Remote::connect(graph, Duration::from_secs(30)).with_context(|| format!("connecting to graph '{graph}'"))
 }
 
 fn plug_train(a: PlugTrainArgs) -> anyhow::Result<()> {
@@ -184,15 +184,16 @@ fn plug_in(remote: &mut Remote, space: ObservationSpace, run: &std::path::Path, 
     eprintln!("plugged in: {space} is served by {sender:#x} from {} (its log: {})", run.display(), log.display());
     let k = space.index();
     let start = Instant::now();
-    let mut last = before;
+    let mut printed = (0, Instant::now());
     while start.elapsed() < watch {
         if let Some(p) = remote.progress()? {
             let (f, s) = (p.finished_by_space[k] - before.finished_by_space[k], p.succeeded_by_space[k] - before.succeeded_by_space[k]);
-            if f != last.finished_by_space[k] - before.finished_by_space[k] {
-                eprintln!("{space} in the live graph: {s} of {f} episodes succeeded ({:.1}%), {} steps", 100.0 * s as f64 / f.max(1) as f64, p.steps_by_space[k] - before.steps_by_space[k]);
-            }
             let done = p.finished == p.total;
-            last = p;
+            if f != printed.0 && (printed.1.elapsed() > Duration::from_secs(2) || done) {
+                let steps = p.steps_by_space[k] - before.steps_by_space[k];
+                eprintln!("{space} in the live graph: {s} of {f} episodes succeeded ({:.1}%), {steps} steps", 100.0 * s as f64 / f.max(1) as f64);
+                printed = (f, Instant::now());
+            }
             if done {
                 break;
             }

@@ -283,6 +283,7 @@ fn registration(
         d: model.d,
         weights_sha256: weights_sha256.to_string(),
         served: vec![],
+        action_spaces: model.action_spaces.iter().map(|a| a.name().to_string()).collect(),
     };
     let decided = (|| -> Result<String, String> {
         let v = View::new(req.user_header(), req.payload(), ports.graph, Kind::Register, None).map_err(|e| e.to_string())?;

@@ -20,6 +20,9 @@ use super::{Control, read_errors, reject, wait};
 use crate::schema::{DType, Header, Invalid, Kind, Registration, Row, View};
 use crate::transport::{Ipc, Ports, view};
 
+/// How long the controller may publish no served table before a module takes it for gone.
+const CONTROLLER_SILENCE: Duration = Duration::from_secs(30);
+
 pub struct PerceptionConfig {
     pub graph: String,
     pub run: std::path::PathBuf,
@@ -128,15 +131,21 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
     let accepted = std::time::Instant::now();
     let mut seen_serving = false;
 
+    let mut heard = std::time::Instant::now();
     loop {
         // Once the controller has named this module for its space, another name means it is out.
         if let Some(now) = super::latest_served(&served, ports.graph)? {
+            heard = std::time::Instant::now();
             let mine = now[cfg.space.index()] == ports.sender;
             seen_serving |= mine;
             if !mine && (seen_serving || accepted.elapsed() > Duration::from_secs(5)) {
                 eprintln!("[{role}] the controller no longer takes this module's embeddings (replaced or unplugged); ending");
                 return Ok(());
             }
+        }
+        // A module plugged in by a tool has no launcher to stop it: it ends with the controller.
+        if heard.elapsed() > CONTROLLER_SILENCE {
+            anyhow::bail!("no word from the controller for {CONTROLLER_SILENCE:?}: the graph is gone");
         }
         let mut g = Gather { size: image_size, pad: tokenizer.pad_id(), ..Default::default() };
         while let Some(s) = inbox.receive()? {
