@@ -4,7 +4,9 @@
 //!   its space's environments;
 //! - the gradient round trip of a batch through the graph's services (forward, heads,
 //!   vector–Jacobian product) beside the same chain in process (`LocalRest`, the same frozen
-//!   modules): the ratio is what serving the trainer from other processes costs;
+//!   modules): the ratio is what serving the trainer from other processes costs (run it with
+//!   `RAYON_NUM_THREADS=1` for an in-process chain with one compute thread, as each of the
+//!   graph's processes has; both are measured while the graph plays);
 //! - the other environments' steps per second while a trainer (`coin plug train`) uses the
 //!   services, beside the same graph without one.
 
@@ -182,7 +184,8 @@ fn measure(a: &HotplugArgs, coin: &Path, run: &Path, dir: &Path, graph: &str) ->
         };
         let (services, in_process) = (time(&mut remote)?, time(&mut local)?);
         println!("gradient round trip, batch {b:>4}: services {services:7.2} ms, in process {in_process:7.2} ms, ratio {:.2}", services / in_process);
-        grad_rows.push(json!({"batch": b, "services_ms": services, "in_process_ms": in_process, "ratio": services / in_process}));
+        let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_default();
+        grad_rows.push(json!({"batch": b, "services_ms": services, "in_process_ms": in_process, "ratio": services / in_process, "in_process_threads": threads}));
     }
 
     // 3. The other spaces' steps per second without and with a trainer on the services.
