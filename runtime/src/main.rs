@@ -38,6 +38,8 @@ enum Command {
     /// Hot-plug: train a perception module against a running graph, plug it in, remove it.
     #[command(subcommand)]
     Plug(cli::plug::PlugCommand),
+    /// The paper's experiments, one command each; they resume where they stopped.
+    Experiment(cli::experiment::ExperimentArgs),
     /// The main job: the world, its expert and its datasets, end to end.
     Demo(cli::demo::DemoArgs),
 }
@@ -54,6 +56,7 @@ fn main() -> ExitCode {
         Command::Serve(c) => cli::serve::run(c),
         Command::Launch(a) => cli::launch::run(a),
         Command::Plug(c) => cli::plug::run(c),
+        Command::Experiment(a) => cli::experiment::run(a),
         Command::Demo(a) => cli::demo::run(a),
     };
     match result {

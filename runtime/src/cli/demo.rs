@@ -8,12 +8,11 @@
 //! Run it again and it reuses what it has made.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
 
 use anyhow::{Context, bail};
 use clap::Args;
-use coin_modules::checkpoint::RunDir;
-use coin_modules::train::RunManifest;
+
+use super::{coin, coin_in_background, trained};
 
 #[derive(Args)]
 pub struct DemoArgs {
@@ -40,26 +39,6 @@ const TRAINED: &str = "grid:cardinals:go_to,text:cardinals:go_to,list:cardinals:
 const UNSEEN: &str = "text:move_nw:go_to,list:move_nw:go_to";
 /// The observation space hot-plugged into the running graph, and its combination.
 const PLUGGED: &str = "symbol:cardinals:go_to";
-
-fn coin(args: &[&str]) -> anyhow::Result<()> {
-    println!("$ coin {}", args.join(" "));
-    let status = Command::new(std::env::current_exe()?).args(args).status().context("running coin")?;
-    if !status.success() {
-        bail!("`coin {}` failed ({status})", args.join(" "));
-    }
-    Ok(())
-}
-
-/// Starts `coin ARGS` in the background, its standard error (progress) into `log`.
-fn coin_in_background(args: &[&str], log: &Path) -> anyhow::Result<Child> {
-    println!("$ coin {} 2> {} &", args.join(" "), log.display());
-    let log = std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
-    Command::new(std::env::current_exe()?).args(args).stderr(log).spawn().context("running coin")
-}
-
-fn trained(run: &Path, epochs: usize) -> bool {
-    RunManifest::read(&RunDir(run.to_path_buf())).is_ok_and(|m| m.epochs_done >= epochs)
-}
 
 pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     let path = |p: &str| a.out.join(p).display().to_string();

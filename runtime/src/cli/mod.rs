@@ -4,17 +4,22 @@
 pub mod data;
 pub mod demo;
 pub mod env;
+pub mod experiment;
 pub mod launch;
 pub mod plug;
 pub mod serve;
 pub mod train;
 
-use std::process::ExitCode;
+use std::path::Path;
+use std::process::{Child, Command, ExitCode};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use anyhow::{Context, bail};
 use coin_env::dataset::DatasetError;
 use coin_env::{Combination, parse_spec};
+use coin_modules::checkpoint::RunDir;
+use coin_modules::train::RunManifest;
 
 /// A mistake in what the user asked for (exit code 2).
 #[derive(Debug, thiserror::Error)]
@@ -85,3 +90,26 @@ pub fn stop_on_ctrl_c() -> Arc<AtomicBool> {
     });
     stop
 }
+
+/// Runs `coin ARGS` (this very binary) as a user would, printing the command first.
+pub fn coin(args: &[&str]) -> anyhow::Result<()> {
+    println!("$ coin {}", args.join(" "));
+    let status = Command::new(std::env::current_exe()?).args(args).status().context("running coin")?;
+    if !status.success() {
+        bail!("`coin {}` failed ({status})", args.join(" "));
+    }
+    Ok(())
+}
+
+/// Starts `coin ARGS` in the background, its standard error (progress) into `log`.
+pub fn coin_in_background(args: &[&str], log: &Path) -> anyhow::Result<Child> {
+    println!("$ coin {} 2> {} &", args.join(" "), log.display());
+    let log = std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
+    Command::new(std::env::current_exe()?).args(args).stderr(log).spawn().context("running coin")
+}
+
+/// Whether `run` holds a run with at least `epochs` complete epochs.
+pub fn trained(run: &Path, epochs: usize) -> bool {
+    RunManifest::read(&RunDir(run.to_path_buf())).is_ok_and(|m| m.epochs_done >= epochs)
+}
+

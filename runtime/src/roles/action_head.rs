@@ -80,8 +80,10 @@ pub fn run(cfg: HeadConfig) -> anyhow::Result<()> {
                 w.data_u32_mut().copy_from_slice(&actions);
             })?;
         }
-        if let Some(req) = grad.receive()? {
-            serve_gradient(&grad, &req, &ports, &head, cfg.space, (q, d), &cfg.device)?;
+        if let Some(req) = grad.receive()?
+            && let Err(e) = serve_gradient(&grad, &req, &ports, &head, cfg.space, (q, d), &cfg.device)
+        {
+            eprintln!("[{role}] could not answer a gradient request (its client gone?): {e:#}");
         }
         read_errors(&action_errors, &ports, &role)?;
         if control.stop_requested(ports.graph)? {

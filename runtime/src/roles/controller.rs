@@ -141,7 +141,10 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
             h.dtype = DType::U8 as u32;
             h.rank = 1;
             h.shape[0] = text.len() as u32;
-            register.respond(&req, h, |w| w.data_u8_mut().copy_from_slice(text.as_bytes()))?;
+            // A client gone before its answer costs only the answer.
+            if let Err(e) = register.respond(&req, h, |w| w.data_u8_mut().copy_from_slice(text.as_bytes())) {
+                eprintln!("[{role}] could not answer a registration: {e:#}");
+            }
         }
         if last_liveness.elapsed() > Duration::from_millis(250) {
             last_liveness = Instant::now();
@@ -216,8 +219,10 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
             }
         }
         // One gradient request per inference batch, so the environments keep their pace.
-        if let Some(req) = grad.receive()? {
-            serve_gradient(&grad, &req, &ports, &model)?;
+        if let Some(req) = grad.receive()?
+            && let Err(e) = serve_gradient(&grad, &req, &ports, &model)
+        {
+            eprintln!("[{role}] could not answer a gradient request (its client gone?): {e:#}");
         }
         for (_, errors) in outputs.values() {
             read_errors(errors, &ports, role)?;

@@ -392,6 +392,8 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
             .collect();
         n.resent += stale.len() as u32;
         to_publish.extend(stale);
+        to_publish.sort_unstable();
+        to_publish.dedup();
         if !to_publish.is_empty() {
             w.publish(&to_publish)?;
         }

@@ -1,0 +1,252 @@
+//! `coin experiment new-observation`: the paper's §5.3 with the runtime's hot-plug. For each
+//! observation space S, an agent (controller, heads, the other spaces' modules) is trained on
+//! the combinations without S; then a module for S is trained against that agent running as a
+//! live graph, with all, half and a quarter of the episodes, plugged in, and evaluated there on
+//! S's combinations; beside it, an agent trained from scratch on S's combinations alone, and the
+//! base agent fine-tuned on them in process with everything learning.
+//!
+//! It runs the very `coin` commands a user would, printing each, and skips every step whose
+//! output it already has: run it again after an interruption and it goes on.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use clap::{Args, ValueEnum};
+use coin_env::{ActionSpace, Combination, InstructionSpace, ObservationSpace};
+use coin_modules::Preset;
+use coin_modules::eval::EvalReport;
+use serde::{Deserialize, Serialize};
+
+use super::{UsageError, coin, coin_in_background, trained};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Experiment {
+    NewObservation,
+}
+
+#[derive(Args)]
+pub struct ExperimentArgs {
+    experiment: Experiment,
+    #[arg(long)]
+    preset: Preset,
+    #[arg(long)]
+    out: PathBuf,
+    /// Only these observation spaces (all six by default).
+    #[arg(long, value_delimiter = ',')]
+    spaces: Vec<ObservationSpace>,
+}
+
+/// What a preset's experiment trains and plays.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Scale {
+    pub instructions: Vec<InstructionSpace>,
+    pub actions: Vec<ActionSpace>,
+    /// Expert episodes per combination.
+    pub episodes: usize,
+    /// Epochs of every training (base, plugged, scratch), and of the fine-tuning.
+    pub epochs: usize,
+    pub finetune_epochs: usize,
+    /// Evaluation episodes per combination.
+    pub eval_episodes: usize,
+}
+
+impl Scale {
+    /// The `tiny` scale runs in tests; `cpu` is a documented sub-grid (GoTo with every action
+    /// space: 30 combinations, 5 per observation space) that the `cpu` agent learns within its
+    /// budget. The `paper` scale is the paper's whole grid.
+    pub fn of(preset: Preset) -> Scale {
+        match preset {
+            Preset::Tiny => Scale {
+                instructions: vec![InstructionSpace::GoTo],
+                actions: vec![ActionSpace::Cardinals, ActionSpace::MoveNw],
+                episodes: 150,
+                epochs: 8,
+                finetune_epochs: 2,
+                eval_episodes: 20,
+            },
+            Preset::Cpu => Scale {
+                instructions: vec![InstructionSpace::GoTo],
+                actions: ActionSpace::ALL.to_vec(),
+                episodes: 300,
+                epochs: 16,
+                finetune_epochs: 4,
+                eval_episodes: 100,
+            },
+            Preset::Paper => Scale {
+                instructions: InstructionSpace::ALL.to_vec(),
+                actions: ActionSpace::ALL.to_vec(),
+                episodes: 1 << 10,
+                epochs: 80,
+                finetune_epochs: 10,
+                eval_episodes: 100,
+            },
+        }
+    }
+
+    fn combos(&self, keep: impl Fn(ObservationSpace) -> bool) -> Vec<Combination> {
+        let mut out = Vec::new();
+        for &obs in ObservationSpace::ALL.iter().filter(|&&o| keep(o)) {
+            for &action in &self.actions {
+                for &instruction in &self.instructions {
+                    out.push(Combination { obs, action, instruction });
+                }
+            }
+        }
+        out
+    }
+}
+
+/// Completion on one space's combinations, per way of getting a module for it.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct SpaceResult {
+    /// Trained live against the frozen agent, by the fraction of the episodes it had.
+    pub live: BTreeMap<String, f64>,
+    pub scratch: Option<f64>,
+    pub finetune: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct NewObservationResults {
+    pub preset: String,
+    pub scale: Scale,
+    pub spaces: BTreeMap<String, SpaceResult>,
+}
+
+const FRACTIONS: [(&str, usize); 3] = [("all", 1), ("half", 2), ("quarter", 4)];
+
+fn mean_completion(report: &Path) -> anyhow::Result<f64> {
+    let text = std::fs::read_to_string(report).with_context(|| format!("reading {}", report.display()))?;
+    let r: EvalReport = serde_json::from_str(&text).with_context(|| format!("{} is not an evaluation report", report.display()))?;
+    if r.combos.is_empty() {
+        bail!("{} holds no combination", report.display());
+    }
+    Ok(r.combos.iter().map(|c| c.completion).sum::<f64>() / r.combos.len() as f64)
+}
+
+/// Trains `run` as `args` say unless it is complete, going on with it if it was cut short.
+fn train(run: &Path, epochs: usize, args: &[&str]) -> anyhow::Result<()> {
+    if trained(run, epochs) {
+        println!("{} is trained already", run.display());
+        return Ok(());
+    }
+    let e = epochs.to_string();
+    let r = run.display().to_string();
+    let mut all: Vec<&str> = args.to_vec();
+    all.extend(["--epochs", &e, "--out", &r]);
+    if run.join("run.json").exists() {
+        // `--resume` takes its settings from the run.
+        all = vec!["train", "--resume", "--epochs", &e, "--out", &r];
+        all.extend(args.iter().skip_while(|a| **a != "--data").take(2));
+    }
+    coin(&all)
+}
+
+fn eval(run: &Path, combos: &str, episodes: usize, json: &Path) -> anyhow::Result<f64> {
+    if !json.exists() {
+        let (r, j, n) = (run.display().to_string(), json.display().to_string(), episodes.to_string());
+        coin(&["eval", "--run", &r, "--combos", combos, "--episodes", &n, "--json", &j])?;
+    }
+    mean_completion(json)
+}
+
+pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
+    let Experiment::NewObservation = a.experiment;
+    let scale = Scale::of(a.preset);
+    let preset = a.preset.to_string();
+    let spaces: Vec<ObservationSpace> = if a.spaces.is_empty() { ObservationSpace::ALL.to_vec() } else { a.spaces.clone() };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let at = |p: &str| a.out.join(p);
+    let s = |p: &Path| p.display().to_string();
+    let spec = |c: &[Combination]| coin_env::spaces::format_spec(c);
+
+    let data = at("data");
+    println!("== expert episodes of the {} combinations of the {preset} scale", scale.combos(|_| true).len());
+    coin(&["data", "gen", "--out", &s(&data), "--combos", &spec(&scale.combos(|_| true)), "--episodes", &scale.episodes.to_string()])?;
+
+    let results_path = at("new_observation.json");
+    // Spaces an earlier invocation finished stay in the results.
+    let earlier = std::fs::read_to_string(&results_path).ok().and_then(|t| serde_json::from_str::<NewObservationResults>(&t).ok());
+    let spaces_done = earlier.filter(|e| e.preset == preset).map(|e| e.spaces).unwrap_or_default();
+    let mut results = NewObservationResults { preset: preset.clone(), scale: scale.clone(), spaces: spaces_done };
+    for &space in &spaces {
+        let dir = at(space.name());
+        let mine = spec(&scale.combos(|o| o == space));
+        let others = spec(&scale.combos(|o| o != space));
+        let mut r = SpaceResult::default();
+        println!("\n== {space}: the agent without it, trained on {others}");
+        let base = dir.join("base");
+        train(&base, scale.epochs, &["train", "--data", &s(&data), "--combos", &others, "--preset", &preset])?;
+
+        for (name, divisor) in FRACTIONS {
+            let episodes = (scale.episodes / divisor).max(1);
+            let json = dir.join(format!("live-{name}.json"));
+            if !json.exists() {
+                println!("\n== {space}: a module trained live against the frozen agent on {episodes} episodes per combination");
+                let graph = format!("exp-{}-{space}-{name}", std::process::id());
+                let n = scale.eval_episodes.to_string();
+                let launch = ["launch", "--run", &s(&base), "--combos", &mine, "--episodes", &n, "--graph", &graph, "--unplugged", space.name()];
+                let mut g = coin_in_background(&[&launch[..], &["--unserved-timeout", "36000", "--json", &s(&json)]].concat(), &dir.join(format!("live-{name}.log")))?;
+                let run = dir.join(format!("live-{name}"));
+                let plugged = if trained(&run, scale.epochs) {
+                    coin(&["plug", "load", "--space", space.name(), "--run", &s(&run), "--graph", &graph, "--watch", "36000"])
+                } else {
+                    let (e, ep, d, o) = (scale.epochs.to_string(), episodes.to_string(), s(&data), s(&run));
+                    let mut args = vec!["plug", "train", "--space", space.name(), "--graph", &graph, "--data", &d];
+                    args.extend(["--episodes", &ep, "--epochs", &e, "--out", &o, "--watch", "36000"]);
+                    if run.join("run.json").exists() {
+                        args.push("--resume");
+                    }
+                    coin(&args)
+                };
+                if let Err(e) = plugged {
+                    let _ = g.kill();
+                    let _ = g.wait();
+                    return Err(e);
+                }
+                let status = g.wait()?;
+                if !status.success() {
+                    bail!("the live graph of {space} failed ({status}); see {}", dir.join(format!("live-{name}.log")).display());
+                }
+            }
+            r.live.insert(name.to_string(), mean_completion(&json)?);
+        }
+
+        println!("\n== {space}: an agent trained from scratch on its combinations alone");
+        let scratch = dir.join("scratch");
+        train(&scratch, scale.epochs, &["train", "--data", &s(&data), "--combos", &mine, "--preset", &preset])?;
+        r.scratch = Some(eval(&scratch, &mine, scale.eval_episodes, &dir.join("scratch.json"))?);
+
+        println!("\n== {space}: the agent fine-tuned on its combinations in process, everything learning");
+        let finetune = dir.join("finetune");
+        train(&finetune, scale.finetune_epochs, &["train", "--data", &s(&data), "--combos", &mine, "--preset", &preset, "--init", &s(&base)])?;
+        r.finetune = Some(eval(&finetune, &mine, scale.eval_episodes, &dir.join("finetune.json"))?);
+
+        results.spaces.insert(space.name().to_string(), r);
+        coin_modules::checkpoint::write_json(&results, &results_path)?;
+    }
+    let table = markdown(&results);
+    std::fs::write(at("new_observation.md"), &table).with_context(|| format!("writing {}", at("new_observation.md").display()))?;
+    println!("\n{table}\nThe results are in {} and {}.", results_path.display(), at("new_observation.md").display());
+    if results.spaces.is_empty() {
+        return Err(UsageError("no space to run".into()).into());
+    }
+    Ok(())
+}
+
+/// The results as a markdown table: completion (%) on each space's combinations.
+pub fn markdown(r: &NewObservationResults) -> String {
+    let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.1}", 100.0 * v));
+    let mut out = String::from("| new space | live, all episodes | live, half | live, quarter | scratch | fine-tune all |\n|---|---|---|---|---|---|\n");
+    for (space, s) in &r.spaces {
+        out.push_str(&format!(
+            "| {space} | {} | {} | {} | {} | {} |\n",
+            pct(s.live.get("all").copied()),
+            pct(s.live.get("half").copied()),
+            pct(s.live.get("quarter").copied()),
+            pct(s.scratch),
+            pct(s.finetune)
+        ));
+    }
+    out
+}
