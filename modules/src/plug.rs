@@ -143,6 +143,8 @@ pub struct PlugSpec {
     pub out: PathBuf,
     pub resume: bool,
     pub device: Device,
+    /// The controller's token embeddings, for a Text or Symbol module to start from.
+    pub token_embeddings: Option<Tensor>,
 }
 
 /// Trains a fresh perception module of `spec.space` against `rest`; its run folder holds that
@@ -206,6 +208,10 @@ pub fn train_plugged(spec: &PlugSpec, rest: &mut dyn FrozenRest, on_event: &mut 
     .freezing(&[crate::perception::image::BACKBONE_PREFIX]);
     let config = PerceptionConfig { space: spec.space, d: cfg.d(), vocab_size: cfg.controller.vocab_size, model: cfg.model.clone() };
     let module = PerceptionModule::new(store.var_builder(), spec.space, config.d, config.vocab_size, &config.model)?;
+    if let (None, Some(table), true) = (&manifest.checkpoint, &spec.token_embeddings, spec.space.is_text()) {
+        // As in process: Text and Symbol start from the controller's token embeddings.
+        store.set("encoder.wte.weight", &table.to_device(&spec.device)?)?;
+    }
 
     let encoder = BatchEncoder::new(tokenizer.clone(), cfg.model.image_size)?;
     let set = SampleSet::load_first(&data, &spec.combos, &encoder, spec.episodes)?;

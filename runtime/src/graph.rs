@@ -108,17 +108,7 @@ impl Graph {
 
     /// The graph a `--run --combos ...` launch builds: every process with its defaults.
     pub fn new(name: &str, run: &Path, combos: Vec<Combination>, episodes: usize, envs: usize, json: Option<PathBuf>) -> Result<Graph, String> {
-        GraphFile {
-            graph: name.into(),
-            run: run.into(),
-            combos: coin_env::spaces::format_spec(&combos),
-            episodes,
-            envs,
-            json,
-            unplugged: vec![],
-            processes: vec![],
-        }
-        .resolve()
+        Ok(Graph { json, ..Graph::unplugged(name, run, combos, episodes, envs, &[])? })
     }
 
     /// The graph built with every default but `unplugged` spaces' perception processes left out.

@@ -117,6 +117,16 @@ impl Remote {
         }
     }
 
+    /// The controller's token embeddings `[vocab, d]`, which a new Text or Symbol module
+    /// starts from (as it does in process).
+    pub fn token_embeddings(&self) -> ModelResult<Tensor> {
+        let h = Header::new(Kind::TokenTable, self.ports.graph, self.ports.sender, 0);
+        let reply = self.call(&self.controller, h, |_| {})?;
+        let (rows, d) = (reply.user_header().rows as usize, reply.user_header().shape[0]);
+        let (table, _) = reply_data(&reply, self.ports.graph, Kind::TokenTableReply, rows, &[d])?;
+        Ok(Tensor::from_vec(table, (rows, d as usize), &candle_core::Device::Cpu)?)
+    }
+
     fn call(&self, client: &Client, h: Header, fill: impl FnOnce(&mut crate::schema::Writer)) -> ModelResult<Reply> {
         client.call(h, fill, self.timeout).map_err(|e| ModelError::Service(format!("{e:#}")))
     }

@@ -36,6 +36,7 @@
 //! |---|---|---|
 //! | `register/controller` | controller | a [`Registration`] as JSON → a [`RegistrationReply`] as JSON (u8 data) |
 //! | `grad/controller` | controller | [`Kind::GradForward`]: f32 `[L, d]` + prompt tokens → f32 `[q, d]`; [`Kind::GradVjp`]: the same, with the upstream gradient `[q, d]` in aux → ∂/∂obs f32 `[L, d]` |
+//! | `grad/controller` | controller | [`Kind::TokenTable`]: no rows → its token embeddings, one row of f32 `[d]` per token |
 //! | `grad/head/<action space>` | action head | [`Kind::GradHead`]: f32 `[q, d]`, the expert action as the one-token u32 prompt → ∂loss/∂emb f32 `[q, d]`, aux `[loss, greedy action]` |
 //!
 //! A refused request is answered with a [`Kind::Error`] response saying why.
@@ -79,6 +80,9 @@ pub enum Kind {
     GradVjpReply = 43,
     GradHead = 44,
     GradHeadReply = 45,
+    /// The controller's token embedding table (a new Text or Symbol module starts from it).
+    TokenTable = 46,
+    TokenTableReply = 47,
 }
 
 impl Kind {
@@ -103,6 +107,8 @@ impl Kind {
             43 => Kind::GradVjpReply,
             44 => Kind::GradHead,
             45 => Kind::GradHeadReply,
+            46 => Kind::TokenTable,
+            47 => Kind::TokenTableReply,
             _ => return None,
         })
     }

@@ -192,3 +192,18 @@ impl Drop for KillOnDrop {
         let _ = self.0.wait();
     }
 }
+
+/// The episodes `coin eval` plays with the [`tiny_run`] agent, one JSON line each.
+pub fn eval_episodes(combos: &str, episodes: usize, out: &Path) -> String {
+    let status = coin()
+        .args(["eval", "--combos", combos, "--episodes", &episodes.to_string()])
+        .arg("--run")
+        .arg(tiny_run())
+        .arg("--episodes-out")
+        .arg(out)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    std::fs::read_to_string(out).unwrap()
+}

@@ -8,7 +8,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use coin_tests::{TRAINED, assert_graph_gone, coin, every_space, graph_name, graph_process, signal, spawn_logged, tiny_run};
+use coin_tests::{TRAINED, assert_graph_gone, coin, eval_episodes, every_space, graph_name, graph_process, signal, spawn_logged, tiny_run};
 
 fn launch(graph: &str, combos: &str, episodes: usize, envs: usize, episodes_out: &Path) -> Command {
     let mut c = coin();
@@ -18,20 +18,6 @@ fn launch(graph: &str, combos: &str, episodes: usize, envs: usize, episodes_out:
         .arg("--episodes-out")
         .arg(episodes_out);
     c
-}
-
-fn eval_episodes(combos: &str, episodes: usize, out: &Path) -> String {
-    let status = coin()
-        .args(["eval", "--combos", combos, "--episodes", &episodes.to_string()])
-        .arg("--run")
-        .arg(tiny_run())
-        .arg("--episodes-out")
-        .arg(out)
-        .stdout(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(status.success());
-    std::fs::read_to_string(out).unwrap()
 }
 
 #[test]

@@ -18,7 +18,7 @@ use coin_modules::plug::loss_grad;
 use coin_modules::train::RunManifest;
 use coin_runtime::plug::Remote;
 use coin_runtime::schema::Progress;
-use coin_tests::{KillOnDrop, Log, assert_graph_gone, coin, graph_name, graph_process, signal, spawn_logged, tiny_run};
+use coin_tests::{KillOnDrop, Log, assert_graph_gone, coin, eval_episodes, graph_name, graph_process, signal, spawn_logged, tiny_run};
 
 /// The GoTo dataset the tiny agent learned from (grid, text and list with cardinals).
 fn goto_data() -> PathBuf {
@@ -42,20 +42,6 @@ fn started(graph: &str, combos: &str, episodes: usize, extra: &[&str], out: &Pat
     log.wait_for("steps/s", Duration::from_secs(120));
     let remote = Remote::connect(graph, Duration::from_secs(10)).unwrap();
     (child, log, remote)
-}
-
-fn eval_episodes(combos: &str, episodes: usize, out: &Path) -> String {
-    let status = coin()
-        .args(["eval", "--combos", combos, "--episodes", &episodes.to_string()])
-        .arg("--run")
-        .arg(tiny_run())
-        .arg("--episodes-out")
-        .arg(out)
-        .stdout(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(status.success());
-    std::fs::read_to_string(out).unwrap()
 }
 
 /// Runs `coin plug ...` to its end and returns its stderr; it must succeed.
@@ -149,6 +135,9 @@ fn the_gradient_services_equal_in_process_autograd_through_the_same_frozen_modul
     let e = remote.vjp(&obs, &batch.prompts, &batch.action_spaces, &wrong).err().unwrap().to_string();
     assert!(e.contains("upstream gradient"), "{e}");
     assert!(loss_grad(&mut remote, &obs, &batch).is_ok());
+    // The token table a new Text or Symbol module starts from is the controller's own.
+    let table = remote.token_embeddings().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(table, controller.token_embeddings().flatten_all().unwrap().to_vec1::<f32>().unwrap());
 
     signal(child.id(), "INT");
     let _ = child.wait().unwrap();

@@ -15,7 +15,6 @@ use anyhow::{Context, bail};
 use clap::{Args, ValueEnum};
 use coin_env::{ActionSpace, Combination, InstructionSpace, ObservationSpace};
 use coin_modules::Preset;
-use coin_modules::eval::EvalReport;
 use serde::{Deserialize, Serialize};
 
 use super::{UsageError, coin, coin_in_background, trained};
@@ -61,8 +60,8 @@ impl Scale {
                 instructions: vec![InstructionSpace::GoTo],
                 actions: vec![ActionSpace::Cardinals, ActionSpace::MoveNw],
                 episodes: 150,
-                epochs: 8,
-                finetune_epochs: 2,
+                epochs: 12,
+                finetune_epochs: 3,
                 eval_episodes: 20,
             },
             Preset::Cpu => Scale {
@@ -117,11 +116,13 @@ const FRACTIONS: [(&str, usize); 3] = [("all", 1), ("half", 2), ("quarter", 4)];
 
 fn mean_completion(report: &Path) -> anyhow::Result<f64> {
     let text = std::fs::read_to_string(report).with_context(|| format!("reading {}", report.display()))?;
-    let r: EvalReport = serde_json::from_str(&text).with_context(|| format!("{} is not an evaluation report", report.display()))?;
-    if r.combos.is_empty() {
-        bail!("{} holds no combination", report.display());
+    // Read as plain JSON: a combination without a success has no mean step count (null).
+    let r: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", report.display()))?;
+    let rates: Vec<f64> = r["combos"].as_array().map(|c| c.iter().filter_map(|c| c["completion"].as_f64()).collect()).unwrap_or_default();
+    if rates.is_empty() {
+        bail!("{} is not an evaluation report with combinations", report.display());
     }
-    Ok(r.combos.iter().map(|c| c.completion).sum::<f64>() / r.combos.len() as f64)
+    Ok(rates.iter().sum::<f64>() / rates.len() as f64)
 }
 
 /// Trains `run` as `args` say unless it is complete, going on with it if it was cut short.

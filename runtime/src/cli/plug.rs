@@ -151,6 +151,7 @@ fn plug_train(a: PlugTrainArgs) -> anyhow::Result<()> {
         &desc.weights_sha256[..12],
         combos.len()
     );
+    let token_embeddings = if a.space.is_text() { Some(remote.token_embeddings()?) } else { None };
     let spec = PlugSpec {
         space: a.space,
         data: a.data.clone(),
@@ -161,6 +162,7 @@ fn plug_train(a: PlugTrainArgs) -> anyhow::Result<()> {
         out: out.clone(),
         resume: a.resume,
         device: dev,
+        token_embeddings,
     };
     let stop = super::stop_on_ctrl_c();
     let mut progress = TrainProgress::new();

@@ -345,12 +345,19 @@ fn short(sha: &str) -> &str {
     &sha[..sha.len().min(12)]
 }
 
-/// Answers a forward or vector–Jacobian request on the frozen weights, or refuses it.
+/// Answers a forward, vector–Jacobian or token-table request on the frozen weights, or
+/// refuses it.
 fn serve_gradient(server: &Server, req: &Request, ports: &Ports, model: &Model) -> anyhow::Result<()> {
     let kind = Kind::from_u32(req.user_header().kind);
     let (q, l, d) = (model.q, model.l, model.d);
     let answer = (|| -> anyhow::Result<(Kind, Vec<f32>, usize, Vec<Row>)> {
         let want = match kind {
+            Some(Kind::TokenTable) => {
+                View::new(req.user_header(), req.payload(), ports.graph, Kind::TokenTable, None)?;
+                let table = model.controller.token_embeddings();
+                let rows = vec![Row::default(); table.dim(0)?];
+                return Ok((Kind::TokenTableReply, table.flatten_all()?.to_vec1()?, d, rows));
+            }
             Some(k @ (Kind::GradForward | Kind::GradVjp)) => k,
             _ => return Err(Invalid::Shape(format!("message kind {} on the controller's gradient service", req.user_header().kind)).into()),
         };
@@ -375,7 +382,14 @@ fn serve_gradient(server: &Server, req: &Request, ports: &Ports, model: &Model) 
             h.rows = rows.len() as u32;
             h.dtype = DType::F32 as u32;
             h.rank = 2;
-            h.shape[..2].copy_from_slice(&if kind == Kind::GradForwardReply { [q as u32, d as u32] } else { [l as u32, d as u32] });
+            match kind {
+                Kind::GradForwardReply => h.shape[..2].copy_from_slice(&[q as u32, d as u32]),
+                Kind::GradVjpReply => h.shape[..2].copy_from_slice(&[l as u32, d as u32]),
+                _ => {
+                    h.rank = 1;
+                    h.shape[0] = d as u32;
+                }
+            }
             server.respond(req, h, |w| {
                 for (k, r) in rows.iter().enumerate() {
                     w.rows_mut()[k] = Row { prompt_len: 0, data_len: per as u16, ..*r };
