@@ -51,9 +51,9 @@ pub struct Scale {
 }
 
 impl Scale {
-    /// The `tiny` scale runs in tests; `cpu` is a documented sub-grid (GoTo with every action
-    /// space: 30 combinations, 5 per observation space) that the `cpu` agent learns within its
-    /// budget. The `paper` scale is the paper's whole grid.
+    /// The `tiny` scale runs in tests. `cpu` is a documented sub-grid that the `cpu` agent
+    /// learns within its budget (about an hour for all six spaces on 2 cores): GoTo with three
+    /// action spaces, 18 combinations, 3 per observation space. `paper` is the paper's grid.
     pub fn of(preset: Preset) -> Scale {
         match preset {
             Preset::Tiny => Scale {
@@ -66,11 +66,11 @@ impl Scale {
             },
             Preset::Cpu => Scale {
                 instructions: vec![InstructionSpace::GoTo],
-                actions: ActionSpace::ALL.to_vec(),
-                episodes: 300,
-                epochs: 16,
-                finetune_epochs: 4,
-                eval_episodes: 100,
+                actions: vec![ActionSpace::Cardinals, ActionSpace::MoveNw, ActionSpace::Rotations],
+                episodes: 200,
+                epochs: 10,
+                finetune_epochs: 3,
+                eval_episodes: 50,
             },
             Preset::Paper => Scale {
                 instructions: InstructionSpace::ALL.to_vec(),
