@@ -9,10 +9,9 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, bail};
 use clap::Args;
 
-use super::{coin, coin_in_background, trained};
+use super::{coin, coin_in_background, plug_into, trained};
 
 #[derive(Args)]
 pub struct DemoArgs {
@@ -68,36 +67,16 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     let play = a.play.to_string();
     let log = a.out.join("launch.log");
     let launch_args = ["launch", "--run", &run, "--combos", &combos, "--episodes", &play, "--envs", "32", "--graph", "demo"];
-    let mut graph = coin_in_background(&[&launch_args[..], &["--unplugged", "symbol", "--unserved-timeout", "900", "--json", &results]].concat(), &log)?;
+    let graph = coin_in_background(&[&launch_args[..], &["--unplugged", "symbol", "--unserved-timeout", "900", "--json", &results]].concat(), &log)?;
 
     println!("\n== 4. Hot-plug: a Symbol module trained against the live graph, then plugged in");
     println!("The trainer holds only its own module; the running controller and action heads answer its");
     println!("gradient requests between inference batches, their weights frozen.");
-    let plugged_run = path("run-symbol");
-    let outcome = (|| -> anyhow::Result<()> {
-        if trained(Path::new(&plugged_run), a.plug_epochs) {
-            coin(&["plug", "load", "--space", "symbol", "--run", &plugged_run, "--graph", "demo", "--watch", "600"])
-        } else {
-            let symbol_data = path("data-symbol");
-            coin(&["data", "gen", "--out", &symbol_data, "--combos", PLUGGED, "--episodes", &a.episodes.to_string()])?;
-            let epochs = a.plug_epochs.to_string();
-            let mut args = vec!["plug", "train", "--space", "symbol", "--graph", "demo", "--data", &symbol_data, "--epochs", &epochs];
-            args.extend(["--out", &plugged_run, "--watch", "600"]);
-            if Path::new(&plugged_run).join("run.json").exists() {
-                args.push("--resume");
-            }
-            coin(&args)
-        }
-    })();
-    if let Err(e) = outcome {
-        let _ = graph.kill();
-        let _ = graph.wait();
-        return Err(e);
+    let symbol_data = path("data-symbol");
+    if !trained(&a.out.join("run-symbol"), a.plug_epochs) {
+        coin(&["data", "gen", "--out", &symbol_data, "--combos", PLUGGED, "--episodes", &a.episodes.to_string()])?;
     }
-    let status = graph.wait().context("waiting for the graph")?;
-    if !status.success() {
-        bail!("the graph failed ({status}); its log is {}", log.display());
-    }
+    plug_into(graph, "demo", "symbol", &a.out.join("run-symbol"), a.plug_epochs, &["--data", &symbol_data], &log)?;
     println!("\nThe results are in {results} (the graph's progress in {}); `coin eval --run {run} --combos {TRAINED},{UNSEEN} --episodes {play}` gives the same for the first six, in one process.", log.display());
     Ok(())
 }

@@ -17,7 +17,7 @@ use coin_env::{ActionSpace, Combination, InstructionSpace, ObservationSpace};
 use coin_modules::Preset;
 use serde::{Deserialize, Serialize};
 
-use super::{UsageError, coin, coin_in_background, trained};
+use super::{UsageError, coin, coin_in_background, plug_into, trained};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Experiment {
@@ -187,28 +187,10 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
                 let graph = format!("exp-{}-{space}-{name}", std::process::id());
                 let n = scale.eval_episodes.to_string();
                 let launch = ["launch", "--run", &s(&base), "--combos", &mine, "--episodes", &n, "--graph", &graph, "--unplugged", space.name()];
-                let mut g = coin_in_background(&[&launch[..], &["--unserved-timeout", "36000", "--json", &s(&json)]].concat(), &dir.join(format!("live-{name}.log")))?;
-                let run = dir.join(format!("live-{name}"));
-                let plugged = if trained(&run, scale.epochs) {
-                    coin(&["plug", "load", "--space", space.name(), "--run", &s(&run), "--graph", &graph, "--watch", "36000"])
-                } else {
-                    let (e, ep, d, o) = (scale.epochs.to_string(), episodes.to_string(), s(&data), s(&run));
-                    let mut args = vec!["plug", "train", "--space", space.name(), "--graph", &graph, "--data", &d];
-                    args.extend(["--episodes", &ep, "--epochs", &e, "--out", &o, "--watch", "36000"]);
-                    if run.join("run.json").exists() {
-                        args.push("--resume");
-                    }
-                    coin(&args)
-                };
-                if let Err(e) = plugged {
-                    let _ = g.kill();
-                    let _ = g.wait();
-                    return Err(e);
-                }
-                let status = g.wait()?;
-                if !status.success() {
-                    bail!("the live graph of {space} failed ({status}); see {}", dir.join(format!("live-{name}.log")).display());
-                }
+                let log = dir.join(format!("live-{name}.log"));
+                let g = coin_in_background(&[&launch[..], &["--unserved-timeout", "36000", "--json", &s(&json)]].concat(), &log)?;
+                let (ep, d) = (episodes.to_string(), s(&data));
+                plug_into(g, &graph, space.name(), &dir.join(format!("live-{name}")), scale.epochs, &["--data", &d, "--episodes", &ep], &log)?;
             }
             r.live.insert(name.to_string(), mean_completion(&json)?);
         }

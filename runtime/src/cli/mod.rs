@@ -113,3 +113,32 @@ pub fn trained(run: &Path, epochs: usize) -> bool {
     RunManifest::read(&RunDir(run.to_path_buf())).is_ok_and(|m| m.epochs_done >= epochs)
 }
 
+
+/// Plugs a module of `space` into `graph`, which `launch` plays in the background, and waits for
+/// the graph to end: loads `run` if it has `epochs` complete epochs, else trains it with
+/// `coin plug train` and `train` (going on with it if it was started). The graph is stopped if
+/// the plug fails.
+pub fn plug_into(mut launch: Child, graph: &str, space: &str, run: &Path, epochs: usize, train: &[&str], log: &Path) -> anyhow::Result<()> {
+    let r = run.display().to_string();
+    let plugged = if trained(run, epochs) {
+        coin(&["plug", "load", "--space", space, "--run", &r, "--graph", graph, "--watch", "36000"])
+    } else {
+        let e = epochs.to_string();
+        let mut args = vec!["plug", "train", "--space", space, "--graph", graph, "--epochs", &e, "--out", &r, "--watch", "36000"];
+        args.extend(train);
+        if run.join("run.json").exists() {
+            args.push("--resume");
+        }
+        coin(&args)
+    };
+    if let Err(e) = plugged {
+        let _ = launch.kill();
+        let _ = launch.wait();
+        return Err(e);
+    }
+    let status = launch.wait().context("waiting for the graph")?;
+    if !status.success() {
+        bail!("the graph failed ({status}); its log is {}", log.display());
+    }
+    Ok(())
+}
