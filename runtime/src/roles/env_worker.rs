@@ -256,6 +256,11 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
     let combos = cfg.combos.len() as u32;
     let mut queue: VecDeque<(u32, u32)> = (0..cfg.episodes as u32).flat_map(|i| (0..combos).map(move |c| (c, i))).collect();
     let total = queue.len();
+    // Episodes in the queue per observation space, so the per-loop checks need not walk it.
+    let mut queued = [0u32; 6];
+    for &(c, _) in &queue {
+        queued[cfg.combos[c as usize].obs.index()] += 1;
+    }
     let mut next_id = 0u32;
     let mut results: Vec<EpisodeResult> = Vec::with_capacity(total);
     let mut n = Counts::default();
@@ -278,6 +283,7 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
                         let l = w.live.remove(id).expect("listed");
                         queue.push_front((l.combo, l.episode));
                     }
+                    queued[k] += mine.len() as u32;
                     n.interrupted += mine.len() as u32;
                     unserved_since[k] = Instant::now();
                     if !mine.is_empty() {
@@ -361,23 +367,29 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
         }
         // Episodes of spaces that have waited too long for a module end as unserved.
         let now = Instant::now();
-        queue.retain(|&(c, i)| {
-            let k = cfg.combos[c as usize].obs.index();
-            if served[k] != 0 || now - unserved_since[k] < cfg.unserved_timeout {
-                return true;
-            }
-            results.push(EpisodeResult { env: u32::MAX, combo: c, episode: i, success: false, unserved: true, steps: 0, actions: 0 });
-            false
-        });
+        let expired = |k: usize| served[k] == 0 && now - unserved_since[k] >= cfg.unserved_timeout;
+        if (0..6).any(|k| expired(k) && queued[k] > 0) {
+            queue.retain(|&(c, i)| {
+                let k = cfg.combos[c as usize].obs.index();
+                if !expired(k) {
+                    return true;
+                }
+                queued[k] -= 1;
+                results.push(EpisodeResult { env: u32::MAX, combo: c, episode: i, success: false, unserved: true, steps: 0, actions: 0 });
+                false
+            });
+        }
         // New episodes fill the free places, from the served spaces only.
         let mut k = 0;
-        while w.live.len() < cfg.envs.max(1) && k < queue.len() {
+        let startable = |queued: &[u32; 6]| (0..6).any(|s| served[s] != 0 && queued[s] > 0);
+        while w.live.len() < cfg.envs.max(1) && k < queue.len() && startable(&queued) {
             let (c, i) = queue[k];
             if !is_served(c) {
                 k += 1;
                 continue;
             }
             queue.remove(k);
+            queued[cfg.combos[c as usize].obs.index()] -= 1;
             let env = Env::new(cfg.combos[c as usize], Split::Eval.seed(i as u64));
             w.live.insert(next_id, Live { env, actions: Vec::new(), combo: c, episode: i, sent: now });
             to_publish.push(next_id);
@@ -400,7 +412,7 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
         for e in &obs_errors {
             n.rejected += read_errors(e, &ports, role)? as u32;
         }
-        n.waiting = queue.iter().filter(|&&(c, _)| !is_served(c)).count() as u32;
+        n.waiting = (0..6).filter(|&k| served[k] == 0).map(|k| queued[k]).sum();
         if last_progress.elapsed() > Duration::from_millis(200) || (results.len() == total && !done_sent) {
             send_progress(&[&control.up, &progress_out], &ports, &cfg.combos, &n, &results, total)?;
             last_progress = Instant::now();
