@@ -11,6 +11,7 @@ pub mod dataset;
 pub mod episode;
 pub mod expert;
 pub mod export;
+pub mod icl;
 pub mod instruction;
 pub mod observation;
 pub mod render;

@@ -2,9 +2,10 @@
 //! memory. [`schema`] is what the processes agree on, [`transport`] the only code that talks
 //! to iceoryx2's ports, [`roles`] one file per process role, [`graph`] the graph file,
 //! [`launcher`] starts, watches and stops a graph, and [`plug`] trains and plugs modules into
-//! a running one.
+//! a running one. [`icl`] plays the in-context setting with any program as the policy.
 
 pub mod graph;
+pub mod icl;
 pub mod launcher;
 pub mod plug;
 pub mod roles;

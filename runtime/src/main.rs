@@ -28,8 +28,11 @@ enum Command {
     Env(cli::env::EnvCommand),
     /// Train a COIN agent by behavioural cloning on a dataset.
     Train(cli::train::TrainArgs),
-    /// Evaluate a trained agent greedily on evaluation seeds.
+    /// Evaluate a trained agent greedily, or a program asked in context, on evaluation seeds.
     Eval(cli::train::EvalArgs),
+    /// Write what an outside model needs: the in-context prompts.
+    #[command(subcommand)]
+    Export(cli::icl::ExportCommand),
     /// Run one process of a graph (the launcher starts these).
     #[command(subcommand)]
     Serve(cli::serve::ServeCommand),
@@ -53,6 +56,7 @@ fn main() -> ExitCode {
         Command::Env(c) => cli::env::run(c),
         Command::Train(a) => cli::train::run_train(a),
         Command::Eval(a) => cli::train::run_eval(a),
+        Command::Export(c) => cli::icl::run(c),
         Command::Serve(c) => cli::serve::run(c),
         Command::Launch(a) => cli::launch::run(a),
         Command::Plug(c) => cli::plug::run(c),

@@ -5,6 +5,7 @@ pub mod data;
 pub mod demo;
 pub mod env;
 pub mod experiment;
+pub mod icl;
 pub mod launch;
 pub mod plug;
 pub mod serve;

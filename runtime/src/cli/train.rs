@@ -1,11 +1,11 @@
-//! `coin train` and `coin eval`.
+//! `coin train` and `coin eval` (of a trained agent, or of a program: see [`super::icl`]).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Args;
 use coin_modules::checkpoint::RunDir;
-use coin_modules::eval::{evaluate, table, write_episodes};
+use coin_modules::eval::{EpisodeRecord, EvalReport, evaluate, table, write_episodes};
 use coin_modules::model::{CoinModel, Learning, Part, Source};
 use coin_modules::train::{Event, RunManifest, TrainSpec, train};
 use coin_modules::{CoinTokenizer, Preset};
@@ -65,9 +65,13 @@ pub struct TrainArgs {
 
 #[derive(Args)]
 pub struct EvalArgs {
-    /// Run folder (from `coin train`).
+    /// Run folder (from `coin train`): the agent to evaluate.
     #[arg(long)]
-    run: PathBuf,
+    run: Option<PathBuf>,
+    /// Instead of --run: a shell command that reads an in-context prompt (paper, A.3.3) on its
+    /// standard input and prints the chosen action, e.g. `(c)`, run at every step.
+    #[arg(long, value_name = "CMD")]
+    policy_command: Option<String>,
     #[arg(long, value_parser = combos_arg)]
     combos: Combos,
     /// Episodes per combination, on evaluation seeds.
@@ -80,11 +84,20 @@ pub struct EvalArgs {
     /// of its actions): `coin launch --episodes-out` writes the same lines for the same agent.
     #[arg(long)]
     episodes_out: Option<PathBuf>,
-    /// Environments played at once.
+    /// Environments played at once (with --run).
     #[arg(long, default_value_t = 256)]
     parallel: usize,
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Seconds the policy command may take for one step (default 60).
+    #[arg(long)]
+    timeout_s: Option<f64>,
+    /// Seed of the in-context hold-out draw and shots, as in `coin export prompts --seed` (default 0).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Expert samples in each in-context prompt (default 24).
+    #[arg(long)]
+    shots: Option<usize>,
 }
 
 pub fn device(name: &str) -> anyhow::Result<candle_core::Device> {
@@ -207,27 +220,26 @@ impl TrainProgress {
 }
 
 pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
-    let dev = device(&a.device)?;
     if a.episodes == 0 {
         return Err(UsageError("--episodes 0 asks for nothing; give at least 1".into()).into());
     }
-    let run = RunDir(a.run.clone());
-    let manifest = RunManifest::read(&run).with_context(|| format!("reading the run in {}", a.run.display()))?;
-    let modules = manifest.modules(&run)?;
-    let tokenizer = CoinTokenizer::from_file(&run.tokenizer())?;
-    let obs = a.combos.0.iter().map(|c| c.obs).collect();
-    let actions = a.combos.0.iter().map(|c| c.action).collect();
-    let model = CoinModel::build(&manifest.config, &obs, &actions, Source::Run { dir: &modules, fill: false }, &Learning::none(), &dev)
-        .with_context(|| format!("loading the agent of {}", a.run.display()))?;
-    let encoder = coin_modules::batch::BatchEncoder::new(tokenizer, manifest.config.model.image_size)?;
-    let bar = ProgressBar::new((a.combos.0.len() * a.episodes) as u64).with_style(
-        ProgressStyle::with_template("[{elapsed_precise}] {wide_bar} {pos}/{len} episodes ({per_sec}, eta {eta})").expect("template"),
-    );
-    let stop = super::stop_on_ctrl_c();
-    let result =
-        evaluate(&model, &encoder, &a.combos.0, a.episodes, &manifest.seen(), a.parallel, &mut |d, _| bar.set_position(d as u64), &stop);
-    bar.finish_and_clear();
-    let (report, episodes) = result?;
+    let (report, episodes) = match (&a.run, &a.policy_command) {
+        (Some(run), None) => {
+            if a.timeout_s.is_some() || a.seed.is_some() || a.shots.is_some() {
+                return Err(UsageError("--timeout-s, --seed and --shots are for --policy-command; drop them with --run".into()).into());
+            }
+            eval_run(&a, run)?
+        }
+        (None, Some(command)) => {
+            for path in a.json.iter().chain(&a.episodes_out) {
+                super::icl::check_writable(path)?;
+            }
+            let p = super::icl::PolicyEval { command, combos: &a.combos.0, episodes: a.episodes, timeout_s: a.timeout_s, seed: a.seed, shots: a.shots };
+            super::icl::run_policy_eval(&p)?
+        }
+        (Some(_), Some(_)) => return Err(UsageError("give --run (a trained agent) or --policy-command (a program), not both".into()).into()),
+        (None, None) => return Err(UsageError("say what to evaluate: --run RUN_DIR (a trained agent) or --policy-command CMD (a program)".into()).into()),
+    };
     if let Some(path) = &a.episodes_out {
         write_episodes(path, &a.combos.0, &episodes)?;
     }
@@ -237,4 +249,26 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
         std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+/// The trained agent in `run_dir`, played greedily in-process.
+fn eval_run(a: &EvalArgs, run_dir: &Path) -> anyhow::Result<(EvalReport, Vec<EpisodeRecord>)> {
+    let dev = device(&a.device)?;
+    let run = RunDir(run_dir.to_path_buf());
+    let manifest = RunManifest::read(&run).with_context(|| format!("reading the run in {}", run_dir.display()))?;
+    let modules = manifest.modules(&run)?;
+    let tokenizer = CoinTokenizer::from_file(&run.tokenizer())?;
+    let obs = a.combos.0.iter().map(|c| c.obs).collect();
+    let actions = a.combos.0.iter().map(|c| c.action).collect();
+    let model = CoinModel::build(&manifest.config, &obs, &actions, Source::Run { dir: &modules, fill: false }, &Learning::none(), &dev)
+        .with_context(|| format!("loading the agent of {}", run_dir.display()))?;
+    let encoder = coin_modules::batch::BatchEncoder::new(tokenizer, manifest.config.model.image_size)?;
+    let bar = ProgressBar::new((a.combos.0.len() * a.episodes) as u64).with_style(
+        ProgressStyle::with_template("[{elapsed_precise}] {wide_bar} {pos}/{len} episodes ({per_sec}, eta {eta})").expect("template"),
+    );
+    let stop = super::stop_on_ctrl_c();
+    let result =
+        evaluate(&model, &encoder, &a.combos.0, a.episodes, &manifest.seen(), a.parallel, &mut |d, _| bar.set_position(d as u64), &stop);
+    bar.finish_and_clear();
+    Ok(result?)
 }
