@@ -18,8 +18,8 @@ pub struct ComboResult {
     pub seen: bool,
     pub episodes: usize,
     pub completion: f64,
-    /// Mean steps of the successful episodes.
-    pub mean_steps: f64,
+    /// Mean steps of the successful episodes (none without a success).
+    pub mean_steps: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -213,7 +213,7 @@ pub fn evaluate(
             seen: seen.contains(c),
             episodes,
             completion: wins[k] as f64 / episodes.max(1) as f64,
-            mean_steps: if wins[k] > 0 { win_steps[k] as f64 / wins[k] as f64 } else { f64::NAN },
+            mean_steps: (wins[k] > 0).then(|| win_steps[k] as f64 / wins[k] as f64),
         })
         .collect();
     Ok((EvalReport::new(results), records))

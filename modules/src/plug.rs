@@ -181,7 +181,7 @@ pub fn train_plugged(spec: &PlugSpec, rest: &mut dyn FrozenRest, on_event: &mut 
             inherited: vec![],
             observation_spaces: vec![spec.space],
             action_spaces: vec![],
-            dataset: DatasetRef { dir: data.dir.display().to_string(), manifest_sha256: data_sha, training_samples: 0, validation_samples: 0 },
+            dataset: DatasetRef { dir: data.dir.display().to_string(), manifest_sha256: data_sha, training_samples: 0, validation_samples: 0, episodes_per_combo: spec.episodes },
             init: None,
             train_parts: Some(vec![format!("perception:{}", spec.space), format!("adapter:{}", spec.space)]),
             freeze_parts: vec![],

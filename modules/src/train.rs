@@ -46,6 +46,9 @@ pub struct DatasetRef {
     pub manifest_sha256: String,
     pub training_samples: usize,
     pub validation_samples: usize,
+    /// Only the first this many episodes of each combination (all, if absent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episodes_per_combo: Option<usize>,
 }
 
 /// `run.json`: what a run is and how far it got.
@@ -104,6 +107,8 @@ impl RunManifest {
 pub struct TrainSpec {
     pub data: PathBuf,
     pub combos: Vec<Combination>,
+    /// Only the first this many episodes of each combination (all, if `None`).
+    pub episodes: Option<usize>,
     pub config: RunConfig,
     pub out: PathBuf,
     pub resume: bool,
@@ -370,7 +375,7 @@ pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBoo
             inherited,
             observation_spaces: vec![],
             action_spaces: vec![],
-            dataset: DatasetRef { dir: data.dir.display().to_string(), manifest_sha256: data_sha, training_samples: 0, validation_samples: 0 },
+            dataset: DatasetRef { dir: data.dir.display().to_string(), manifest_sha256: data_sha, training_samples: 0, validation_samples: 0, episodes_per_combo: spec.episodes },
             init: spec.init.as_ref().map(|p| p.display().to_string()),
             train_parts,
             freeze_parts,
@@ -416,7 +421,7 @@ pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBoo
     };
 
     let encoder = BatchEncoder::new(tokenizer.clone(), cfg.model.image_size)?;
-    let set = SampleSet::load(&data, &combos, &encoder)?;
+    let set = SampleSet::load_first(&data, &combos, &encoder, manifest.dataset.episodes_per_combo)?;
     let (train_idx, val_idx) = set.split(cfg.train.validation, cfg.train.seed);
     if train_idx.is_empty() {
         return Err(ModelError::Invalid("no training samples: every episode went to validation".into()));

@@ -26,6 +26,7 @@ fn spec(data: &Path, combos: &[Combination], out: &Path, epochs: usize) -> Train
     let mut config = Preset::Tiny.config(0);
     config.train.epochs = epochs;
     TrainSpec {
+        episodes: None,
         data: data.to_path_buf(),
         combos: combos.to_vec(),
         config,

@@ -282,7 +282,7 @@ d.chunks_exact(DONE_WIDTH).map(EpisodeResult::decode).collect(),
                 seen: seen.contains(c),
                 episodes: n,
                 completion: wins as f64 / n.max(1) as f64,
-                mean_steps: if wins > 0 { steps as f64 / wins as f64 } else { f64::NAN },
+                mean_steps: (wins > 0).then(|| steps as f64 / wins as f64),
             })
             .collect();
         Ok(LaunchReport { report: EvalReport::new(combos), episodes, seconds, steps: counters.steps, restarts })

@@ -43,6 +43,8 @@ enum Command {
     Plug(cli::plug::PlugCommand),
     /// The paper's experiments, one command each; they resume where they stopped.
     Experiment(cli::experiment::ExperimentArgs),
+    /// The tables and plots of the experiments in a folder, made again from their results.
+    Report(cli::experiment::ReportArgs),
     /// The main job: the world, its expert and its datasets, end to end.
     Demo(cli::demo::DemoArgs),
 }
@@ -61,6 +63,7 @@ fn main() -> ExitCode {
         Command::Launch(a) => cli::launch::run(a),
         Command::Plug(c) => cli::plug::run(c),
         Command::Experiment(a) => cli::experiment::run(a),
+        Command::Report(a) => cli::experiment::run_report(a),
         Command::Demo(a) => cli::demo::run(a),
     };
     match result {

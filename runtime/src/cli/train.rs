@@ -21,6 +21,9 @@ pub struct TrainArgs {
     /// Combinations to train on: `all`, or a comma list of OBS:ACT:INSTR with * wildcards.
     #[arg(long, value_parser = combos_arg)]
     combos: Option<Combos>,
+    /// Only the first N episodes of each combination (all by default).
+    #[arg(long)]
+    episodes: Option<usize>,
     #[arg(long)]
     preset: Option<Preset>,
     /// JSON overriding any of the preset's `controller`, `model` and `train` settings.
@@ -113,8 +116,11 @@ pub fn device(name: &str) -> anyhow::Result<candle_core::Device> {
 
 pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     let dev = device(&a.device)?;
-    if a.resume && (a.init.is_some() || a.config.is_some()) {
-        return Err(UsageError("--resume takes its settings from the run; drop --init and --config".into()).into());
+    if a.resume && (a.init.is_some() || a.config.is_some() || a.episodes.is_some()) {
+        return Err(UsageError("--resume takes its settings from the run; drop --init, --config and --episodes".into()).into());
+    }
+    if a.episodes == Some(0) {
+        return Err(UsageError("--episodes 0 leaves nothing to train on; give at least 1".into()).into());
     }
     let combos = match (&a.combos, a.resume) {
         (Some(c), _) => c.0.clone(),
@@ -151,6 +157,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     let spec = TrainSpec {
         data: a.data,
         combos,
+        episodes: a.episodes,
         config,
         out: a.out.clone(),
         resume: a.resume,
@@ -245,8 +252,8 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
     }
     print!("{}", table(&report));
     if let Some(path) = &a.json {
-        let text = serde_json::to_string_pretty(&report)?;
-        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
+        // Atomic: an interrupted run never leaves half a report for a resumed experiment.
+        coin_modules::checkpoint::write_json(&report, path)?;
     }
     Ok(())
 }

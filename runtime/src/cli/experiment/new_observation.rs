@@ -11,30 +11,12 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, bail};
-use clap::{Args, ValueEnum};
+use anyhow::bail;
 use coin_env::{ActionSpace, Combination, InstructionSpace, ObservationSpace};
 use coin_modules::Preset;
 use serde::{Deserialize, Serialize};
 
-use super::{UsageError, coin, coin_in_background, plug_into, trained};
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum Experiment {
-    NewObservation,
-}
-
-#[derive(Args)]
-pub struct ExperimentArgs {
-    experiment: Experiment,
-    #[arg(long)]
-    preset: Preset,
-    #[arg(long)]
-    out: PathBuf,
-    /// Only these observation spaces (all six by default).
-    #[arg(long, value_delimiter = ',')]
-    spaces: Vec<ObservationSpace>,
-}
+use super::super::{UsageError, coin, coin_in_background, plug_into, trained};
 
 /// What a preset's experiment trains and plays.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -112,13 +94,21 @@ pub struct NewObservationResults {
     pub spaces: BTreeMap<String, SpaceResult>,
 }
 
+impl NewObservationResults {
+    pub fn path(dir: &Path) -> PathBuf {
+        dir.join("new_observation.json")
+    }
+
+    pub fn read(dir: &Path) -> Option<NewObservationResults> {
+        std::fs::read_to_string(NewObservationResults::path(dir)).ok().and_then(|t| serde_json::from_str(&t).ok())
+    }
+}
+
 const FRACTIONS: [(&str, usize); 3] = [("all", 1), ("half", 2), ("quarter", 4)];
 
 fn mean_completion(report: &Path) -> anyhow::Result<f64> {
-    let text = std::fs::read_to_string(report).with_context(|| format!("reading {}", report.display()))?;
-    // Read as plain JSON: a combination without a success has no mean step count (null).
-    let r: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", report.display()))?;
-    let rates: Vec<f64> = r["combos"].as_array().map(|c| c.iter().filter_map(|c| c["completion"].as_f64()).collect()).unwrap_or_default();
+    let r: coin_modules::eval::EvalReport = coin_modules::checkpoint::read_json(report, "evaluation report")?;
+    let rates: Vec<f64> = r.combos.iter().map(|c| c.completion).collect();
     if rates.is_empty() {
         bail!("{} is not an evaluation report with combinations", report.display());
     }
@@ -151,13 +141,11 @@ fn eval(run: &Path, combos: &str, episodes: usize, json: &Path) -> anyhow::Resul
     mean_completion(json)
 }
 
-pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
-    let Experiment::NewObservation = a.experiment;
-    let scale = Scale::of(a.preset);
-    let preset = a.preset.to_string();
-    let spaces: Vec<ObservationSpace> = if a.spaces.is_empty() { ObservationSpace::ALL.to_vec() } else { a.spaces.clone() };
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let at = |p: &str| a.out.join(p);
+pub fn run(preset: Preset, out: &Path, spaces: &[ObservationSpace]) -> anyhow::Result<()> {
+    let scale = Scale::of(preset);
+    let preset = preset.to_string();
+    let spaces: Vec<ObservationSpace> = if spaces.is_empty() { ObservationSpace::ALL.to_vec() } else { spaces.to_vec() };
+    let at = |p: &str| out.join(p);
     let s = |p: &Path| p.display().to_string();
     let spec = |c: &[Combination]| coin_env::spaces::format_spec(c);
 
@@ -165,9 +153,9 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
     println!("== expert episodes of the {} combinations of the {preset} scale", scale.combos(|_| true).len());
     coin(&["data", "gen", "--out", &s(&data), "--combos", &spec(&scale.combos(|_| true)), "--episodes", &scale.episodes.to_string()])?;
 
-    let results_path = at("new_observation.json");
+    let results_path = NewObservationResults::path(out);
     // Spaces an earlier invocation finished stay in the results.
-    let earlier = std::fs::read_to_string(&results_path).ok().and_then(|t| serde_json::from_str::<NewObservationResults>(&t).ok());
+    let earlier = NewObservationResults::read(out);
     let spaces_done = earlier.filter(|e| e.preset == preset).map(|e| e.spaces).unwrap_or_default();
     let mut results = NewObservationResults { preset: preset.clone(), scale: scale.clone(), spaces: spaces_done };
     for &space in &spaces {
@@ -208,28 +196,8 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
         results.spaces.insert(space.name().to_string(), r);
         coin_modules::checkpoint::write_json(&results, &results_path)?;
     }
-    let table = markdown(&results);
-    std::fs::write(at("new_observation.md"), &table).with_context(|| format!("writing {}", at("new_observation.md").display()))?;
-    println!("\n{table}\nThe results are in {} and {}.", results_path.display(), at("new_observation.md").display());
     if results.spaces.is_empty() {
         return Err(UsageError("no space to run".into()).into());
     }
     Ok(())
-}
-
-/// The results as a markdown table: completion (%) on each space's combinations.
-pub fn markdown(r: &NewObservationResults) -> String {
-    let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.1}", 100.0 * v));
-    let mut out = String::from("| new space | live, all episodes | live, half | live, quarter | scratch | fine-tune all |\n|---|---|---|---|---|---|\n");
-    for (space, s) in &r.spaces {
-        out.push_str(&format!(
-            "| {space} | {} | {} | {} | {} | {} |\n",
-            pct(s.live.get("all").copied()),
-            pct(s.live.get("half").copied()),
-            pct(s.live.get("quarter").copied()),
-            pct(s.scratch),
-            pct(s.finetune)
-        ));
-    }
-    out
 }

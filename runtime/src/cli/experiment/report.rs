@@ -1,0 +1,353 @@
+//! `coin report DIR`: the tables (`DIR/report.md`) and plots (`DIR/plots/*.png`) of the
+//! paper's figures, made from the completion rates the experiments wrote into `DIR`.
+
+use std::path::Path;
+
+use anyhow::Context;
+use coin_env::Combination;
+use plotters::prelude::*;
+
+use super::super::UsageError;
+use super::holdout::{Results, RunResult};
+use super::new_observation::NewObservationResults;
+
+/// Mean and standard deviation (over combinations and seeds, as the paper's error bars) of
+/// `n` completion rates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Stat {
+    pub mean: f64,
+    pub std: f64,
+    pub n: usize,
+}
+
+impl Stat {
+    pub fn of(values: &[f64]) -> Option<Stat> {
+        let n = values.len();
+        if n == 0 {
+            return None;
+        }
+        let mean = values.iter().sum::<f64>() / n as f64;
+        let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64;
+        Some(Stat { mean, std: var.sqrt(), n })
+    }
+}
+
+/// One of the paper's figures: a value per category and series, a table and a bar chart.
+pub struct Figure {
+    pub file: &'static str,
+    pub title: String,
+    pub category: &'static str,
+    pub categories: Vec<String>,
+    /// A name, a color and a value per category.
+    pub series: Vec<(String, RGBColor, Vec<Option<Stat>>)>,
+}
+
+const SEEN: RGBColor = RGBColor(76, 175, 80);
+const UNSEEN: RGBColor = RGBColor(33, 150, 243);
+const SINGLE: RGBColor = RGBColor(229, 57, 53);
+const PAPER: RGBColor = RGBColor(158, 158, 158);
+const OTHER: [RGBColor; 3] = [RGBColor(255, 152, 0), RGBColor(142, 36, 170), RGBColor(0, 150, 136)];
+
+/// Rates of the runs of `experiment`/`group`, on the combinations `pick` keeps (given the
+/// run's training set).
+fn rates(r: &Results, group: &str, pick: &dyn Fn(&RunResult, &Combination) -> bool) -> Vec<f64> {
+    (r.runs.values().filter(|run| run.group == group))
+        .flat_map(|run| run.completion.iter().filter_map(move |(c, v)| c.parse().ok().filter(|c| pick(run, c)).map(|_| *v)))
+        .collect()
+}
+
+fn seen(run: &RunResult, c: &Combination) -> bool {
+    run.trained_on.contains(&c.to_string())
+}
+
+/// Rates of the single-combination agents on the combinations `pick` keeps.
+fn single(r: &Results, pick: &dyn Fn(&Combination) -> bool) -> Vec<f64> {
+    (r.runs.values().filter(|run| run.experiment == "individual"))
+        .flat_map(|run| run.completion.iter().filter_map(|(c, v)| c.parse().ok().filter(|c| pick(c)).map(|_| *v)))
+        .collect()
+}
+
+/// The combinations some random-holdout run of `group` held out.
+fn held_out_by(r: &Results, group: &str) -> Vec<Combination> {
+    let mut out: Vec<Combination> = (r.runs.values().filter(|run| run.group == group))
+        .flat_map(|run| run.completion.keys().filter(|c| !run.trained_on.contains(c)).filter_map(|c| c.parse().ok()))
+        .collect();
+    out.sort();
+    out.dedup();
+    out
+}
+
+fn figures(r: &Results) -> Vec<Figure> {
+    let mut out = Vec::new();
+    let has = |group: &str| r.runs.values().any(|run| run.group == group);
+    let s = &r.scale;
+
+    let groups: Vec<u32> = s.holdouts.iter().copied().filter(|p| has(&format!("random-{p}"))).collect();
+    if !groups.is_empty() {
+        let col = |f: &dyn Fn(&str) -> Option<Stat>| groups.iter().map(|p| f(&format!("random-{p}"))).collect::<Vec<_>>();
+        out.push(Figure {
+            file: "fig3_random_holdout.png",
+            title: "Completion at random hold-outs (Fig. 3)".into(),
+            category: "held out",
+            categories: groups.iter().map(|p| format!("{p} %")).collect(),
+            series: vec![
+                ("seen".into(), SEEN, col(&|g| Stat::of(&rates(r, g, &seen)))),
+                ("unseen".into(), UNSEEN, col(&|g| Stat::of(&rates(r, g, &|run, c| !seen(run, c))))),
+                ("single-combination agents, on the unseen".into(), SINGLE, col(&|g| {
+                    let held = held_out_by(r, g);
+                    Stat::of(&single(r, &|c| held.contains(c)))
+                })),
+            ],
+        });
+    }
+
+    if has("random-25") {
+        let mut categories = Vec::new();
+        let mut picks: Vec<Box<dyn Fn(&Combination) -> bool>> = Vec::new();
+        for &o in &s.observations {
+            categories.push(o.name().to_string());
+            picks.push(Box::new(move |c: &Combination| c.obs == o));
+        }
+        for &a in &s.actions {
+            categories.push(a.name().to_string());
+            picks.push(Box::new(move |c: &Combination| c.action == a));
+        }
+        for &i in &s.instructions {
+            categories.push(i.name().to_string());
+            picks.push(Box::new(move |c: &Combination| c.instruction == i));
+        }
+        let col = |f: &dyn Fn(&dyn Fn(&Combination) -> bool) -> Option<Stat>| picks.iter().map(|p| f(p.as_ref())).collect::<Vec<_>>();
+        out.push(Figure {
+            file: "fig5_by_space.png",
+            title: "Completion by space, 25 % held out (Fig. 5)".into(),
+            category: "space",
+            categories,
+            series: vec![
+                ("seen".into(), SEEN, col(&|p| Stat::of(&rates(r, "random-25", &|run, c| seen(run, c) && p(c))))),
+                ("unseen".into(), UNSEEN, col(&|p| Stat::of(&rates(r, "random-25", &|run, c| !seen(run, c) && p(c))))),
+                ("single-combination agents".into(), SINGLE, col(&|p| Stat::of(&single(r, p)))),
+            ],
+        });
+    }
+
+    let budget: Vec<(u32, usize)> = s.budget.iter().copied().filter(|(p, _)| has(&format!("budget-{p}"))).collect();
+    if !budget.is_empty() {
+        let col = |f: &dyn Fn(&str) -> Option<Stat>| budget.iter().map(|(p, _)| f(&format!("budget-{p}"))).collect::<Vec<_>>();
+        out.push(Figure {
+            file: "fig4_fixed_budget.png",
+            title: "Completion with a fixed number of training episodes (Fig. 4)".into(),
+            category: "trained on × episodes",
+            categories: budget.iter().map(|(p, e)| format!("{p} % × {e}")).collect(),
+            series: vec![
+                ("seen".into(), SEEN, col(&|g| Stat::of(&rates(r, g, &seen)))),
+                ("unseen".into(), UNSEEN, col(&|g| Stat::of(&rates(r, g, &|run, c| !seen(run, c))))),
+            ],
+        });
+    }
+
+    let levels: Vec<u32> = s.hard_levels.iter().copied().filter(|l| has(&format!("hard-{l}"))).collect();
+    if !levels.is_empty() {
+        let hard = s.hard();
+        let is_hard = |c: &Combination| hard.contains(c);
+        let n = s.combos().len();
+        let mut categories = vec!["single-combination agents".to_string(), "random 25 % hold-out".into()];
+        let mut ours = vec![Stat::of(&single(r, &is_hard)), Stat::of(&rates(r, "random-25", &|run, c| is_hard(c) && !seen(run, c)))];
+        // The paper's Fig. 6 (full grid, DistilGPT-2), as the issue quotes it.
+        let paper_of = |l: u32| match l {
+            8 => Some((0.26, 0.08)),
+            32 => Some((0.21, 0.12)),
+            55 => Some((0.20, 0.10)),
+            _ => None,
+        };
+        let mut paper = vec![Some((0.35, 0.18)), Some((0.34, 0.07))];
+        for &l in &levels {
+            let run = r.runs.values().find(|run| run.group == format!("hard-{l}")).expect("has() found it");
+            let held = 100.0 * (n - run.trained_on.len()) as f64 / n as f64;
+            categories.push(format!("hard, {l} % ({held:.0} % here)"));
+            ours.push(Stat::of(&rates(r, &format!("hard-{l}"), &|_, c| is_hard(c))));
+            paper.push(paper_of(l));
+        }
+        let paper = paper.into_iter().map(|p| p.map(|(mean, std)| Stat { mean, std, n: 0 })).collect();
+        out.push(Figure {
+            file: "fig6_hard.png",
+            title: format!("Zero-shot completion on the {} hard combinations (Fig. 6)", hard.len()),
+            category: "agent",
+            categories,
+            series: vec![("ours".into(), UNSEEN, ours), ("paper".into(), PAPER, paper)],
+        });
+    }
+    out
+}
+
+fn new_observation_figure(r: &NewObservationResults) -> Figure {
+    let categories: Vec<String> = r.spaces.keys().cloned().collect();
+    let col = |f: &dyn Fn(&super::new_observation::SpaceResult) -> Option<f64>| {
+        r.spaces.values().map(|s| f(s).map(|v| Stat { mean: v, std: 0.0, n: 1 })).collect::<Vec<_>>()
+    };
+    let mut series = Vec::new();
+    for (k, (name, label)) in [("all", "live, all episodes"), ("half", "live, half"), ("quarter", "live, quarter")].into_iter().enumerate() {
+        series.push((label.to_string(), [SEEN, UNSEEN, RGBColor(3, 169, 244)][k], col(&|s| s.live.get(name).copied())));
+    }
+    series.push(("scratch".into(), SINGLE, col(&|s| s.scratch)));
+    series.push(("fine-tune all".into(), OTHER[0], col(&|s| s.finetune)));
+    Figure { file: "fig7_new_observation.png", title: "A new observation space, on its combinations (Fig. 7)".into(), category: "new space", categories, series }
+}
+
+/// A figure as a markdown table: `mean ± std` of completion (0–1), and how many rates.
+pub fn markdown(f: &Figure) -> String {
+    let mut out = format!("**{}**\n\n| {} |", f.title, f.category);
+    for (name, _, _) in &f.series {
+        out.push_str(&format!(" {name} |"));
+    }
+    out.push_str(&format!("\n|---|{}\n", "---|".repeat(f.series.len())));
+    for (k, c) in f.categories.iter().enumerate() {
+        out.push_str(&format!("| {c} |"));
+        for (_, _, v) in &f.series {
+            match v[k] {
+                Some(s) if s.n == 0 => out.push_str(&format!(" {:.2} ± {:.2} |", s.mean, s.std)),
+                Some(s) if s.n == 1 => out.push_str(&format!(" {:.2} |", s.mean)),
+                Some(s) => out.push_str(&format!(" {:.2} ± {:.2} ({}) |", s.mean, s.std, s.n)),
+                None => out.push_str(" – |"),
+            }
+        }
+        out.push('\n');
+    }
+    out
+}
+
+static FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
+
+/// A figure as a grouped bar chart with error bars (± std), as a PNG.
+pub fn plot(f: &Figure, path: &Path) -> anyhow::Result<()> {
+    static REGISTER: std::sync::Once = std::sync::Once::new();
+    REGISTER.call_once(|| plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).unwrap_or_else(|_| panic!("the bundled font loads")));
+    let (w, h) = ((160 + 110 * f.categories.len() as u32).max(640), 480u32);
+    let mut rgb = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
+        let err = |e: &dyn std::fmt::Display| anyhow::anyhow!("drawing {}: {e}", path.display());
+        let n = f.categories.len() as f64;
+        let top = f.series.iter().flat_map(|s| s.2.iter().flatten().map(|v| v.mean + v.std)).fold(0.0f64, f64::max);
+        let top = if top > 0.5 { 1.0 } else { (top * 1.25).max(0.05) };
+        let mut chart = ChartBuilder::on(&root)
+            .caption(&f.title, ("sans-serif", 20))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0.0..n, 0.0..top)
+            .map_err(|e| err(&e))?;
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(0)
+            .x_label_formatter(&|_| String::new())
+            .y_desc("completion")
+            .label_style(("sans-serif", 14))
+            .draw()
+            .map_err(|e| err(&e))?;
+        let k = f.series.len() as f64;
+        let width = 0.8 / k;
+        for (j, (name, color, values)) in f.series.iter().enumerate() {
+            let left = |i: usize| i as f64 + 0.1 + j as f64 * width;
+            let bars = values.iter().enumerate().filter_map(|(i, v)| v.map(|v| Rectangle::new([(left(i), 0.0), (left(i) + width * 0.9, v.mean)], color.filled())));
+            chart.draw_series(bars).map_err(|e| err(&e))?.label(name.as_str()).legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], color.filled()));
+            let whiskers = values.iter().enumerate().filter_map(|(i, v)| {
+                let x = left(i) + width * 0.45;
+                v.filter(|v| v.std > 0.0).map(|v| PathElement::new(vec![(x, (v.mean - v.std).max(0.0)), (x, (v.mean + v.std).min(top))], BLACK.stroke_width(1)))
+            });
+            chart.draw_series(whiskers).map_err(|e| err(&e))?;
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 13))
+            .draw()
+            .map_err(|e| err(&e))?;
+        // The categories under their bars, drawn on the whole area (the chart clips to its own).
+        let style = TextStyle::from(("sans-serif", 13)).pos(plotters::style::text_anchor::Pos::new(
+            plotters::style::text_anchor::HPos::Center,
+            plotters::style::text_anchor::VPos::Top,
+        ));
+        for (i, c) in f.categories.iter().enumerate() {
+            let (x, y) = chart.backend_coord(&(i as f64 + 0.5, 0.0));
+            root.draw(&Text::new(c.as_str(), (x, y + 8), &style)).map_err(|e| err(&e))?;
+        }
+        root.present().map_err(|e| err(&e))?;
+    }
+    let rgba: Vec<u8> = rgb.chunks(3).flat_map(|p| [p[0], p[1], p[2], 255]).collect();
+    let size = tiny_skia::IntSize::from_wh(w, h).expect("a non-empty image");
+    let png = tiny_skia::Pixmap::from_vec(rgba, size).expect("the buffer fits the size").encode_png().context("encoding the plot")?;
+    coin_modules::checkpoint::write_atomically(path, &png)?;
+    Ok(())
+}
+
+/// Writes `DIR/report.md` and `DIR/plots/` from the results in `dir`, and prints the tables.
+pub fn write(dir: &Path) -> anyhow::Result<()> {
+    let mut figs = Vec::new();
+    let mut head = String::new();
+    if let Some(r) = Results::read(dir)? {
+        let s = &r.scale;
+        head.push_str(&format!(
+            "Preset `{}`: {} combinations ({} observation × {} action × {} instruction spaces), {} expert episodes per combination, {} epochs ({} for a single-combination agent), {} evaluation episodes per combination; {} agents. Values are completion rates, mean ± standard deviation over combinations and seeds (and how many).\n\n",
+            r.preset,
+            s.combos().len(),
+            s.observations.len(),
+            s.actions.len(),
+            s.instructions.len(),
+            s.episodes,
+            s.epochs,
+            s.individual_epochs,
+            s.eval_episodes,
+            r.runs.len()
+        ));
+        figs.extend(figures(&r));
+    }
+    if let Some(r) = NewObservationResults::read(dir) {
+        figs.push(new_observation_figure(&r));
+    }
+    if figs.is_empty() && head.is_empty() {
+        return Err(UsageError(format!("{} holds no results of `coin experiment`", dir.display())).into());
+    }
+    let plots = dir.join("plots");
+    std::fs::create_dir_all(&plots).with_context(|| format!("creating {}", plots.display()))?;
+    let mut md = head;
+    for f in &figs {
+        md.push_str(&markdown(f));
+        md.push_str(&format!("\n![{}](plots/{})\n\n", f.title, f.file));
+        plot(f, &plots.join(f.file))?;
+    }
+    coin_modules::checkpoint::write_atomically(&dir.join("report.md"), md.as_bytes())?;
+    println!("\n{md}");
+    println!("The tables are in {}, the plots in {}.", dir.join("report.md").display(), plots.display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stats_are_the_population_mean_and_deviation() {
+        let s = Stat::of(&[0.0, 1.0, 1.0, 0.0]).unwrap();
+        assert_eq!((s.mean, s.std, s.n), (0.5, 0.5, 4));
+        assert!(Stat::of(&[]).is_none());
+    }
+
+    #[test]
+    fn a_figure_becomes_a_table_and_a_png() {
+        let f = Figure {
+            file: "x.png",
+            title: "t".into(),
+            category: "held out",
+            categories: vec!["25 %".into(), "50 %".into()],
+            series: vec![("seen".into(), SEEN, vec![Stat::of(&[0.5, 0.7]), None])],
+        };
+        assert_eq!(markdown(&f), "**t**\n\n| held out | seen |\n|---|---|\n| 25 % | 0.60 ± 0.10 (2) |\n| 50 % | – |\n");
+        let dir = tempfile::tempdir().unwrap();
+        plot(&f, &dir.path().join("x.png")).unwrap();
+        let png = std::fs::read(dir.path().join("x.png")).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+    }
+}
