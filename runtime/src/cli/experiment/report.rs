@@ -46,7 +46,7 @@ const SEEN: RGBColor = RGBColor(76, 175, 80);
 const UNSEEN: RGBColor = RGBColor(33, 150, 243);
 const SINGLE: RGBColor = RGBColor(229, 57, 53);
 const PAPER: RGBColor = RGBColor(158, 158, 158);
-const OTHER: [RGBColor; 3] = [RGBColor(255, 152, 0), RGBColor(142, 36, 170), RGBColor(0, 150, 136)];
+const FINETUNE: RGBColor = RGBColor(255, 152, 0);
 
 /// Rates of the runs of `experiment`/`group`, on the combinations `pick` keeps (given the
 /// run's training set).
@@ -180,16 +180,19 @@ fn figures(r: &Results) -> Vec<Figure> {
 }
 
 fn new_observation_figure(r: &NewObservationResults) -> Figure {
-    let categories: Vec<String> = r.spaces.keys().cloned().collect();
+    // In the world's order of spaces, not the alphabet's.
+    let spaces: Vec<(&String, &super::new_observation::SpaceResult)> =
+        coin_env::ObservationSpace::ALL.iter().filter_map(|o| r.spaces.get_key_value(o.name())).collect();
+    let categories: Vec<String> = spaces.iter().map(|(k, _)| k.to_string()).collect();
     let col = |f: &dyn Fn(&super::new_observation::SpaceResult) -> Option<f64>| {
-        r.spaces.values().map(|s| f(s).map(|v| Stat { mean: v, std: 0.0, n: 1 })).collect::<Vec<_>>()
+        spaces.iter().map(|(_, s)| f(s).map(|v| Stat { mean: v, std: 0.0, n: 1 })).collect::<Vec<_>>()
     };
     let mut series = Vec::new();
     for (k, (name, label)) in [("all", "live, all episodes"), ("half", "live, half"), ("quarter", "live, quarter")].into_iter().enumerate() {
-        series.push((label.to_string(), [SEEN, UNSEEN, RGBColor(3, 169, 244)][k], col(&|s| s.live.get(name).copied())));
+        series.push((label.to_string(), [SEEN, UNSEEN, RGBColor(144, 202, 249)][k], col(&|s| s.live.get(name).copied())));
     }
     series.push(("scratch".into(), SINGLE, col(&|s| s.scratch)));
-    series.push(("fine-tune all".into(), OTHER[0], col(&|s| s.finetune)));
+    series.push(("fine-tune all".into(), FINETUNE, col(&|s| s.finetune)));
     Figure { file: "fig7_new_observation.png", title: "A new observation space, on its combinations (Fig. 7)".into(), category: "new space", categories, series }
 }
 
@@ -239,6 +242,7 @@ pub fn plot(f: &Figure, path: &Path) -> anyhow::Result<()> {
         chart
             .configure_mesh()
             .disable_x_mesh()
+            .light_line_style(RGBColor(235, 235, 235))
             .x_labels(0)
             .x_label_formatter(&|_| String::new())
             .y_desc("completion")
