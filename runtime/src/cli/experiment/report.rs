@@ -60,11 +60,13 @@ fn seen(run: &RunResult, c: &Combination) -> bool {
     run.trained_on.contains(&c.to_string())
 }
 
-/// Rates of the single-combination agents on the combinations `pick` keeps.
-fn single(r: &Results, pick: &dyn Fn(&Combination) -> bool) -> Vec<f64> {
-    (r.runs.values().filter(|run| run.experiment == "individual"))
-        .flat_map(|run| run.completion.iter().filter_map(|(c, v)| c.parse().ok().filter(|c| pick(c)).map(|_| *v)))
-        .collect()
+/// Rates of the single-combination agents on `combos`, if every one of them has an agent (an
+/// average over some would compare other combinations).
+fn single(r: &Results, combos: &[Combination]) -> Option<Stat> {
+    let agents: Vec<&RunResult> = r.runs.values().filter(|run| run.experiment == "individual").collect();
+    let rates: Vec<f64> = agents.iter().flat_map(|run| run.completion.iter().filter(|(c, _)| combos.iter().any(|k| k.to_string() == **c)).map(|(_, v)| *v)).collect();
+    let covered = combos.iter().all(|c| agents.iter().any(|run| run.completion.contains_key(&c.to_string())));
+    if covered { Stat::of(&rates) } else { None }
 }
 
 /// The combinations some random-holdout run of `group` held out.
@@ -93,10 +95,7 @@ fn figures(r: &Results) -> Vec<Figure> {
             series: vec![
                 ("seen".into(), SEEN, col(&|g| Stat::of(&rates(r, g, &seen)))),
                 ("unseen".into(), UNSEEN, col(&|g| Stat::of(&rates(r, g, &|run, c| !seen(run, c))))),
-                ("single-combination agents, on the unseen".into(), SINGLE, col(&|g| {
-                    let held = held_out_by(r, g);
-                    Stat::of(&single(r, &|c| held.contains(c)))
-                })),
+                ("single-combination agents, on the unseen".into(), SINGLE, col(&|g| single(r, &held_out_by(r, g)))),
             ],
         });
     }
@@ -125,7 +124,9 @@ fn figures(r: &Results) -> Vec<Figure> {
             series: vec![
                 ("seen".into(), SEEN, col(&|p| Stat::of(&rates(r, "random-25", &|run, c| seen(run, c) && p(c))))),
                 ("unseen".into(), UNSEEN, col(&|p| Stat::of(&rates(r, "random-25", &|run, c| !seen(run, c) && p(c))))),
-                ("single-combination agents".into(), SINGLE, col(&|p| Stat::of(&single(r, p)))),
+                ("single-combination agents, on the unseen".into(), SINGLE, col(&|p| {
+                    single(r, &held_out_by(r, "random-25").into_iter().filter(|c| p(c)).collect::<Vec<_>>())
+                })),
             ],
         });
     }
@@ -151,7 +152,7 @@ fn figures(r: &Results) -> Vec<Figure> {
         let is_hard = |c: &Combination| hard.contains(c);
         let n = s.combos().len();
         let mut categories = vec!["single-combination agents".to_string(), "random 25 % hold-out".into()];
-        let mut ours = vec![Stat::of(&single(r, &is_hard)), Stat::of(&rates(r, "random-25", &|run, c| is_hard(c) && !seen(run, c)))];
+        let mut ours = vec![single(r, &hard), Stat::of(&rates(r, "random-25", &|run, c| is_hard(c) && !seen(run, c)))];
         // The paper's Fig. 6 (full grid, DistilGPT-2), as the issue quotes it.
         let paper_of = |l: u32| match l {
             8 => Some((0.26, 0.08)),
