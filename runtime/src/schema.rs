@@ -194,7 +194,8 @@ impl Header {
 
     /// Elements per row of the data section.
     pub fn row_elems(&self) -> usize {
-        self.shape[..self.rank.min(4) as usize].iter().map(|&d| d as usize).product::<usize>()
+        // Saturating: a shape this large never passes `Layout::of`, and asking must not panic.
+        self.shape[..self.rank.min(4) as usize].iter().fold(1usize, |n, &d| n.saturating_mul(d as usize))
     }
 }
 
@@ -325,10 +326,6 @@ pub struct RegistrationReply {
     pub action_spaces: Vec<String>,
 }
 
-fn align(n: usize) -> usize {
-    n.div_ceil(ALIGN) * ALIGN
-}
-
 /// Where each section of a payload starts, from a header.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Layout {
@@ -340,15 +337,25 @@ pub struct Layout {
 }
 
 impl Layout {
-    pub fn of(h: &Header) -> Option<Layout> {
+    /// The sections a header describes, or why it describes none: an unknown dtype, or sizes
+    /// whose product overflows (a header off the wire may hold any value).
+    pub fn of(h: &Header) -> Result<Layout, Invalid> {
+        let dtype = |d: u32, what: &str| DType::from_u32(d).map(DType::size).ok_or_else(|| Invalid::Shape(format!("unknown {what} dtype {d}")));
+        let (prompt_size, data_size) = (dtype(h.prompt_dtype, "prompt")?, dtype(h.dtype, "data")?);
         let rows = h.rows as usize;
-        let prompt_size = DType::from_u32(h.prompt_dtype)?.size();
-        let data_size = DType::from_u32(h.dtype)?.size();
-        let prompt = align(rows * std::mem::size_of::<Row>());
-        let data = prompt + align(rows * h.prompt_width as usize * prompt_size);
-        let aux = data + align(rows * h.row_elems() * data_size);
-        let len = aux + rows * h.aux_len as usize * 4;
-        Some(Layout { rows, prompt, data, aux, len })
+        let sizes = || -> Option<Layout> {
+            let elems = h.shape[..h.rank.min(4) as usize].iter().try_fold(1usize, |n, &d| n.checked_mul(d as usize))?;
+            let section = |per_row: usize, size: usize| rows.checked_mul(per_row)?.checked_mul(size)?.checked_next_multiple_of(ALIGN);
+            let prompt = section(std::mem::size_of::<Row>(), 1)?;
+            let data = prompt.checked_add(section(h.prompt_width as usize, prompt_size)?)?;
+            let aux = data.checked_add(section(elems, data_size)?)?;
+            let len = aux.checked_add(rows.checked_mul(h.aux_len as usize)?.checked_mul(4)?)?;
+            Some(Layout { rows, prompt, data, aux, len })
+        };
+        sizes().ok_or_else(|| {
+            let shape = &h.shape[..h.rank.min(4) as usize];
+            Invalid::Shape(format!("{} rows of prompt width {}, data shape {shape:?} and aux length {} overflow a payload's size", h.rows, h.prompt_width, h.aux_len))
+        })
     }
 }
 
@@ -404,16 +411,25 @@ impl<'a> View<'a> {
         if header.rank > 4 {
             return Err(Invalid::Shape(format!("rank {} is more than 4", header.rank)));
         }
-        let layout = Layout::of(header).ok_or_else(|| Invalid::Shape(format!("unknown dtype {} or {}", header.dtype, header.prompt_dtype)))?;
+        let layout = Layout::of(header)?;
         if payload.len() < layout.len {
             return Err(Invalid::Length { found: payload.len(), expected: layout.len });
         }
-        Ok(View { header, payload, layout })
+        // iceoryx2 hands out payloads aligned to ALIGN; the sections are cast to u32 and f32 in place.
+        if layout.len > 0 && !(payload.as_ptr() as usize).is_multiple_of(ALIGN) {
+            return Err(Invalid::Shape(format!("the payload at {:p} is not {ALIGN}-byte aligned", payload.as_ptr())));
+        }
+        let view = View { header, payload, layout };
+        // A prompt past its row's slot would be read out of the next row, or out of the payload.
+        if let Some((r, row)) = view.rows().iter().enumerate().find(|(_, row)| row.prompt_len as u32 > header.prompt_width) {
+            return Err(Invalid::Row { row: r, what: format!("a prompt of {} elements in a prompt width of {}", row.prompt_len, header.prompt_width) });
+        }
+        Ok(view)
     }
 
     pub fn rows(&self) -> &'a [Row] {
         let n = self.layout.rows;
-        bytemuck::cast_slice(&self.payload[..n * std::mem::size_of::<Row>()])
+        cast(&self.payload[..n * std::mem::size_of::<Row>()])
     }
 
     fn section(&self, start: usize, bytes: usize) -> &'a [u8] {
@@ -427,10 +443,13 @@ impl<'a> View<'a> {
         &all[r * w..r * w + self.rows()[r].prompt_len as usize]
     }
 
-    /// Row `r`'s prompt as token ids.
+    /// Row `r`'s prompt as token ids (none if the prompt's elements are not 4 bytes wide).
     pub fn prompt_tokens(&self, r: usize) -> &'a [u32] {
+        if !wide(self.header.prompt_dtype) {
+            return &[];
+        }
         let w = self.header.prompt_width as usize;
-        let all: &[u32] = bytemuck::cast_slice(self.section(self.layout.prompt, self.layout.rows * w * 4));
+        let all: &[u32] = cast(self.section(self.layout.prompt, self.layout.rows * w * 4));
         &all[r * w..r * w + self.rows()[r].prompt_len as usize]
     }
 
@@ -438,16 +457,25 @@ impl<'a> View<'a> {
         self.section(self.layout.data, self.layout.rows * self.header.row_elems())
     }
 
+    /// The data as u32 (none if its elements are not 4 bytes wide: check with `expect_data`).
     pub fn data_u32(&self) -> &'a [u32] {
-        bytemuck::cast_slice(self.section(self.layout.data, self.layout.rows * self.header.row_elems() * 4))
+        self.data_wide()
     }
 
+    /// The data as f32 (none if its elements are not 4 bytes wide: check with `expect_data`).
     pub fn data_f32(&self) -> &'a [f32] {
-        bytemuck::cast_slice(self.section(self.layout.data, self.layout.rows * self.header.row_elems() * 4))
+        self.data_wide()
+    }
+
+    fn data_wide<T: bytemuck::Pod>(&self) -> &'a [T] {
+        if !wide(self.header.dtype) {
+            return &[];
+        }
+        cast(self.section(self.layout.data, self.layout.rows * self.header.row_elems() * 4))
     }
 
     pub fn aux_f32(&self) -> &'a [f32] {
-        bytemuck::cast_slice(self.section(self.layout.aux, self.layout.rows * self.header.aux_len as usize * 4))
+        cast(self.section(self.layout.aux, self.layout.rows * self.header.aux_len as usize * 4))
     }
 
     /// Checks that the data has the per-row shape `shape` and dtype `dtype`.
@@ -476,6 +504,16 @@ impl<'a> View<'a> {
     }
 }
 
+/// Whether elements of this dtype are 4 bytes: a u8 section read as u32 would run past its end.
+fn wide(dtype: u32) -> bool {
+    DType::from_u32(dtype).is_some_and(|d| d.size() == 4)
+}
+
+/// `bytes` as `T`s; an empty section is never cast, since its pointer need not be aligned.
+fn cast<T: bytemuck::Pod>(bytes: &[u8]) -> &[T] {
+    if bytes.is_empty() { &[] } else { bytemuck::cast_slice(bytes) }
+}
+
 /// Builds a payload in a buffer (the loaned sample's memory).
 pub struct Writer<'a> {
     pub buf: &'a mut [u8],
@@ -486,12 +524,12 @@ pub struct Writer<'a> {
 impl<'a> Writer<'a> {
     /// Bytes a message with this header needs.
     pub fn len(h: &Header) -> usize {
-        Layout::of(h).expect("our own dtypes").len
+        Layout::of(h).expect("our own dtypes and sizes").len
     }
 
     /// `buf` must be zeroed, so the padding between sections carries no old bytes.
     pub fn new(buf: &'a mut [u8], header: Header) -> Writer<'a> {
-        let layout = Layout::of(&header).expect("our own dtypes");
+        let layout = Layout::of(&header).expect("our own dtypes and sizes");
         assert!(buf.len() >= layout.len, "the loan holds the message");
         Writer { buf, layout, header }
     }
