@@ -392,6 +392,10 @@ impl Dataset {
         }
         let manifest =
             read_manifest(dir)?.ok_or_else(|| DatasetError::NotADataset(dir.to_path_buf()))?;
+        check_entries(&manifest).map_err(|reason| DatasetError::BadManifest {
+            path: dir.join(MANIFEST),
+            reason,
+        })?;
         Ok(Dataset {
             dir: dir.to_path_buf(),
             manifest,
@@ -435,8 +439,59 @@ impl Dataset {
                 header.combo, header.split
             )));
         }
+        let steps: u64 = records.iter().map(|r| r.actions.len() as u64).sum();
+        if (records.len() as u64, steps) != (entry.episodes, entry.steps) {
+            return Err(corrupt(format!(
+                "it holds {} episodes of {steps} steps, the manifest lists {} episodes of {} steps",
+                records.len(),
+                entry.episodes,
+                entry.steps
+            )));
+        }
         Ok(records)
     }
+}
+
+/// Checks what the manifest says of its files against itself: each combination once, in the
+/// file `generate` writes for it (never a path out of the folder), with the counts it sums to.
+fn check_entries(m: &Manifest) -> Result<(), String> {
+    let mut seen = std::collections::BTreeSet::new();
+    for e in &m.combinations {
+        let combo: Combination = e.combo.parse().map_err(|err| format!("{err}"))?;
+        if !seen.insert(combo) {
+            return Err(format!("combination {combo} is listed twice"));
+        }
+        if e.file != file_name(combo) {
+            return Err(format!(
+                "combination {combo}'s file is '{}', expected '{}'",
+                e.file,
+                file_name(combo)
+            ));
+        }
+        if e.episodes != m.episodes_per_combination {
+            return Err(format!(
+                "combination {combo} lists {} episodes, but episodes_per_combination is {}",
+                e.episodes, m.episodes_per_combination
+            ));
+        }
+    }
+    let sum = |count: fn(&ManifestEntry) -> u64| {
+        m.combinations
+            .iter()
+            .try_fold(0u64, |n, e| n.checked_add(count(e)))
+    };
+    let (episodes, steps) = (sum(|e| e.episodes), sum(|e| e.steps));
+    if episodes != Some(m.total_episodes) || steps != Some(m.total_steps) {
+        let show = |n: Option<u64>| n.map_or("more than a u64 holds".to_string(), |n| n.to_string());
+        return Err(format!(
+            "total_episodes {} and total_steps {} are not the sums over its combinations ({} and {})",
+            m.total_episodes,
+            m.total_steps,
+            show(episodes),
+            show(steps)
+        ));
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -170,9 +170,15 @@ pub fn decode(bytes: &[u8]) -> Result<(FileHeader, Vec<EpisodeRecord>), String> 
         bytes: body,
         at: HEADER_LEN,
     };
-    let mut records = Vec::with_capacity(header.count as usize);
+    // The count is only a claim until the episodes are read: an episode takes at least 7 bytes.
+    let mut records = Vec::with_capacity((header.count as usize).min(body.len() / 7));
     for k in 0..header.count as u64 {
-        let seed = header.first_seed + k;
+        let seed = header.first_seed.checked_add(k).ok_or_else(|| {
+            format!(
+                "episode {k}'s seed is past the last u64 (the first seed is {})",
+                header.first_seed
+            )
+        })?;
         records.push(
             read_record(&mut r, header.combo, seed)
                 .ok_or_else(|| format!("episode {k} is malformed"))?,
