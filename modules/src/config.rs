@@ -54,6 +54,9 @@ impl Gpt2Config {
         if self.n_embd == 0 || self.n_head == 0 || self.n_embd % self.n_head != 0 {
             return Err(format!("n_embd {} must be a positive multiple of n_head {}", self.n_embd, self.n_head));
         }
+        if !(self.layer_norm_epsilon > 0.0) {
+            return Err(format!("layer_norm_epsilon {} must be positive", self.layer_norm_epsilon));
+        }
         if !matches!(self.activation_function.as_str(), "gelu_new" | "gelu_pytorch_tanh" | "gelu") {
             return Err(format!("activation_function '{}' is not supported; use gelu_new", self.activation_function));
         }
@@ -66,8 +69,10 @@ impl Gpt2Config {
 }
 
 /// Everything but the controller: the perception modules, adapters and action heads. Widths
-/// follow the controller's `n_embd`.
+/// follow the controller's `n_embd`. Unknown fields are refused: a mistyped
+/// `resnet18_weights` would otherwise pass as none.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ModelConfig {
     /// `L`: vectors per observation after the adapter.
     pub obs_tokens: usize,

@@ -102,8 +102,10 @@ impl Learning {
     }
 }
 
-/// A perception module's `config.json`: enough to build it alone.
+/// A perception module's `config.json`: enough to build it alone (ours only, so a field it does
+/// not know is a mistake).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PerceptionConfig {
     pub space: ObservationSpace,
     pub d: usize,
@@ -113,6 +115,7 @@ pub struct PerceptionConfig {
 
 /// An action head's `config.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ActionHeadConfig {
     pub space: ActionSpace,
     pub input: usize,
@@ -132,18 +135,22 @@ pub struct ControllerConfig {
 /// Loads the perception module of `space` alone from its folder.
 pub fn load_perception(dir: &Path, device: &Device, frozen: bool) -> Result<(PerceptionModule, ParamStore)> {
     let cfg: PerceptionConfig = read_json(&dir.join("config.json"), "perception module config")?;
+    in_its_folder(dir, cfg.space.name(), |s| s.parse::<ObservationSpace>().is_ok())?;
     let store = ParamStore::from_safetensors(&ModuleId::Perception(cfg.space).name(), &dir.join("model.safetensors"), &[], device)?;
     let store = if frozen { store.freezing(&[""]) } else { store };
     let m = PerceptionModule::new(store.var_builder(), cfg.space, cfg.d, cfg.vocab_size, &cfg.model).map_err(|e| at(dir, e))?;
+    all_used(dir, &store, |_| true)?;
     Ok((m, store))
 }
 
 /// Loads an action head alone from its folder.
 pub fn load_action_head(dir: &Path, device: &Device, frozen: bool) -> Result<(ActionHead, ParamStore)> {
     let cfg: ActionHeadConfig = read_json(&dir.join("config.json"), "action head config")?;
+    in_its_folder(dir, cfg.space.name(), |s| s.parse::<ActionSpace>().is_ok())?;
     let store = ParamStore::from_safetensors(&ModuleId::ActionHead(cfg.space).name(), &dir.join("model.safetensors"), &[], device)?;
     let store = if frozen { store.freezing(&[""]) } else { store };
     let h = ActionHead::new(store.var_builder(), cfg.space, cfg.input, cfg.hidden).map_err(|e| at(dir, e))?;
+    all_used(dir, &store, |_| true)?;
     Ok((h, store))
 }
 
@@ -160,7 +167,37 @@ pub fn load_controller(dir: &Path, device: &Device, frozen: bool, action_tokens:
         .drawing_missing(seed, &["action_queries"]);
     let store = if frozen { store.freezing(&[""]) } else { store };
     let c = Controller::new(store.var_builder(), &gpt2, obs, act).map_err(|e| at(dir, e))?;
+    // Only whole layers past n_layer: a Hugging Face checkpoint also holds its tied head and,
+    // in each layer, the attention's mask buffers.
+    let past_the_last = |n: &str| n.strip_prefix("h.").and_then(|r| r.split('.').next()).and_then(|i| i.parse::<usize>().ok()).is_some_and(|i| i >= gpt2.n_layer);
+    all_used(dir, &store, past_the_last)?;
     Ok((c, store))
+}
+
+/// Refuses a module whose folder (`perception/SPACE`, `action_head/SPACE`) names another space
+/// than its config: a module copied into the wrong folder would serve the wrong stream.
+fn in_its_folder(dir: &Path, space: &str, is_space: impl Fn(&str) -> bool) -> Result<()> {
+    match dir.file_name().and_then(|f| f.to_str()) {
+        Some(folder) if folder != space && is_space(folder) => Err(ModelError::Checkpoint {
+            path: dir.to_path_buf(),
+            reason: format!("its config.json says it is a {space} module, in the folder of {folder}"),
+        }),
+        _ => Ok(()),
+    }
+}
+
+/// Refuses a checkpoint holding tensors (those `counts` picks) that the config builds no layer
+/// for: a checkpoint of a larger or another model.
+fn all_used(dir: &Path, store: &ParamStore, counts: impl Fn(&str) -> bool) -> Result<()> {
+    let unused: Vec<String> = store.unused().into_iter().filter(|n| counts(n)).collect();
+    if unused.is_empty() {
+        return Ok(());
+    }
+    let shown = unused.iter().take(4).map(String::as_str).collect::<Vec<_>>().join(", ");
+    Err(ModelError::Checkpoint {
+        path: dir.to_path_buf(),
+        reason: format!("its config builds no layer for {} of its tensors ({shown}); the config belongs to another model", unused.len()),
+    })
 }
 
 /// Names the checkpoint folder in an error from building a module out of it.

@@ -162,7 +162,11 @@ impl ParamStore {
     }
 
     fn draw(&self, name: &str, shape: &Shape, init: Init) -> Result<Tensor> {
-        let n = shape.elem_count();
+        // Sizes come from config files: a mistyped one must be an error, not an allocation that
+        // aborts the process. 2^32 values (16 GiB) is far past any preset's largest tensor.
+        let n = shape.dims().iter().try_fold(1usize, |n, &d| n.checked_mul(d)).filter(|&n| n <= 1 << 32).ok_or_else(|| {
+            ModelError::Invalid(format!("tensor '{name}' of {} would have shape {:?}, too large to draw; check the sizes in its config", self.0.module, shape.dims()))
+        })?;
         let mut key = Sha256::new();
         key.update(self.0.seed.to_le_bytes());
         key.update(self.0.module.as_bytes());

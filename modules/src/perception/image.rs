@@ -47,7 +47,8 @@ impl ImageEncoder {
     }
 
     pub fn length_for(size: usize, resnet: bool) -> usize {
-        (size / if resnet { 16 } else { 8 }).pow(2) + 4
+        // Saturating: a config's image_size may be anything, and then no checkpoint matches.
+        (size / if resnet { 16 } else { 8 }).saturating_pow(2).saturating_add(4)
     }
 
     pub fn forward(&self, pixels: &[u8], size: usize, inv: &InventoryInput, dev: &Device) -> Result<(Tensor, Tensor)> {
