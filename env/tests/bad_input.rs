@@ -241,9 +241,12 @@ fn first_error(dir: &Path) -> String {
     open_and_read(dir, None).into_iter().find_map(Result::err).expect("an error")
 }
 
+/// Something done to a copy of the dataset.
+type Damage = Box<dyn Fn(&Path)>;
+
 #[test]
 fn each_damage_to_a_dataset_is_named() {
-    let cases: Vec<(&str, Box<dyn Fn(&Path)>, String)> = vec![
+    let cases: Vec<(&str, Damage, String)> = vec![
         ("not JSON", Box::new(|d| fs::write(d.join(MANIFEST), "{\"format\": ").unwrap()), "manifest.json is not a valid dataset manifest".into()),
         ("another format version", Box::new(|d| {
             let mut m = manifest(d);

@@ -54,7 +54,7 @@ impl Gpt2Config {
         if self.n_embd == 0 || self.n_head == 0 || self.n_embd % self.n_head != 0 {
             return Err(format!("n_embd {} must be a positive multiple of n_head {}", self.n_embd, self.n_head));
         }
-        if !(self.layer_norm_epsilon > 0.0) {
+        if self.layer_norm_epsilon.is_nan() || self.layer_norm_epsilon <= 0.0 {
             return Err(format!("layer_norm_epsilon {} must be positive", self.layer_norm_epsilon));
         }
         if !matches!(self.activation_function.as_str(), "gelu_new" | "gelu_pytorch_tanh" | "gelu") {

@@ -198,10 +198,13 @@ fn a_module_of_another_space_is_refused_in_this_ones_folder() {
     assert!(e.to_string().contains("it is a grid module"), "{e}");
 }
 
+/// A change made to a config.json.
+type Mutate<'a> = &'a dyn Fn(&mut Value);
+
 #[test]
 fn mutated_configs_are_refused_by_file() {
     let to = tempfile::tempdir().unwrap();
-    let cases: &[(&str, &dyn Fn(&mut Value), &str)] = &[
+    let cases: &[(&str, Mutate, &str)] = &[
         ("perception/grid", &|v| v["d"] = json!(-32), "-32"),
         ("perception/grid", &|v| v["d"] = json!(0), "needs [288, 0]"),
         ("perception/grid", &|v| v["d"] = json!("32"), "invalid type"),
@@ -256,7 +259,7 @@ fn a_controller_without_action_queries_refuses_to_draw_a_huge_table() {
     let mut v: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
     v["coin_action_tokens"] = json!(1u64 << 40);
     std::fs::write(dir.join("config.json"), v.to_string()).unwrap();
-    let e = load_controller(&dir, &Device::Cpu, true, 4, 10, 0).err().expect("refused").to_string();
+    let e = load_controller(&dir, &Device::Cpu, true, 4, 10, 0).expect_err("refused").to_string();
     assert!(e.contains("action_queries.weight") && e.contains("1099511627776"), "{e}");
 }
 
@@ -294,7 +297,7 @@ fn a_dataset_of_another_format_version_gets_the_documented_error() {
         controller_weights: None,
         device: Device::Cpu,
     };
-    let e = train(&spec, &mut |_| {}, &AtomicBool::new(false)).err().expect("refused");
+    let e = train(&spec, &mut |_| {}, &AtomicBool::new(false)).expect_err("refused");
     assert!(matches!(e, ModelError::Dataset(coin_env::dataset::DatasetError::OtherFormat { .. })), "{e}");
     let want = format!("{} holds a dataset of format version {}; this coin reads and writes version {FORMAT_VERSION}", data.display(), FORMAT_VERSION + 1);
     assert!(e.to_string().contains(&want), "{e}");
