@@ -61,14 +61,14 @@ fn the_hold_out_experiments_at_the_tiny_preset_share_their_agents_resume_and_rep
     run_ok(&tiny("hard-holdout"), &out);
     let first = run_ok(&tiny("random-holdout"), &out);
     // The hard hold-out trained the random 25 % agent already.
-    assert_eq!(first.matches("$ coin train").count(), 2, "{first}");
+    assert_eq!(first.matches("$ coin train").count(), 1, "{first}");
     run_ok(&tiny("fixed-budget"), &out);
-    run_ok(&[&tiny("individual")[..], &["--combos", "grid:cardinals:*"]].concat(), &out);
+    run_ok(&[&tiny("individual")[..], &["--combos", "grid:cardinals:go_to"]].concat(), &out);
 
     let r = results(&out);
     let runs = r["runs"].as_object().unwrap();
-    let mut expected: BTreeSet<String> = ["random-25", "random-50", "random-75", "budget-75", "budget-50", "budget-25", "hard-8", "hard-55"].iter().map(|g| format!("{g}/seed-0")).collect();
-    for c in hard.iter().chain(&["grid:cardinals:go_to", "grid:cardinals:bring_object"]) {
+    let mut expected: BTreeSet<String> = ["random-25", "random-75", "budget-75", "budget-25", "hard-8", "hard-55"].iter().map(|g| format!("{g}/seed-0")).collect();
+    for c in hard.iter().chain(&["grid:cardinals:go_to"]) {
         expected.insert(format!("individual/{}/seed-0", c.replace(':', "-")));
     }
     assert_eq!(runs.keys().cloned().collect::<BTreeSet<_>>(), expected);
@@ -90,8 +90,8 @@ fn the_hold_out_experiments_at_the_tiny_preset_share_their_agents_resume_and_rep
         assert!(hard.iter().all(|h| !trained_on(&runs[level]).contains(*h)), "{level} trained on a hard combination");
     }
     assert_eq!(runs["hard-55/seed-0"]["trained_on"].as_array().unwrap().len(), 5);
-    let episodes: Vec<u64> = ["budget-75", "budget-50", "budget-25"].iter().map(|b| runs[&format!("{b}/seed-0")]["episodes"].as_u64().unwrap()).collect();
-    assert_eq!(episodes, [8, 12, 24]);
+    let episodes: Vec<u64> = ["budget-75", "budget-25"].iter().map(|b| runs[&format!("{b}/seed-0")]["episodes"].as_u64().unwrap()).collect();
+    assert_eq!(episodes, [8, 24]);
 
     // Again: nothing is trained or played anew. Without one agent's report it plays that
     // agent again, without training it again.

@@ -58,9 +58,10 @@ impl Scale {
                 individual_epochs: 1,
                 eval_episodes: 3,
                 min_per_space: 1,
-                holdouts: vec![25, 50, 75],
-                // 20 % of 12 combinations cannot hold all three observation spaces.
-                budget: vec![(75, 8), (50, 12), (25, 24)],
+                // Two levels each keep the tests short; 20 % of 12 combinations cannot hold all
+                // three observation spaces.
+                holdouts: vec![25, 75],
+                budget: vec![(75, 8), (25, 24)],
                 hard_levels: vec![8, 55],
             },
             Preset::Cpu => Scale {
