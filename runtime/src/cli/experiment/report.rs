@@ -101,26 +101,19 @@ fn figures(r: &Results) -> Vec<Figure> {
     }
 
     if has("random-25") {
-        let mut categories = Vec::new();
-        let mut picks: Vec<Box<dyn Fn(&Combination) -> bool>> = Vec::new();
-        for &o in &s.observations {
-            categories.push(o.name().to_string());
-            picks.push(Box::new(move |c: &Combination| c.obs == o));
-        }
-        for &a in &s.actions {
-            categories.push(a.name().to_string());
-            picks.push(Box::new(move |c: &Combination| c.action == a));
-        }
-        for &i in &s.instructions {
-            categories.push(i.name().to_string());
-            picks.push(Box::new(move |c: &Combination| c.instruction == i));
-        }
-        let col = |f: &dyn Fn(&dyn Fn(&Combination) -> bool) -> Option<Stat>| picks.iter().map(|p| f(p.as_ref())).collect::<Vec<_>>();
+        // Space names are unique across the three kinds, so a name alone picks its combinations.
+        let categories: Vec<String> = (s.observations.iter().map(|o| o.name()))
+            .chain(s.actions.iter().map(|a| a.name()))
+            .chain(s.instructions.iter().map(|i| i.name()))
+            .map(str::to_string)
+            .collect();
+        let contains = |c: &Combination, space: &str| [c.obs.name(), c.action.name(), c.instruction.name()].contains(&space);
+        let col = |f: &dyn Fn(&dyn Fn(&Combination) -> bool) -> Option<Stat>| categories.iter().map(|k| f(&|c| contains(c, k))).collect::<Vec<_>>();
         out.push(Figure {
             file: "fig5_by_space.png",
             title: "Completion by space, 25 % held out (Fig. 5)".into(),
             category: "space",
-            categories,
+            categories: categories.clone(),
             series: vec![
                 ("seen".into(), SEEN, col(&|p| Stat::of(&rates(r, "random-25", &|run, c| seen(run, c) && p(c))))),
                 ("unseen".into(), UNSEEN, col(&|p| Stat::of(&rates(r, "random-25", &|run, c| !seen(run, c) && p(c))))),
