@@ -258,13 +258,13 @@ fn end_to_end(run: &Path, combos: &[coin_env::Combination], envs: usize, episode
 
     let graph = coin_runtime::graph::Graph::new(&format!("bench-{}-{envs}", std::process::id()), run, combos.to_vec(), episodes, envs, None)
         .map_err(|e| anyhow::anyhow!(e))?;
-    let opts = coin_runtime::launcher::LaunchOptions { binary: coin.to_path_buf(), device: "cpu".into(), ready_timeout: Duration::from_secs(120), unserved_timeout: Duration::from_secs(60) };
+    let opts = coin_runtime::launcher::LaunchOptions { unserved_timeout: Duration::from_secs(60), ..coin_runtime::launcher::LaunchOptions::new(coin.to_path_buf(), "cpu") };
     let r = coin_runtime::launcher::launch(&graph, &opts, &mut |_| {}, &AtomicBool::new(false))?;
     Ok((in_process, r.steps as f64 / r.seconds))
 }
 
 /// A small agent made for the benchmark: its speed, not its skill, is measured.
-fn bench_run(coin: &Path, dir: &Path, combos: &str) -> anyhow::Result<PathBuf> {
+pub fn bench_run(coin: &Path, dir: &Path, combos: &str) -> anyhow::Result<PathBuf> {
     let run = dir.join("run");
     for args in [
         vec!["data", "gen", "--combos", combos, "--episodes", "4", "--out", dir.join("data").to_str().context("path")?],

@@ -103,12 +103,7 @@ pub fn run(a: HotplugArgs) -> anyhow::Result<()> {
     let graph_name = format!("bench-hotplug-{}", std::process::id());
     let combos = coin_env::parse_spec(&all)?;
     let graph = coin_runtime::graph::Graph::unplugged(&graph_name, &run, combos, 100_000, 64, &[ObservationSpace::List]).map_err(|e| anyhow::anyhow!(e))?;
-    let opts = coin_runtime::launcher::LaunchOptions {
-        binary: coin.clone(),
-        device: "cpu".into(),
-        ready_timeout: Duration::from_secs(120),
-        unserved_timeout: Duration::from_secs(3600),
-    };
+    let opts = coin_runtime::launcher::LaunchOptions { unserved_timeout: Duration::from_secs(3600), ..coin_runtime::launcher::LaunchOptions::new(coin.clone(), "cpu") };
     let stop = Arc::new(AtomicBool::new(false));
     let launcher = {
         let stop = stop.clone();

@@ -4,6 +4,7 @@
 mod env;
 mod graph;
 mod hotplug;
+mod soak;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -27,6 +28,9 @@ enum Command {
     /// Hot-plug: a module's start to its first served step, the gradient round trip beside
     /// in-process autograd, the other environments' step rate with a trainer beside without.
     Hotplug(hotplug::HotplugArgs),
+    /// Load: the largest environment count the machine sustains, then minutes at it: memory of
+    /// every process over time, messages lost, step latency percentiles.
+    Soak(soak::SoakArgs),
     /// (Internal) the far end of the per-hop measurement.
     #[command(hide = true)]
     GraphEcho(graph::EchoArgs),
@@ -39,6 +43,7 @@ fn main() -> anyhow::Result<()> {
         Command::Train(a) => train::run(a),
         Command::Graph(a) => graph::run(a),
         Command::Hotplug(a) => hotplug::run(a),
+        Command::Soak(a) => soak::run(a),
         Command::GraphEcho(a) => graph::echo(a),
     }
 }

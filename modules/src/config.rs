@@ -51,7 +51,7 @@ impl Gpt2Config {
     }
 
     pub fn check(&self) -> std::result::Result<(), String> {
-        if self.n_embd == 0 || self.n_head == 0 || self.n_embd % self.n_head != 0 {
+        if self.n_embd == 0 || self.n_head == 0 || !self.n_embd.is_multiple_of(self.n_head) {
             return Err(format!("n_embd {} must be a positive multiple of n_head {}", self.n_embd, self.n_head));
         }
         if self.layer_norm_epsilon.is_nan() || self.layer_norm_epsilon <= 0.0 {
@@ -260,7 +260,7 @@ impl RunConfig {
             return Err(format!("validation {} must be in [0, 0.5) and warmup {} in [0, 1)", t.validation, t.warmup));
         }
         let m = &self.model;
-        if m.image_size % 8 != 0 || m.image_size < 32 {
+        if !m.image_size.is_multiple_of(8) || m.image_size < 32 {
             return Err(format!("image_size {} must be a multiple of 8, at least 32", m.image_size));
         }
         if m.obs_tokens == 0 || m.action_tokens == 0 {

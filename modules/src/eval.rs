@@ -53,10 +53,13 @@ fn average(results: &[ComboResult], pick: impl Fn(&Combination) -> bool) -> (Opt
     (mean(true), mean(false))
 }
 
+/// A space's name and whether a combination belongs to it.
+type SpaceFilter = (String, Box<dyn Fn(&Combination) -> bool>);
+
 impl EvalReport {
     pub fn new(combos: Vec<ComboResult>) -> EvalReport {
         let (seen, unseen) = average(&combos, |_| true);
-        let by = |names: Vec<(String, Box<dyn Fn(&Combination) -> bool>)>| {
+        let by = |names: Vec<SpaceFilter>| {
             names
                 .into_iter()
                 .map(|(space, f)| {

@@ -12,7 +12,7 @@
 //! name = "perception-grid"
 //! role = "perception"
 //! space = "grid"
-//! restart = "on-failure"          # or "never" (the default)
+//! restart = "never"               # or "on-failure" (the default)
 //! ```
 //!
 //! Processes not listed are added with the defaults: the env worker, a perception process per
@@ -37,8 +37,9 @@ pub enum Role {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Restart {
-    #[default]
     Never,
+    /// Restarted when it dies or fails, up to `launcher::MAX_RESTARTS` times.
+    #[default]
     OnFailure,
 }
 
@@ -180,14 +181,14 @@ impl Graph {
 }
 
 fn spec(name: &str, role: Role, space: Option<&str>) -> ProcessSpec {
-    ProcessSpec { name: name.into(), role, space: space.map(Into::into), run: None, restart: Restart::Never, inputs: vec![], outputs: vec![] }
+    ProcessSpec { name: name.into(), role, space: space.map(Into::into), run: None, restart: Restart::default(), inputs: vec![], outputs: vec![] }
 }
 
 impl GraphFile {
     /// Checks the file and adds the processes it leaves out.
     pub fn resolve(self) -> Result<Graph, String> {
-        if self.graph.is_empty() || !self.graph.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
-            return Err(format!("graph id '{}' must be letters, digits, - and _", self.graph));
+        if self.graph.is_empty() || self.graph.len() > 64 || !self.graph.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+            return Err(format!("graph id '{}' must be 1 to 64 letters, digits, - and _", self.graph));
         }
         let combos = parse_spec(&self.combos).map_err(|e| format!("combos: {e}"))?;
         if self.episodes == 0 || self.envs == 0 {

@@ -15,12 +15,13 @@ use coin_env::Combination;
 use coin_modules::checkpoint::RunDir;
 use coin_modules::eval::{ComboResult, EvalReport};
 use coin_modules::train::RunManifest;
+use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 
 use crate::graph::{Graph, ProcessSpec, Restart, Role};
 use crate::roles::env_worker::{DONE_WIDTH, EpisodeResult};
 use crate::schema::{DType, Header, Kind};
-use crate::transport::{Inbox, Ipc, Limits, Outbox, Ports, Stream, view};
+use crate::transport::{Inbox, Ipc, Limits, MessageCounts, Outbox, Ports, Stream, view};
 
 pub struct LaunchOptions {
     /// The `coin` binary the processes run.
@@ -30,7 +31,27 @@ pub struct LaunchOptions {
     pub ready_timeout: Duration,
     /// How long an episode waits for a module of its observation space (see `coin plug`).
     pub unserved_timeout: Duration,
+    /// Stop the graph after this long even if episodes are left (a soak run).
+    pub time_limit: Option<Duration>,
+    /// How often every process's resident memory is read.
+    pub memory_every: Duration,
 }
+
+impl LaunchOptions {
+    pub fn new(binary: PathBuf, device: &str) -> LaunchOptions {
+        LaunchOptions {
+            binary,
+            device: device.to_string(),
+            ready_timeout: Duration::from_secs(120),
+            unserved_timeout: Duration::from_secs(120),
+            time_limit: None,
+            memory_every: Duration::from_secs(2),
+        }
+    }
+}
+
+/// A process restarted more often than this ends the launch: it is failing, not crashing.
+pub const MAX_RESTARTS: u32 = 5;
 
 /// What the env worker's progress messages say.
 pub use crate::schema::Progress as Counters;
@@ -38,11 +59,63 @@ pub use crate::schema::Progress as Counters;
 /// What a launch did.
 #[derive(Debug, Clone)]
 pub struct LaunchReport {
+    /// Every episode played (empty when the time limit stopped the graph first).
     pub report: EvalReport,
     pub episodes: Vec<EpisodeResult>,
+    /// Whether every episode was played (not stopped by the time limit).
+    pub complete: bool,
     pub seconds: f64,
+    /// Steps over every incarnation of the env worker.
     pub steps: u64,
+    /// The env worker's last counters.
+    pub counters: Counters,
     pub restarts: BTreeMap<String, u32>,
+    /// Messages each process received and lost, over all its incarnations (the launcher's own
+    /// under "launcher").
+    pub messages: BTreeMap<String, MessageCounts>,
+    /// Resident memory of every process over time.
+    pub memory: Vec<MemorySample>,
+}
+
+/// Resident memory (KiB) of each process, `seconds` after the start.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct MemorySample {
+    pub seconds: f64,
+    pub rss_kib: BTreeMap<String, u64>,
+}
+
+/// How much a process's resident memory grew once the graph had warmed up: from its first
+/// sample after the first quarter of the run to its largest in the last quarter.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct MemoryGrowth {
+    pub warm_kib: u64,
+    pub end_kib: u64,
+    pub growth_kib: i64,
+}
+
+/// [`MemoryGrowth`] of every process sampled throughout `samples`.
+pub fn memory_growth(samples: &[MemorySample]) -> BTreeMap<String, MemoryGrowth> {
+    let Some(last) = samples.last() else { return BTreeMap::new() };
+    let (warm_from, end_from) = (last.seconds * 0.25, last.seconds * 0.75);
+    let mut out = BTreeMap::new();
+    for name in last.rss_kib.keys() {
+        let of = |s: &MemorySample| s.rss_kib.get(name).copied();
+        let warm = samples.iter().filter(|s| s.seconds >= warm_from).find_map(of);
+        let end = samples.iter().filter(|s| s.seconds >= end_from).filter_map(of).max();
+        if let (Some(warm_kib), Some(end_kib)) = (warm, end) {
+            out.insert(name.clone(), MemoryGrowth { warm_kib, end_kib, growth_kib: end_kib as i64 - warm_kib as i64 });
+        }
+    }
+    out
+}
+
+/// Resident memory of process `pid` in KiB (from /proc), if it is alive.
+pub fn rss_kib(pid: u32) -> Option<u64> {
+    let statm = std::fs::read_to_string(format!("/proc/{pid}/statm")).ok()?;
+    let pages: u64 = statm.split_whitespace().nth(1)?.parse().ok()?;
+    // SAFETY: sysconf has no preconditions.
+    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) } as u64;
+    Some(pages * page / 1024)
 }
 
 /// Removes what crashed processes of any graph left in shared memory.
@@ -58,6 +131,44 @@ pub fn clean_dead_nodes() -> usize {
         CallbackProgression::Continue
     });
     cleaned
+}
+
+/// The iceoryx2 nodes of `graph`'s processes, alive or dead (none once it has stopped).
+pub fn nodes_of(graph: &str) -> Vec<String> {
+    crate::transport::quiet_iceoryx2();
+    let prefix = format!("{graph}/");
+    let mut names = Vec::new();
+    let _ = Node::<Ipc>::list(Config::global_config(), |state| {
+        let name = match &state {
+            NodeState::<Ipc>::Alive(v) => v.details().as_ref().map(|d| d.name().as_str().to_string()),
+            NodeState::<Ipc>::Dead(v) => v.details().as_ref().map(|d| d.name().as_str().to_string()),
+            _ => None,
+        };
+        if let Some(n) = name.filter(|n| n.starts_with(&prefix)) {
+            names.push(n);
+        }
+        CallbackProgression::Continue
+    });
+    names.sort();
+    names
+}
+
+fn scratch_prefix(graph: &str) -> String {
+    format!("coin-launch-{graph}-")
+}
+
+/// The scratch folders of `graph`'s launchers in the temporary folder, with the launcher's pid.
+pub fn scratch_dirs(graph: &str) -> Vec<(PathBuf, u32)> {
+    let prefix = scratch_prefix(graph);
+    let Ok(entries) = std::fs::read_dir(std::env::temp_dir()) else { return vec![] };
+    entries
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let pid = name.strip_prefix(&prefix)?.split('-').next()?.parse().ok()?;
+            Some((e.path(), pid))
+        })
+        .collect()
 }
 
 /// The names of the iceoryx2 services of `graph` that exist now (none once it has stopped).
@@ -81,9 +192,18 @@ struct Running {
     spec: ProcessSpec,
     child: Child,
     restarts: u32,
+    /// Ended by itself, successfully (a perception module replaced by a plugged one).
+    finished: bool,
 }
 
-fn command(graph: &Graph, p: &ProcessSpec, opts: &LaunchOptions, image_size: usize) -> Command {
+/// What a process is started with besides its spec: where the env worker journals episodes,
+/// and how often the process has been restarted.
+struct Incarnation<'a> {
+    journal: &'a std::path::Path,
+    restarts: u32,
+}
+
+fn command(graph: &Graph, p: &ProcessSpec, opts: &LaunchOptions, image_size: usize, inc: Incarnation) -> Command {
     let mut c = Command::new(&opts.binary);
     let run = p.run.clone().unwrap_or_else(|| graph.run.clone());
     c.arg("serve");
@@ -93,6 +213,8 @@ fn command(graph: &Graph, p: &ProcessSpec, opts: &LaunchOptions, image_size: usi
             c.args(["--episodes", &graph.episodes.to_string(), "--envs", &graph.envs.to_string()]);
             c.args(["--image-size", &image_size.to_string()]);
             c.args(["--unserved-timeout", &opts.unserved_timeout.as_secs_f64().to_string()]);
+            c.arg("--journal").arg(inc.journal);
+            c.args(["--first-env-id", &(inc.restarts << 24).to_string()]);
         }
         Role::Perception => {
             c.args(["perception", "--space", p.space.as_deref().unwrap_or_default()]).arg("--run").arg(&run);
@@ -170,12 +292,92 @@ fn control(out: &Outbox, ports: &Ports, kind: Kind) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Runs `graph` to the end; `progress` is called with the counters as they come.
+/// What the processes have said on `control/up`.
+#[derive(Default)]
+struct Heard {
+    /// The names of the processes that said they are ready, by sender (every incarnation).
+    names: BTreeMap<u64, String>,
+    /// The newest accounting of each sender.
+    stats: BTreeMap<u64, MessageCounts>,
+    counters: Counters,
+    done: Option<Vec<EpisodeResult>>,
+    /// Senders that said ready since the last look (a restarted process among them).
+    new_ready: Vec<String>,
+}
+
+impl Heard {
+    /// Reads what has come; `shape` is the graph's (combinations, episodes per combination).
+    fn read(&mut self, up: &Inbox, graph: u64, shape: (usize, usize), progress: &mut dyn FnMut(&Counters)) -> anyhow::Result<()> {
+        while let Some(s) = up.receive()? {
+            let sender = s.user_header().sender;
+            match Kind::from_u32(s.user_header().kind) {
+                Some(Kind::Ready) => {
+                    if let Ok(v) = view(&s, graph, Kind::Ready, None) {
+                        let name = String::from_utf8_lossy(v.data_u8()).into_owned();
+                        self.names.insert(sender, name.clone());
+                        self.new_ready.push(name);
+                    }
+                }
+                Some(Kind::Progress) => {
+                    if let Some(c) = view(&s, graph, Kind::Progress, None).ok().and_then(|v| Counters::decode(v.data_u32())) {
+                        self.counters = c;
+                        progress(&c);
+                    }
+                }
+                Some(Kind::Stats) => {
+                    if let Ok(v) = view(&s, graph, Kind::Stats, None)
+                        && v.expect_data(DType::U32, &[4]).is_ok()
+                    {
+                        let d = v.data_u32();
+                        self.stats.insert(sender, MessageCounts { received: d[0] as u64 | (d[1] as u64) << 32, lost: d[2] as u64 | (d[3] as u64) << 32 });
+                    }
+                }
+                // Only the env worker's, and only with every episode of the graph once.
+                Some(Kind::Done) if self.names.get(&sender).is_some_and(|n| n == "env") => match view(&s, graph, Kind::Done, None) {
+                    Ok(v) if v.expect_data(DType::U32, &[DONE_WIDTH as u32]).is_ok() => {
+                        let episodes: Vec<EpisodeResult> = v.data_u32().chunks_exact(DONE_WIDTH).map(EpisodeResult::decode).collect();
+                        let distinct: BTreeSet<(u32, u32)> = episodes.iter().map(|e| (e.combo, e.episode)).collect();
+                        let fits = episodes.iter().all(|e| (e.combo as usize) < shape.0 && (e.episode as usize) < shape.1);
+                        if fits && distinct.len() == episodes.len() && episodes.len() == shape.0 * shape.1 {
+                            self.done = Some(episodes);
+                        } else {
+                            eprintln!("[launcher] ignored a Done message that does not hold each of the graph's episodes once");
+                        }
+                    }
+                    _ => eprintln!("[launcher] ignored a malformed Done message"),
+                },
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+
+    /// Each process's accounting summed over its incarnations.
+    fn messages(&self) -> BTreeMap<String, MessageCounts> {
+        let mut by_name: BTreeMap<String, MessageCounts> = BTreeMap::new();
+        for (sender, c) in &self.stats {
+            let Some(name) = self.names.get(sender) else { continue };
+            let t = by_name.entry(name.clone()).or_default();
+            t.received += c.received;
+            t.lost += c.lost;
+        }
+        by_name
+    }
+}
+
+/// Runs `graph` to the end (or to `opts.time_limit`); `progress` is called with the counters
+/// as they come. A process that dies is restarted by its policy: the dead node's iceoryx2
+/// resources are removed first, and a restarted env worker plays only the episodes its
+/// journal does not hold as finished.
 pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Counters), stop: &AtomicBool) -> anyhow::Result<LaunchReport> {
     let run = RunDir(graph.run.clone());
     let manifest = RunManifest::read(&run).with_context(|| format!("the graph's run {}", graph.run.display()))?;
     let seen: BTreeSet<Combination> = manifest.seen();
-    clean_dead_nodes();
+    // What crashed graphs left (this one's id included) goes first.
+    let stale = clean_dead_nodes();
+    if stale > 0 {
+        eprintln!("[launcher] removed the resources of {stale} dead iceoryx2 nodes");
+    }
     let ports = Ports::new(&graph.name, "launcher")?;
     let _services = create_services(&ports, graph).map_err(|e| {
         anyhow::anyhow!("{e:#}; is a graph named '{}' already running? Stop it, or choose another --graph", graph.name)
@@ -184,25 +386,39 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
     let up_stream = ports.open("control", "up", Duration::from_secs(1))?;
     let down = ports.outbox(&down_stream, 4096)?;
     let up: Inbox = ports.inbox(&up_stream)?;
+    // The env worker's episode journal lives as long as the launch (the folder names this
+    // launcher, so one left by a launcher that was killed can be told and removed).
+    for (dir, pid) in scratch_dirs(&graph.name) {
+        if !std::path::Path::new(&format!("/proc/{pid}")).exists() {
+            let _ = std::fs::remove_dir_all(dir);
+        }
+    }
+    let scratch = tempfile::Builder::new()
+        .prefix(&format!("{}{}-", scratch_prefix(&graph.name), std::process::id()))
+        .tempdir()
+        .context("a folder for the episode journal")?;
+    let journal = scratch.path().join("episodes.journal");
 
     let image = manifest.config.model.image_size;
     let mut running: Vec<Running> = Vec::new();
-    let spawn = |p: &ProcessSpec| -> anyhow::Result<Child> {
-        command(graph, p, opts, image).spawn().with_context(|| format!("starting process '{}'", p.name))
+    let spawn = |p: &ProcessSpec, restarts: u32| -> anyhow::Result<Child> {
+        command(graph, p, opts, image, Incarnation { journal: &journal, restarts }).spawn().with_context(|| format!("starting process '{}'", p.name))
     };
+    let mut heard = Heard::default();
+    let shape = (graph.combos.len(), graph.episodes);
+    let mut memory: Vec<MemorySample> = Vec::new();
     let result = (|| -> anyhow::Result<LaunchReport> {
         for p in &graph.processes {
-            running.push(Running { spec: p.clone(), child: spawn(p)?, restarts: 0 });
+            running.push(Running { spec: p.clone(), child: spawn(p, 0)?, restarts: 0, finished: false });
         }
         // Every process says it is ready.
-        let expected: BTreeSet<String> = graph.processes.iter().map(|p| role_name(p)).collect();
-        let mut ready = BTreeSet::new();
+        let expected: BTreeSet<String> = graph.processes.iter().map(role_name).collect();
         let started = Instant::now();
-        while ready != expected {
-            while let Some(s) = up.receive()? {
-                if let Ok(v) = view(&s, ports.graph, Kind::Ready, None) {
-                    ready.insert(String::from_utf8_lossy(v.data_u8()).into_owned());
-                }
+        loop {
+            heard.read(&up, ports.graph, shape, progress)?;
+            let ready: BTreeSet<String> = heard.new_ready.iter().cloned().collect();
+            if ready == expected {
+                break;
             }
             for r in &mut running {
                 if let Some(status) = r.child.try_wait()? {
@@ -218,52 +434,59 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
             }
             let _ = up.listener.timed_wait(|_| {}, Duration::from_millis(50));
         }
+        heard.new_ready.clear();
         control(&down, &ports, Kind::Start)?;
         let t0 = Instant::now();
-        let mut counters = Counters::default();
-        let mut episodes: Option<Vec<EpisodeResult>> = None;
         let mut restarts: BTreeMap<String, u32> = BTreeMap::new();
-        while episodes.is_none() {
+        // Steps of the env worker's earlier incarnations.
+        let mut steps_before = 0;
+        let mut last_memory: Option<Instant> = None;
+        while heard.done.is_none() {
             if stop.load(Ordering::Relaxed) {
-                bail!("interrupted after {} of {} episodes", counters.finished, counters.total);
+                bail!("interrupted after {} of {} episodes", heard.counters.finished, heard.counters.total);
             }
-            while let Some(s) = up.receive()? {
-                let h = *s.user_header();
-                match Kind::from_u32(h.kind) {
-                    Some(Kind::Progress) => {
-                        if let Some(c) = view(&s, ports.graph, Kind::Progress, None).ok().and_then(|v| Counters::decode(v.data_u32())) {
-                            counters = c;
-                            progress(&counters);
-                        }
-                    }
-                    Some(Kind::Done) => {
-                        if let Ok(v) = view(&s, ports.graph, Kind::Done, None) {
-                            let d = v.data_u32();
-                            episodes = Some(
-d.chunks_exact(DONE_WIDTH).map(EpisodeResult::decode).collect(),
-                            );
-                        }
-                    }
-                    _ => {}
-                }
+            if opts.time_limit.is_some_and(|t| t0.elapsed() >= t) {
+                break;
             }
-            for r in &mut running {
-                if let Some(status) = r.child.try_wait()? {
-                    eprintln!("[launcher] process '{}' ended: {status}", r.spec.name);
-                    if r.spec.restart == Restart::OnFailure && !status.success() {
-                        r.child = spawn(&r.spec)?;
-                        r.restarts += 1;
-                        *restarts.entry(r.spec.name.clone()).or_default() += 1;
-                        eprintln!("[launcher] restarted '{}' ({} restarts)", r.spec.name, r.restarts);
-                    } else if r.spec.role == Role::Env || !status.success() {
-                        bail!("process '{}' ended ({status}) and its policy is not to restart it", r.spec.name);
-                    }
+            heard.read(&up, ports.graph, shape, progress)?;
+            // A restarted env worker waits for the go, as the first did.
+            if heard.new_ready.drain(..).any(|n| n == "env") {
+                control(&down, &ports, Kind::Start)?;
+            }
+            if last_memory.is_none_or(|t| t.elapsed() >= opts.memory_every) {
+                last_memory = Some(Instant::now());
+                let mut rss: BTreeMap<String, u64> =
+                    running.iter().filter(|r| !r.finished).filter_map(|r| Some((r.spec.name.clone(), rss_kib(r.child.id())?))).collect();
+                rss.extend(rss_kib(std::process::id()).map(|k| ("launcher".to_string(), k)));
+                memory.push(MemorySample { seconds: t0.elapsed().as_secs_f64(), rss_kib: rss });
+            }
+            for r in running.iter_mut().filter(|r| !r.finished) {
+                let Some(status) = r.child.try_wait()? else { continue };
+                eprintln!("[launcher] process '{}' ended: {status}", r.spec.name);
+                if status.success() && r.spec.role != Role::Env {
+                    r.finished = true;
+                    continue;
                 }
+                let cleaned = clean_dead_nodes();
+                if r.spec.restart == Restart::Never || status.success() {
+                    bail!("process '{}' ended ({status}) and its policy is not to restart it", r.spec.name);
+                }
+                if r.restarts >= MAX_RESTARTS {
+                    bail!("process '{}' ended ({status}) after {MAX_RESTARTS} restarts; not restarting it again", r.spec.name);
+                }
+                if r.spec.role == Role::Env {
+                    steps_before += heard.counters.steps;
+                }
+                r.restarts += 1;
+                r.child = spawn(&r.spec, r.restarts)?;
+                *restarts.entry(r.spec.name.clone()).or_default() += 1;
+                eprintln!("[launcher] removed {cleaned} dead nodes' iceoryx2 resources; restarted '{}' ({} restarts)", r.spec.name, r.restarts);
             }
             let _ = up.listener.timed_wait(|_| {}, Duration::from_millis(100));
         }
-        let episodes = episodes.expect("the loop ends with them");
         let seconds = t0.elapsed().as_secs_f64();
+        let complete = heard.done.is_some();
+        let episodes = heard.done.take().unwrap_or_default();
         let mut per: Vec<(usize, usize, usize)> = vec![(0, 0, 0); graph.combos.len()];
         for e in &episodes {
             let p = &mut per[e.combo as usize];
@@ -285,13 +508,25 @@ d.chunks_exact(DONE_WIDTH).map(EpisodeResult::decode).collect(),
                 mean_steps: (wins > 0).then(|| steps as f64 / wins as f64),
             })
             .collect();
-        Ok(LaunchReport { report: EvalReport::new(combos), episodes, seconds, steps: counters.steps, restarts })
+        Ok(LaunchReport {
+            report: EvalReport::new(combos),
+            episodes,
+            complete,
+            seconds,
+            steps: steps_before + heard.counters.steps,
+            counters: heard.counters,
+            restarts,
+            messages: BTreeMap::new(),
+            memory: std::mem::take(&mut memory),
+        })
     })();
-    // Whatever happened: stop, wait, and if need be end every child.
+    // Whatever happened: stop, wait, and if need be end every child; their last accounting
+    // comes in as they stop.
     let _ = control(&down, &ports, Kind::Stop);
     let deadline = Instant::now() + Duration::from_secs(10);
     for r in &mut running {
         loop {
+            let _ = heard.read(&up, ports.graph, shape, &mut |_| {});
             match r.child.try_wait() {
                 Ok(Some(_)) => break,
                 Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
@@ -303,10 +538,13 @@ d.chunks_exact(DONE_WIDTH).map(EpisodeResult::decode).collect(),
             }
         }
     }
+    let _ = heard.read(&up, ports.graph, shape, &mut |_| {});
+    let mut messages = heard.messages();
+    messages.insert("launcher".into(), crate::transport::message_counts());
     drop(up);
     drop(down);
     clean_dead_nodes();
-    result
+    result.map(|r| LaunchReport { messages, ..r })
 }
 
 /// The name a process announces itself with.

@@ -72,7 +72,7 @@ impl Remote {
         let deadline = Instant::now() + Duration::from_secs(2);
         loop {
             if let Some(s) = latest_served(&self.served, self.ports.graph)? {
-                return Ok(s);
+                return Ok(s.by_space);
             }
             if Instant::now() > deadline {
                 anyhow::bail!("the controller of graph '{}' publishes no served table (is it running?)", self.ports.graph_name);

@@ -44,7 +44,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Bumped whenever a message's layout changes meaning; receivers refuse other versions.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 /// Section alignment within a payload.
 pub const ALIGN: usize = 8;
 
@@ -68,6 +68,9 @@ pub enum Kind {
     Done = 14,
     /// Which module serves each observation space (served stream; see the table above).
     Served = 15,
+    /// A process's message accounting, about once a second and when it stops (control; data:
+    /// u32 `[received lo, hi, lost lo, hi]`, see `transport::MessageCounts`).
+    Stats = 16,
     /// A receiver refused a message (error streams; data: the reason).
     Error = 20,
     /// A perception module asks to be plugged in, or a tool to unplug or describe (JSON).
@@ -98,6 +101,7 @@ impl Kind {
             13 => Kind::Progress,
             14 => Kind::Done,
             15 => Kind::Served,
+            16 => Kind::Stats,
             20 => Kind::Error,
             30 => Kind::Register,
             31 => Kind::RegisterReply,
@@ -239,10 +243,15 @@ pub struct Progress {
     pub steps_by_space: [u32; 6],
     pub finished_by_space: [u32; 6],
     pub succeeded_by_space: [u32; 6],
+    /// Messages missing from the env worker's inputs (gaps in their senders' numbering).
+    pub lost: u32,
+    /// Step latency (an observation sent to its action back), in µs: p50, p90, p99 and the
+    /// maximum over every step so far, then p50 and p99 over the steps since the last message.
+    pub latency_us: [u32; 6],
 }
 
 impl Progress {
-    pub const WIDTH: usize = 28;
+    pub const WIDTH: usize = 35;
 
     pub fn encode(&self) -> [u32; Progress::WIDTH] {
         let mut out = [0u32; Progress::WIDTH];
@@ -260,7 +269,9 @@ impl Progress {
         ]);
         out[10..16].copy_from_slice(&self.steps_by_space);
         out[16..22].copy_from_slice(&self.finished_by_space);
-        out[22..].copy_from_slice(&self.succeeded_by_space);
+        out[22..28].copy_from_slice(&self.succeeded_by_space);
+        out[28] = self.lost;
+        out[29..].copy_from_slice(&self.latency_us);
         out
     }
 
@@ -278,6 +289,8 @@ impl Progress {
             steps_by_space: std::array::from_fn(|k| d[10 + k]),
             finished_by_space: std::array::from_fn(|k| d[16 + k]),
             succeeded_by_space: std::array::from_fn(|k| d[22 + k]),
+            lost: d[28],
+            latency_us: std::array::from_fn(|k| d[29 + k]),
         })
     }
 }

@@ -75,9 +75,11 @@ fn name(s: &str) -> anyhow::Result<ServiceName> {
 }
 
 impl Ports {
+    /// A node named `<graph>/<node_name>`, so a graph's nodes can be told from others'.
     pub fn new(graph_name: &str, node_name: &str) -> anyhow::Result<Ports> {
         quiet_iceoryx2();
-        let node_name = NodeName::new(node_name).map_err(|e| anyhow::anyhow!("node name '{node_name}': {e:?}"))?;
+        let full = format!("{graph_name}/{node_name}");
+        let node_name = NodeName::new(&full).map_err(|e| anyhow::anyhow!("node name '{full}': {e:?}"))?;
         let node = NodeBuilder::new()
             .name(&node_name)
             // The process handles Ctrl-C itself (and the launcher stops it cleanly).
@@ -264,7 +266,9 @@ impl Ports {
     pub fn inbox(&self, stream: &Stream) -> anyhow::Result<Inbox> {
         let subscriber = stream.pubsub.subscriber_builder().create().map_err(|e| anyhow::anyhow!("a subscriber on {}: {e:?}", stream.name))?;
         let listener = stream.event.listener_builder().create().map_err(|e| anyhow::anyhow!("a listener on {}: {e:?}", stream.name))?;
-        Ok(Inbox { subscriber, listener, name: stream.name.clone() })
+        // A stream of state drops old messages by design; only the others are accounted.
+        let accounted = !stream.pubsub.static_config().has_safe_overflow();
+        Ok(Inbox { subscriber, listener, name: stream.name.clone(), accounted, last_seq: Default::default() })
     }
 }
 
@@ -321,12 +325,53 @@ pub struct Inbox {
     pub subscriber: Subscriber<Ipc, [u8], Header>,
     pub listener: Listener<Ipc>,
     pub name: String,
+    /// Whether this stream's messages count in [`message_counts`] (not a stream of state).
+    accounted: bool,
+    /// The last `seq` seen from each sender, to find gaps.
+    last_seq: std::cell::RefCell<std::collections::HashMap<u64, u64>>,
+}
+
+/// Messages this process received on its accounted streams, and those it never got: a gap in
+/// a sender's `seq` numbers (every [`Outbox`] numbers its messages 1, 2, 3, ...).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MessageCounts {
+    pub received: u64,
+    pub lost: u64,
+}
+
+static RECEIVED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+static LOST: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// This process's [`MessageCounts`] so far.
+pub fn message_counts() -> MessageCounts {
+    use std::sync::atomic::Ordering::Relaxed;
+    MessageCounts { received: RECEIVED.load(Relaxed), lost: LOST.load(Relaxed) }
 }
 
 impl Inbox {
     /// The next message, if any.
     pub fn receive(&self) -> anyhow::Result<Option<Received>> {
-        self.subscriber.receive().with_context(|| format!("receiving on {}", self.name))
+        let s = self.subscriber.receive().with_context(|| format!("receiving on {}", self.name))?;
+        if let Some(s) = &s
+            && self.accounted
+        {
+            self.account(s.user_header());
+        }
+        Ok(s)
+    }
+
+    /// Counts a message and any gap before it in its sender's numbering. A sender's first
+    /// message sets its start: what it sent before this inbox existed was never meant for it.
+    fn account(&self, h: &Header) {
+        use std::sync::atomic::Ordering::Relaxed;
+        RECEIVED.fetch_add(1, Relaxed);
+        let mut last = self.last_seq.borrow_mut();
+        let prev = last.insert(h.sender, h.seq);
+        if let Some(prev) = prev
+            && h.seq > prev + 1
+        {
+            LOST.fetch_add(h.seq - prev - 1, Relaxed);
+        }
     }
 
     /// Empties the listener's pending wake-ups (after a wait returned).

@@ -111,12 +111,17 @@ pub fn graph_process(graph: &str, words: &[&str]) -> Option<u32> {
         .map(|(pid, _)| pid)
 }
 
-/// Asserts that nothing of `graph` is left: no process, no iceoryx2 service.
+/// Asserts that nothing of `graph` is left: no process, no iceoryx2 service or node (alive
+/// or dead), no scratch folder of its launcher.
 pub fn assert_graph_gone(graph: &str) {
     let procs = graph_processes(graph);
     assert!(procs.is_empty(), "processes of graph {graph} left running: {procs:?}");
     let services = coin_runtime::launcher::services_of(graph);
     assert!(services.is_empty(), "iceoryx2 services of graph {graph} left: {services:?}");
+    let nodes = coin_runtime::launcher::nodes_of(graph);
+    assert!(nodes.is_empty(), "iceoryx2 nodes of graph {graph} left: {nodes:?}");
+    let scratch = coin_runtime::launcher::scratch_dirs(graph);
+    assert!(scratch.is_empty(), "scratch folders of graph {graph} left: {scratch:?}");
 }
 
 /// A graph id unique to this test and run.
@@ -151,9 +156,24 @@ impl Log {
         Log { lines, seen: Vec::new() }
     }
 
+    /// Waits for a line holding `text`, among those seen so far or to come.
     pub fn wait_for(&mut self, text: &str, patience: Duration) {
+        self.wait_from(0, text, patience);
+    }
+
+    /// Where the log is now, for [`Log::wait_since`].
+    pub fn mark(&self) -> usize {
+        self.seen.len()
+    }
+
+    /// Waits for a line holding `text` that came after `mark`.
+    pub fn wait_since(&mut self, mark: usize, text: &str, patience: Duration) {
+        self.wait_from(mark, text, patience);
+    }
+
+    fn wait_from(&mut self, from: usize, text: &str, patience: Duration) {
         let deadline = Instant::now() + patience;
-        while !self.seen.iter().any(|l| l.contains(text)) {
+        while !self.seen[from..].iter().any(|l| l.contains(text)) {
             let left = deadline.saturating_duration_since(Instant::now());
             match self.lines.recv_timeout(left) {
                 Ok(l) => self.seen.push(l),

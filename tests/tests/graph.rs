@@ -1,8 +1,15 @@
 //! The process graph end to end, with the real `coin` binaries: it plays exactly the episodes
 //! the in-process evaluator plays, across every observation and action space at once; it stops
-//! cleanly at the end and on Ctrl-C; a killed module is restarted or ends the launch by its
-//! policy; malformed messages from a rogue process are refused while the graph keeps going.
-//! Every test ends by checking that no process and no iceoryx2 service of its graph is left.
+//! cleanly at the end and on Ctrl-C; a killed module whose policy is never to restart it ends
+//! the launch; malformed messages from a rogue process are refused while the graph keeps
+//! going. Crashes and restarts are in `graph/crash.rs`, sustained load in `graph/soak.rs`.
+//! Every test ends by checking that nothing of its graph is left.
+
+// In this test binary, so the agent every test needs is trained once.
+#[path = "graph/crash.rs"]
+mod crash;
+#[path = "graph/soak.rs"]
+mod soak;
 
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -64,27 +71,6 @@ fn graph_file(dir: &Path, graph: &str, combos: &str, episodes: usize, restart: &
     let path = dir.join("graph.toml");
     std::fs::write(&path, text).unwrap();
     path
-}
-
-#[test]
-fn a_killed_module_restarted_by_policy_changes_no_episode() {
-    let dir = tempfile::tempdir().unwrap();
-    let graph = graph_name("restart");
-    let combos = "grid:cardinals:go_to,grid:rotations:pickup_color,text:cardinals:go_to,list:move_nw:bring_shape";
-    let expected = eval_episodes(combos, 150, &dir.path().join("eval.jsonl"));
-    let file = graph_file(dir.path(), &graph, combos, 150, "on-failure");
-    let (mut child, mut log) = spawn_logged(coin().arg("launch").arg(&file).arg("--episodes-out").arg(dir.path().join("graph.jsonl")));
-    log.wait_for("steps/s", Duration::from_secs(120));
-    let pid = graph_process(&graph, &["perception", "grid"]).expect("the grid perception process");
-    signal(pid, "KILL");
-    log.wait_for("restarted 'perception-grid'", Duration::from_secs(60));
-    let status = child.wait().unwrap();
-    let text = log.rest();
-    assert!(status.success(), "{text}");
-    assert!(text.contains("'perception-grid' ended: signal: 9"), "the death is reported with its status:\n{text}");
-    let got = std::fs::read_to_string(dir.path().join("graph.jsonl")).unwrap();
-    assert_eq!(got, expected, "a restarted module changed the episodes");
-    assert_graph_gone(&graph);
 }
 
 #[test]

@@ -42,6 +42,13 @@ pub struct LaunchArgs {
     /// Seconds an episode waits for a module of its space before it ends as unserved.
     #[arg(long, default_value_t = 120.0)]
     unserved_timeout: f64,
+    /// Stop after this many seconds even if episodes are left (a soak run).
+    #[arg(long = "for", value_name = "SECONDS")]
+    time_limit: Option<f64>,
+    /// Write the run's accounting here as JSON: steps, latency percentiles, messages received
+    /// and lost by each process, restarts, and every process's resident memory over time.
+    #[arg(long)]
+    stats: Option<PathBuf>,
 }
 
 pub fn run(a: LaunchArgs) -> anyhow::Result<()> {
@@ -54,8 +61,10 @@ pub fn run(a: LaunchArgs) -> anyhow::Result<()> {
     };
     crate::cli::train::device(&a.device)?;
     graph.check_modules().map_err(UsageError)?;
-    let unserved_timeout = Duration::try_from_secs_f64(a.unserved_timeout).map_err(|e| UsageError(format!("--unserved-timeout {}: {e}", a.unserved_timeout)))?;
-    let opts = LaunchOptions { binary: std::env::current_exe()?, device: a.device.clone(), ready_timeout: Duration::from_secs(120), unserved_timeout };
+    let seconds = |flag: &str, v: f64| Duration::try_from_secs_f64(v).map_err(|e| UsageError(format!("{flag} {v}: {e}")));
+    let unserved_timeout = seconds("--unserved-timeout", a.unserved_timeout)?;
+    let time_limit = a.time_limit.map(|t| seconds("--for", t)).transpose()?;
+    let opts = LaunchOptions { unserved_timeout, time_limit, ..LaunchOptions::new(std::env::current_exe()?, &a.device) };
     let names: Vec<&str> = graph.processes.iter().map(|p| p.name.as_str()).collect();
     eprintln!("graph '{}': {} processes ({})", graph.name, names.len(), names.join(", "));
     let total = (graph.combos.len() * graph.episodes) as u64;
@@ -88,9 +97,27 @@ pub fn run(a: LaunchArgs) -> anyhow::Result<()> {
     let result = launch(&graph, &opts, &mut on_progress, &stop);
     bar.finish_and_clear();
     let r = result.with_context(|| format!("running graph '{}'", graph.name))?;
+    if let Some(path) = &a.stats {
+        write_stats(path, &r)?;
+    }
+    let lost: u64 = r.messages.values().map(|m| m.lost).sum();
+    let received: u64 = r.messages.values().map(|m| m.received).sum();
+    let [p50, _, p99, max, ..] = r.counters.latency_us;
+    eprintln!(
+        "{} steps in {:.1} s ({:.0} steps/s) through the process graph; step latency p50 {:.2} ms, p99 {:.2} ms, max {:.1} ms; {received} messages, {lost} lost",
+        r.steps,
+        r.seconds,
+        r.steps as f64 / r.seconds,
+        p50 as f64 / 1e3,
+        p99 as f64 / 1e3,
+        max as f64 / 1e3
+    );
+    if !r.complete {
+        eprintln!("stopped after {:.0} s with {} of {} episodes played (--for)", r.seconds, r.counters.finished, r.counters.total);
+        return Ok(());
+    }
     print!("{}", table(&r.report));
-
-    eprintln!("{} episodes, {} steps in {:.1} s ({:.0} steps/s) through the process graph", r.episodes.len(), r.steps, r.seconds, r.steps as f64 / r.seconds);
+    eprintln!("{} episodes through the process graph", r.episodes.len());
     if let Some(path) = &a.episodes_out {
         let records: Vec<EpisodeRecord> = r
             .episodes
@@ -110,4 +137,29 @@ pub fn run(a: LaunchArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// The accounting of a launch, as `--stats` writes it.
+fn write_stats(path: &std::path::Path, r: &coin_runtime::launcher::LaunchReport) -> anyhow::Result<()> {
+    let c = &r.counters;
+    let messages: serde_json::Map<String, serde_json::Value> =
+        r.messages.iter().map(|(k, m)| (k.clone(), serde_json::json!({"received": m.received, "lost": m.lost}))).collect();
+    let stats = serde_json::json!({
+        "complete": r.complete,
+        "seconds": r.seconds,
+        "steps": r.steps,
+        "steps_per_s": r.steps as f64 / r.seconds.max(1e-9),
+        "episodes_finished": c.finished,
+        "episodes_total": c.total,
+        "interrupted": c.interrupted,
+        "resent": c.resent,
+        "duplicates": c.duplicates,
+        "rejected": c.rejected,
+        "latency_us": {"p50": c.latency_us[0], "p90": c.latency_us[1], "p99": c.latency_us[2], "max": c.latency_us[3]},
+        "restarts": r.restarts,
+        "messages": messages,
+        "memory_growth": coin_runtime::launcher::memory_growth(&r.memory),
+        "memory": r.memory,
+    });
+    Ok(coin_modules::checkpoint::write_atomically(path, serde_json::to_string_pretty(&stats)?.as_bytes())?)
 }

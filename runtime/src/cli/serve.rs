@@ -29,6 +29,12 @@ pub enum ServeCommand {
         /// Seconds an episode waits for a module of its observation space before it ends as unserved.
         #[arg(long, default_value_t = 120.0)]
         unserved_timeout: f64,
+        /// Journal episodes here; what it holds already is not played again (a restart).
+        #[arg(long)]
+        journal: Option<PathBuf>,
+        /// The first environment id (a restarted worker's are above its predecessors').
+        #[arg(long, default_value_t = 0)]
+        first_env_id: u32,
     },
     /// One observation space's perception module.
     Perception {
@@ -69,7 +75,7 @@ pub enum ServeCommand {
 
 pub fn run(c: ServeCommand) -> anyhow::Result<()> {
     match c {
-        ServeCommand::Env { graph, combos, episodes, envs, image_size, unserved_timeout } => env_worker::run(env_worker::EnvConfig {
+        ServeCommand::Env { graph, combos, episodes, envs, image_size, unserved_timeout, journal, first_env_id } => env_worker::run(env_worker::EnvConfig {
             graph,
             combos: combos.0,
             episodes,
@@ -77,6 +83,8 @@ pub fn run(c: ServeCommand) -> anyhow::Result<()> {
             image_size,
             resend_after: Duration::from_secs(5),
             unserved_timeout: Duration::try_from_secs_f64(unserved_timeout).map_err(|e| super::UsageError(format!("--unserved-timeout {unserved_timeout}: {e}")))?,
+            journal,
+            first_env_id,
         }),
         ServeCommand::Perception { graph, run, space, device: d } => {
             perception::run(perception::PerceptionConfig { graph, run, space, device: device(&d)? })

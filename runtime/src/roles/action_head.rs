@@ -86,7 +86,7 @@ pub fn run(cfg: HeadConfig) -> anyhow::Result<()> {
             eprintln!("[{role}] could not answer a gradient request (its client gone?): {e:#}");
         }
         read_errors(&action_errors, &ports, &role)?;
-        if control.stop_requested(ports.graph)? {
+        if control.stop_requested(&ports)? {
             return Ok(());
         }
         if !inbox.subscriber.has_samples().unwrap_or(false) && !grad.has_requests() {

@@ -227,7 +227,7 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
         for (_, errors) in outputs.values() {
             read_errors(errors, &ports, role)?;
         }
-        if control.stop_requested(ports.graph)? {
+        if control.stop_requested(&ports)? {
             return Ok(());
         }
         let busy = inputs.iter().any(|(_, i, _)| i.subscriber.has_samples().unwrap_or(false)) || grad.has_requests() || register.has_requests();

@@ -8,7 +8,7 @@
 //! a module replaces another, the space's pending observations are sent again. Delivery is at
 //! least once, so an action for a step already taken is a duplicate and ignored.
 
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
 
 use coin_env::observation::{
@@ -18,6 +18,7 @@ use coin_env::render::View as Camera;
 use coin_env::{ActionSpace, Combination, Env, ObservationSpace, Split, Status};
 use iceoryx2::prelude::*;
 
+use super::journal::{Journal, Resumed};
 use super::{Control, read_errors, reject, wait};
 use crate::schema::{DType, Header, Invalid, Kind, Progress, Row};
 use crate::transport::{Inbox, Ipc, Outbox, Ports, view};
@@ -36,6 +37,11 @@ pub struct EnvConfig {
     pub resend_after: Duration,
     /// Episodes of a space no module serves end as unserved after waiting this long.
     pub unserved_timeout: Duration,
+    /// Where episodes are journaled; a restarted worker plays only what the journal lacks.
+    pub journal: Option<std::path::PathBuf>,
+    /// The first environment id: a restarted worker starts above its predecessors' ids, so a
+    /// late action for one of theirs is never taken for one of its own.
+    pub first_env_id: u32,
 }
 
 /// How one episode ended.
@@ -252,25 +258,44 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
         }
         wait(&waitset, &inboxes, Duration::from_millis(100))?;
     }
+    let (mut journal, resumed) = match &cfg.journal {
+        Some(p) => {
+            let (j, r) = Journal::open(p)?;
+            (Some(j), r)
+        }
+        None => (None, Resumed::default()),
+    };
+    let done: HashSet<(u32, u32)> = resumed.finished.iter().map(|e| (e.combo, e.episode)).collect();
     // Episode-major, so every combination is under way from the start.
     let combos = cfg.combos.len() as u32;
-    let mut queue: VecDeque<(u32, u32)> = (0..cfg.episodes as u32).flat_map(|i| (0..combos).map(move |c| (c, i))).collect();
-    let total = queue.len();
+    let mut queue: VecDeque<(u32, u32)> =
+        (0..cfg.episodes as u32).flat_map(|i| (0..combos).map(move |c| (c, i))).filter(|e| !done.contains(e)).collect();
+    let total = queue.len() + done.len();
     // Episodes in the queue per observation space, so the per-loop checks need not walk it.
     let mut queued = [0u32; 6];
     for &(c, _) in &queue {
         queued[cfg.combos[c as usize].obs.index()] += 1;
     }
-    let mut next_id = 0u32;
-    let mut results: Vec<EpisodeResult> = Vec::with_capacity(total);
-    let mut n = Counts::default();
+    let mut next_id = cfg.first_env_id;
+    let mut results: Vec<EpisodeResult> = resumed.finished;
+    results.reserve(total);
+    let mut n = Counts { interrupted: resumed.interrupted.len() as u32, ..Counts::default() };
+    if !done.is_empty() || !resumed.interrupted.is_empty() {
+        eprintln!(
+            "[{role}] resuming from the journal: {} episodes finished, {} interrupted by the crash are played again",
+            done.len(),
+            resumed.interrupted.len()
+        );
+    }
+    let mut latency = Latency::new();
+    let mut journaled = results.len();
     let mut served = [0u64; 6];
     let mut unserved_since = [Instant::now(); 6];
     let mut last_progress = Instant::now();
     let mut done_sent = false;
     loop {
         let mut to_publish = Vec::new();
-        if let Some(now) = super::latest_served(&served_in, ports.graph)? {
+        if let Some(now) = super::latest_served(&served_in, ports.graph)?.map(|s| s.by_space) {
             for (k, &space) in ObservationSpace::ALL.iter().enumerate() {
                 let (was, is) = (served[k], now[k]);
                 if was == is {
@@ -344,6 +369,7 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
             }
             n.steps += 1;
             n.steps_by_space[l.env.combo().obs.index()] += 1;
+            latency.record(l.sent.elapsed());
             let status = l.env.step(a).map_err(|e| anyhow::anyhow!("environment {id}: {e}"))?;
             l.actions.push(a);
             if status == Status::Running {
@@ -391,6 +417,9 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
             queue.remove(k);
             queued[cfg.combos[c as usize].obs.index()] -= 1;
             let env = Env::new(cfg.combos[c as usize], Split::Eval.seed(i as u64));
+            if let Some(j) = &mut journal {
+                j.started(c, i)?;
+            }
             w.live.insert(next_id, Live { env, actions: Vec::new(), combo: c, episode: i, sent: now });
             to_publish.push(next_id);
             next_id += 1;
@@ -412,8 +441,17 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
         for e in &obs_errors {
             n.rejected += read_errors(e, &ports, role)? as u32;
         }
+        if let Some(j) = &mut journal {
+            for e in &results[journaled..] {
+                j.ended(e)?;
+            }
+            j.flush()?;
+        }
+        journaled = results.len();
         n.waiting = (0..6).filter(|&k| served[k] == 0).map(|k| queued[k]).sum();
         if last_progress.elapsed() > Duration::from_millis(200) || (results.len() == total && !done_sent) {
+            n.lost = crate::transport::message_counts().lost as u32;
+            n.latency_us = latency.take();
             send_progress(&[&control.up, &progress_out], &ports, &cfg.combos, &n, &results, total)?;
             last_progress = Instant::now();
         }
@@ -421,10 +459,38 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
             send_done(&control, &ports, &results)?;
             done_sent = true;
         }
-        if control.stop_requested(ports.graph)? {
+        if control.stop_requested(&ports)? {
             return Ok(());
         }
         wait(&waitset, &inboxes, Duration::from_millis(50))?;
+    }
+}
+
+/// Step latencies: every step's since the start, and those since the last progress message.
+struct Latency {
+    all: hdrhistogram::Histogram<u64>,
+    window: hdrhistogram::Histogram<u64>,
+}
+
+impl Latency {
+    fn new() -> Latency {
+        // Microseconds, 3 significant digits, up to an hour.
+        let h = || hdrhistogram::Histogram::new_with_bounds(1, 3_600_000_000, 3).expect("valid bounds");
+        Latency { all: h(), window: h() }
+    }
+
+    fn record(&mut self, d: Duration) {
+        let us = (d.as_micros() as u64).clamp(1, 3_600_000_000);
+        self.all.record(us).expect("clamped to the bounds");
+        self.window.record(us).expect("clamped to the bounds");
+    }
+
+    /// [`Progress::latency_us`], and a new window.
+    fn take(&mut self) -> [u32; 6] {
+        let q = |h: &hdrhistogram::Histogram<u64>, p: f64| h.value_at_quantile(p).min(u32::MAX as u64) as u32;
+        let out = [q(&self.all, 0.5), q(&self.all, 0.9), q(&self.all, 0.99), self.all.max().min(u32::MAX as u64) as u32, q(&self.window, 0.5), q(&self.window, 0.99)];
+        self.window.reset();
+        out
     }
 }
 

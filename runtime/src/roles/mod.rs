@@ -4,6 +4,7 @@
 pub mod action_head;
 pub mod controller;
 pub mod env_worker;
+pub mod journal;
 pub mod perception;
 
 use std::time::Duration;
@@ -20,6 +21,7 @@ pub struct Control {
     /// Processes → launcher.
     pub up: Outbox,
     pub stopped: std::cell::Cell<bool>,
+    last_stats: std::cell::Cell<std::time::Instant>,
 }
 
 impl Control {
@@ -27,7 +29,21 @@ impl Control {
         let patience = Duration::from_secs(30);
         let down = ports.inbox(&ports.open("control", "down", patience)?)?;
         let up = ports.outbox(&ports.open("control", "up", patience)?, 4096)?;
-        Ok(Control { down, up, stopped: std::cell::Cell::new(false) })
+        Ok(Control { down, up, stopped: std::cell::Cell::new(false), last_stats: std::cell::Cell::new(std::time::Instant::now()) })
+    }
+
+    /// Sends this process's message accounting to the launcher.
+    pub fn send_stats(&self, ports: &Ports) -> anyhow::Result<()> {
+        let c = crate::transport::message_counts();
+        let mut h = Header::new(Kind::Stats, ports.graph, ports.sender, 0);
+        h.rows = 1;
+        h.dtype = DType::U32 as u32;
+        h.rank = 1;
+        h.shape[0] = 4;
+        let words = [c.received as u32, (c.received >> 32) as u32, c.lost as u32, (c.lost >> 32) as u32];
+        self.up.send(h, |w| w.data_u32_mut().copy_from_slice(&words))?;
+        self.last_stats.set(std::time::Instant::now());
+        Ok(())
     }
 
     /// Tells the launcher this process is `name` and ready.
@@ -112,9 +128,13 @@ impl Control {
         self.stopped.get()
     }
 
-    /// Reads the control messages waiting; whether Stop has come.
-    pub fn stop_requested(&self, graph: u64) -> anyhow::Result<bool> {
-        self.poll(graph)?;
+    /// Reads the control messages waiting; whether Stop has come (then the last accounting
+    /// has been sent). Sends the accounting about once a second.
+    pub fn stop_requested(&self, ports: &Ports) -> anyhow::Result<bool> {
+        self.poll(ports.graph)?;
+        if self.is_stopped() || self.last_stats.get().elapsed() > Duration::from_secs(1) {
+            self.send_stats(ports)?;
+        }
         Ok(self.is_stopped())
     }
 }
@@ -141,9 +161,16 @@ pub fn register(client: &Client, ports: &Ports, r: &Registration, patience: Dura
     }
 }
 
-/// The newest served table on `served/all` (the sender serving each observation space, 0 for
-/// none), if one has come since the last call.
-pub fn latest_served(inbox: &Inbox, graph: u64) -> anyhow::Result<Option<[u64; 6]>> {
+/// A served table: the sender serving each observation space (0 for none), and the
+/// controller that published it (a new one after a restart).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Served {
+    pub controller: u64,
+    pub by_space: [u64; 6],
+}
+
+/// The newest served table on `served/all`, if one has come since the last call.
+pub fn latest_served(inbox: &Inbox, graph: u64) -> anyhow::Result<Option<Served>> {
     let mut latest = None;
     while let Some(s) = inbox.receive()? {
         let Ok(v) = view(&s, graph, Kind::Served, None) else { continue };
@@ -151,7 +178,7 @@ pub fn latest_served(inbox: &Inbox, graph: u64) -> anyhow::Result<Option<[u64; 6
             continue;
         }
         let d = v.data_u32();
-        latest = Some(std::array::from_fn(|k| d[2 * k] as u64 | (d[2 * k + 1] as u64) << 32));
+        latest = Some(Served { controller: v.header.sender, by_space: std::array::from_fn(|k| d[2 * k] as u64 | (d[2 * k + 1] as u64) << 32) });
     }
     Ok(latest)
 }

@@ -122,23 +122,34 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
         node: ports.node.id().to_string(),
         checkpoint_sha256: coin_modules::checkpoint::sha256_file(&checkpoint)?,
     };
-    let reply = super::register(&register, &ports, &registration, patience)?;
-    if !reply.accepted {
-        anyhow::bail!("the controller refused the {} module of {}: {}", cfg.space, cfg.run.display(), reply.message);
-    }
-    eprintln!("[{role}] {} ({:#x})", reply.message, ports.sender);
+    let plug = || -> anyhow::Result<()> {
+        let reply = super::register(&register, &ports, &registration, patience)?;
+        if !reply.accepted {
+            anyhow::bail!("the controller refused the {} module of {}: {}", cfg.space, cfg.run.display(), reply.message);
+        }
+        eprintln!("[{role}] {} ({:#x})", reply.message, ports.sender);
+        Ok(())
+    };
+    plug()?;
     control.ready(&ports, &role)?;
-    let accepted = std::time::Instant::now();
-    let mut seen_serving = false;
+    let mut accepted = std::time::Instant::now();
+    // The controller whose table named this module (None until one has).
+    let mut serving: Option<u64> = None;
 
     let mut heard = std::time::Instant::now();
     loop {
-        // Once the controller has named this module for its space, another name means it is out.
         if let Some(now) = super::latest_served(&served, ports.graph)? {
             heard = std::time::Instant::now();
-            let mine = now[cfg.space.index()] == ports.sender;
-            seen_serving |= mine;
-            if !mine && (seen_serving || accepted.elapsed() > Duration::from_secs(5)) {
+            let mine = now.by_space[cfg.space.index()] == ports.sender;
+            if mine {
+                serving = Some(now.controller);
+            } else if serving.is_some_and(|c| c != now.controller) {
+                // A restarted controller knows no module yet: register with it again.
+                eprintln!("[{role}] a new controller ({:#x}) is serving; registering again", now.controller);
+                plug()?;
+                (serving, accepted) = (None, std::time::Instant::now());
+            } else if serving.is_some() || accepted.elapsed() > Duration::from_secs(5) {
+                // The controller that took this module names another for its space, or none.
                 eprintln!("[{role}] the controller no longer takes this module's embeddings (replaced or unplugged); ending");
                 return Ok(());
             }
@@ -218,7 +229,7 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
             })?;
         }
         read_errors(&emb_errors, &ports, &role)?;
-        if control.stop_requested(ports.graph)? {
+        if control.stop_requested(&ports)? {
             return Ok(());
         }
         wait(&waitset, &[&inbox, &control.down], Duration::from_millis(200))?;

@@ -11,6 +11,9 @@ use super::super::UsageError;
 use super::holdout::{Results, RunResult};
 use super::new_observation::NewObservationResults;
 
+/// Which combinations a table column takes.
+type Picks<'a> = dyn Fn(&Combination) -> bool + 'a;
+
 /// Mean and standard deviation (over combinations and seeds, as the paper's error bars) of
 /// `n` completion rates.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -108,7 +111,7 @@ fn figures(r: &Results) -> Vec<Figure> {
             .map(str::to_string)
             .collect();
         let contains = |c: &Combination, space: &str| [c.obs.name(), c.action.name(), c.instruction.name()].contains(&space);
-        let col = |f: &dyn Fn(&dyn Fn(&Combination) -> bool) -> Option<Stat>| categories.iter().map(|k| f(&|c| contains(c, k))).collect::<Vec<_>>();
+        let col = |f: &dyn Fn(&Picks<'_>) -> Option<Stat>| categories.iter().map(|k| f(&|c| contains(c, k))).collect::<Vec<_>>();
         out.push(Figure {
             file: "fig5_by_space.png",
             title: "Completion by space, 25 % held out (Fig. 5)".into(),
