@@ -33,23 +33,11 @@ pub struct SoakArgs {
     json: Option<PathBuf>,
 }
 
-/// Every observation × action space pair, instructions taking turns.
-fn every_space() -> String {
-    use coin_env::{ActionSpace, InstructionSpace, ObservationSpace};
-    let mut combos = Vec::new();
-    for (i, o) in ObservationSpace::ALL.iter().enumerate() {
-        for (j, a) in ActionSpace::ALL.iter().enumerate() {
-            combos.push(format!("{}:{}:{}", o.name(), a.name(), InstructionSpace::ALL[(i + j) % InstructionSpace::ALL.len()].name()));
-        }
-    }
-    combos.join(",")
-}
-
 /// Runs the graph at `envs` for `seconds`; also the latency of every 30-second window.
 fn drive(run: &std::path::Path, coin: &std::path::Path, envs: usize, seconds: f64) -> anyhow::Result<(LaunchReport, Vec<serde_json::Value>)> {
-    let combos = coin_env::parse_spec(&every_space())?;
+    let combos = coin_env::spaces::every_space_pair();
     let name = format!("bench-soak-{}-{envs}", std::process::id());
-    let graph = coin_runtime::graph::Graph::new(&name, run, combos, 1_000_000, envs, None).map_err(|e| anyhow::anyhow!(e))?;
+    let graph = coin_runtime::graph::Graph::new(&name, run, combos, 100_000, envs, None).map_err(|e| anyhow::anyhow!(e))?;
     let opts = LaunchOptions { time_limit: Some(Duration::from_secs_f64(seconds)), memory_every: Duration::from_secs(5), ..LaunchOptions::new(coin.to_path_buf(), "cpu") };
     let mut windows = Vec::new();
     let t0 = std::time::Instant::now();
@@ -95,7 +83,7 @@ pub fn run(a: SoakArgs) -> anyhow::Result<()> {
         bail!("{} is missing: build it first with `cargo build --release`", coin.display());
     }
     let dir = tempfile::tempdir()?;
-    let run = crate::graph::bench_run(&coin, dir.path(), &every_space())?;
+    let run = crate::graph::bench_run(&coin, dir.path(), &coin_env::spaces::format_spec(&coin_env::spaces::every_space_pair()))?;
     let mut sweep = Vec::new();
     let envs = match a.at {
         Some(n) => n,

@@ -281,6 +281,19 @@ pub fn format_spec(combos: &[Combination]) -> String {
         .join(",")
 }
 
+/// One combination per observation × action space pair (30), instructions taking turns: every
+/// module of the world at once, in few combinations (the tests' and benchmarks' graph).
+pub fn every_space_pair() -> Vec<Combination> {
+    let mut combos = Vec::new();
+    for (i, &obs) in ObservationSpace::ALL.iter().enumerate() {
+        for (j, &action) in ActionSpace::ALL.iter().enumerate() {
+            let instruction = InstructionSpace::ALL[(i + j) % InstructionSpace::ALL.len()];
+            combos.push(Combination { obs, action, instruction });
+        }
+    }
+    combos
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -47,6 +47,9 @@ use iceoryx2::prelude::ZeroCopySend;
 pub const SCHEMA_VERSION: u32 = 2;
 /// Section alignment within a payload.
 pub const ALIGN: usize = 8;
+/// The most bytes a message's payload may hold (the largest the graph sends, a GPT-2 sized
+/// token table, is about 150 MiB); a receiver refuses a header that asks for more.
+pub const MAX_PAYLOAD: usize = 256 << 20;
 
 /// What a message is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -425,6 +428,9 @@ impl<'a> View<'a> {
             return Err(Invalid::Shape(format!("rank {} is more than 4", header.rank)));
         }
         let layout = Layout::of(header)?;
+        if layout.len > MAX_PAYLOAD {
+            return Err(Invalid::Shape(format!("{} rows asking for a payload of {} bytes; a message holds at most {MAX_PAYLOAD}", header.rows, layout.len)));
+        }
         if payload.len() < layout.len {
             return Err(Invalid::Length { found: payload.len(), expected: layout.len });
         }

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use coin_runtime::graph::Graph;
-use coin_runtime::schema::{DType, Header, Kind, Progress, Registration, RegistrationReply, Row, SCHEMA_VERSION, View, Writer};
+use coin_runtime::schema::{DType, Header, Kind, MAX_PAYLOAD, Progress, Registration, RegistrationReply, Row, SCHEMA_VERSION, View, Writer};
 use proptest::prelude::*;
 use proptest::test_runner::RngSeed;
 
@@ -180,7 +180,7 @@ fn consistent(h: &Header, payload: &[u8], kind: Kind, space: Option<u32>) -> boo
         && h.kind == kind as u32
         && space.is_none_or(|s| s == h.space)
         && h.rank <= 4
-        && needed(h).is_some_and(|n| n <= payload.len() as u128);
+        && needed(h).is_some_and(|n| n <= payload.len() as u128 && n <= MAX_PAYLOAD as u128);
     fits && (0..h.rows as usize).all(|r| {
         let at = r * 16 + 12;
         u16::from_le_bytes([payload[at], payload[at + 1]]) as u32 <= h.prompt_width
@@ -244,6 +244,10 @@ fn sizes_that_overflow_are_refused_by_name() {
     m.header.rank = 4;
     let e = View::new(&m.header, m.payload(), GRAPH, m.kind, m.space).err().expect("refused");
     assert!(e.to_string().contains(&u32::MAX.to_string()), "{e}");
+    // Sizes that fit a usize but not a message.
+    m.header.shape = [1 << 14, 1 << 14, 1, 1];
+    let e = View::new(&m.header, m.payload(), GRAPH, m.kind, m.space).err().expect("refused");
+    assert!(e.to_string().contains("at most 268435456"), "{e}");
     let mut m = valid(0);
     m.header.dtype = 9;
     let e = View::new(&m.header, m.payload(), GRAPH, m.kind, m.space).err().expect("refused");

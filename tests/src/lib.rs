@@ -40,17 +40,9 @@ pub fn signal(pid: u32, signal: &str) {
 /// The GoTo combinations [`tiny_run`] learned well.
 pub const TRAINED: &str = "grid:cardinals:go_to,text:cardinals:go_to,list:cardinals:go_to";
 
-/// One combination per observation × action space pair (30), instructions taking turns.
+/// [`coin_env::spaces::every_space_pair`] as a spec.
 pub fn every_space() -> String {
-    use coin_env::{ActionSpace, InstructionSpace, ObservationSpace};
-    let mut combos = Vec::new();
-    for (i, o) in ObservationSpace::ALL.iter().enumerate() {
-        for (j, a) in ActionSpace::ALL.iter().enumerate() {
-            let instr = InstructionSpace::ALL[(i + j) % InstructionSpace::ALL.len()];
-            combos.push(format!("{}:{}:{}", o.name(), a.name(), instr.name()));
-        }
-    }
-    combos.join(",")
+    coin_env::spaces::format_spec(&coin_env::spaces::every_space_pair())
 }
 
 /// A `tiny` agent made once per test binary, the way a user extends one: trained on the
@@ -203,6 +195,20 @@ impl std::ops::Deref for KillOnDrop {
 impl std::ops::DerefMut for KillOnDrop {
     fn deref_mut(&mut self) -> &mut Child {
         &mut self.0
+    }
+}
+
+impl KillOnDrop {
+    /// Waits for the process to end; fails the test if it runs past `patience` (a hang).
+    pub fn wait_within(&mut self, patience: Duration) -> std::process::ExitStatus {
+        let deadline = Instant::now() + patience;
+        loop {
+            if let Some(status) = self.0.try_wait().expect("waiting on the child") {
+                return status;
+            }
+            assert!(Instant::now() < deadline, "process {} still running after {patience:?}: it hangs", self.0.id());
+            std::thread::sleep(Duration::from_millis(50));
+        }
     }
 }
 

@@ -62,7 +62,7 @@ fn every_role_killed_mid_run_is_restarted_and_the_episodes_are_the_evaluators() 
         // It plays a while before the next kill.
         std::thread::sleep(Duration::from_secs(2));
     }
-    let status = child.wait().unwrap();
+    let status = child.wait_within(Duration::from_secs(180));
     let text = log.rest();
     assert!(status.success(), "{text}");
     for (name, ..) in kills {
@@ -106,7 +106,7 @@ fn a_launch_over_a_crashed_graphs_leftovers_works_beside_a_graph_of_another_id()
     // The same id again, and another graph at the same time on the same agent.
     let (mut again, log_again) = spawn(&mut launch(&graph, combos, 40, 32, dir.path()));
     let (mut beside, log_beside) = spawn(&mut launch(&other, combos, 40, 32, dir.path()));
-    let (a, b) = (again.wait().unwrap(), beside.wait().unwrap());
+    let (a, b) = (again.wait_within(Duration::from_secs(180)), beside.wait_within(Duration::from_secs(180)));
     let (log_again, log_beside) = (log_again.rest(), log_beside.rest());
     assert!(a.success(), "{log_again}");
     assert!(b.success(), "{log_beside}");
