@@ -417,7 +417,7 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
         loop {
             heard.read(&up, ports.graph, shape, progress)?;
             let ready: BTreeSet<String> = heard.new_ready.iter().cloned().collect();
-            if ready == expected {
+            if expected.is_subset(&ready) {
                 break;
             }
             for r in &mut running {

@@ -27,10 +27,18 @@ use coin_modules::train::RunManifest;
 #[error("{0}")]
 pub struct UsageError(pub String);
 
+/// A command this one ran was interrupted by Ctrl-C (exit code 130).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct Interrupted(pub String);
+
 pub fn report(e: &anyhow::Error) -> ExitCode {
     eprintln!("error: {}", chain(e));
     if e.downcast_ref::<UsageError>().is_some() {
         return ExitCode::from(2);
+    }
+    if e.downcast_ref::<Interrupted>().is_some() {
+        return ExitCode::from(130);
     }
     if let Some(coin_modules::ModelError::Interrupted) = e.downcast_ref::<coin_modules::ModelError>() {
         return ExitCode::from(130);
@@ -96,6 +104,10 @@ pub fn stop_on_ctrl_c() -> Arc<AtomicBool> {
 pub fn coin(args: &[&str]) -> anyhow::Result<()> {
     println!("$ coin {}", args.join(" "));
     let status = Command::new(std::env::current_exe()?).args(args).status().context("running coin")?;
+    if status.code() == Some(130) {
+        // Ctrl-C reached it too: this command is interrupted, not failed.
+        return Err(Interrupted(format!("`coin {}` was interrupted; what it finished is saved, and running this command again goes on from it", args[0])).into());
+    }
     if !status.success() {
         bail!("`coin {}` failed ({status})", args.join(" "));
     }

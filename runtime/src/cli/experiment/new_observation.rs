@@ -21,6 +21,8 @@ use super::super::{UsageError, coin, coin_in_background, plug_into, trained};
 /// What a preset's experiment trains and plays.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Scale {
+    /// The observation spaces of the world at this scale (each in turn the new one).
+    pub observations: Vec<ObservationSpace>,
     pub instructions: Vec<InstructionSpace>,
     pub actions: Vec<ActionSpace>,
     /// Expert episodes per combination.
@@ -33,20 +35,24 @@ pub struct Scale {
 }
 
 impl Scale {
-    /// The `tiny` scale runs in tests. `cpu` is a documented sub-grid that the `cpu` agent
+    /// The `tiny` scale runs in tests: Text, List and Grid, whose modules a `tiny` agent learns
+    /// in seconds (with the image spaces in the base agent its GoTo stayed near 20 % on some
+    /// CPUs, too weak to plug anything into). `cpu` is a documented sub-grid that the `cpu` agent
     /// learns within its budget (about an hour for all six spaces on 2 cores): GoTo with three
     /// action spaces, 18 combinations, 3 per observation space. `paper` is the paper's grid.
     pub fn of(preset: Preset) -> Scale {
         match preset {
             Preset::Tiny => Scale {
+                observations: vec![ObservationSpace::Text, ObservationSpace::List, ObservationSpace::Grid],
                 instructions: vec![InstructionSpace::GoTo],
                 actions: vec![ActionSpace::Cardinals, ActionSpace::MoveNw],
-                episodes: 150,
+                episodes: 200,
                 epochs: 12,
                 finetune_epochs: 3,
                 eval_episodes: 20,
             },
             Preset::Cpu => Scale {
+                observations: ObservationSpace::ALL.to_vec(),
                 instructions: vec![InstructionSpace::GoTo],
                 actions: vec![ActionSpace::Cardinals, ActionSpace::MoveNw, ActionSpace::Rotations],
                 episodes: 200,
@@ -55,6 +61,7 @@ impl Scale {
                 eval_episodes: 50,
             },
             Preset::Paper => Scale {
+                observations: ObservationSpace::ALL.to_vec(),
                 instructions: InstructionSpace::ALL.to_vec(),
                 actions: ActionSpace::ALL.to_vec(),
                 episodes: 1 << 10,
@@ -67,7 +74,7 @@ impl Scale {
 
     fn combos(&self, keep: impl Fn(ObservationSpace) -> bool) -> Vec<Combination> {
         let mut out = Vec::new();
-        for &obs in ObservationSpace::ALL.iter().filter(|&&o| keep(o)) {
+        for &obs in self.observations.iter().filter(|&&o| keep(o)) {
             for &action in &self.actions {
                 for &instruction in &self.instructions {
                     out.push(Combination { obs, action, instruction });
@@ -144,7 +151,11 @@ fn eval(run: &Path, combos: &str, episodes: usize, json: &Path) -> anyhow::Resul
 pub fn run(preset: Preset, out: &Path, spaces: &[ObservationSpace]) -> anyhow::Result<()> {
     let scale = Scale::of(preset);
     let preset = preset.to_string();
-    let spaces: Vec<ObservationSpace> = if spaces.is_empty() { ObservationSpace::ALL.to_vec() } else { spaces.to_vec() };
+    let spaces: Vec<ObservationSpace> = if spaces.is_empty() { scale.observations.clone() } else { spaces.to_vec() };
+    if let Some(s) = spaces.iter().find(|s| !scale.observations.contains(s)) {
+        let names: Vec<&str> = scale.observations.iter().map(|o| o.name()).collect();
+        return Err(UsageError(format!("--spaces {s}: the {preset} scale has the observation spaces {}", names.join(", "))).into());
+    }
     let at = |p: &str| out.join(p);
     let s = |p: &Path| p.display().to_string();
     let spec = |c: &[Combination]| coin_env::spaces::format_spec(c);
