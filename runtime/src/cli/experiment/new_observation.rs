@@ -21,7 +21,9 @@ use super::super::{UsageError, coin, coin_in_background, plug_into, trained};
 /// What a preset's experiment trains and plays.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Scale {
-    /// The observation spaces of the world at this scale (each in turn the new one).
+    /// The observation spaces of the world at this scale (each in turn the new one); all six
+    /// in results written before the field existed.
+    #[serde(default = "all_observations")]
     pub observations: Vec<ObservationSpace>,
     pub instructions: Vec<InstructionSpace>,
     pub actions: Vec<ActionSpace>,
@@ -32,6 +34,10 @@ pub struct Scale {
     pub finetune_epochs: usize,
     /// Evaluation episodes per combination.
     pub eval_episodes: usize,
+}
+
+fn all_observations() -> Vec<ObservationSpace> {
+    ObservationSpace::ALL.to_vec()
 }
 
 impl Scale {
