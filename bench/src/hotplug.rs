@@ -16,7 +16,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, bail};
+use anyhow::bail;
 use candle_core::Device;
 use clap::Args;
 use coin_env::ObservationSpace;
@@ -88,10 +88,7 @@ fn wait_progress(remote: &Remote) -> anyhow::Result<coin_runtime::schema::Progre
 
 pub fn run(a: HotplugArgs) -> anyhow::Result<()> {
     coin_runtime::transport::quiet_iceoryx2();
-    let coin = std::env::current_exe()?.parent().context("target dir")?.join("coin");
-    if !coin.exists() {
-        bail!("{} is missing: build it first with `cargo build --release`", coin.display());
-    }
+    let coin = crate::coin_binary()?;
     let dir = tempfile::tempdir()?;
     let p = |n: &str| dir.path().join(n).display().to_string();
     let all = format!("{SERVED},{PLUGGED}");

@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use clap::Args;
 use coin_runtime::launcher::{LaunchOptions, LaunchReport, launch, memory_growth};
 use serde_json::json;
@@ -78,10 +78,7 @@ fn summary(envs: usize, r: &LaunchReport) -> serde_json::Value {
 
 pub fn run(a: SoakArgs) -> anyhow::Result<()> {
     coin_runtime::transport::quiet_iceoryx2();
-    let coin = std::env::current_exe()?.parent().context("target dir")?.join("coin");
-    if !coin.exists() {
-        bail!("{} is missing: build it first with `cargo build --release`", coin.display());
-    }
+    let coin = crate::coin_binary()?;
     let dir = tempfile::tempdir()?;
     let run = crate::graph::bench_run(&coin, dir.path(), &coin_env::spaces::format_spec(&coin_env::spaces::every_space_pair()))?;
     let mut sweep = Vec::new();
