@@ -379,9 +379,18 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
         eprintln!("[launcher] removed the resources of {stale} dead iceoryx2 nodes");
     }
     let ports = Ports::new(&graph.name, "launcher")?;
-    let _services = create_services(&ports, graph).map_err(|e| {
-        anyhow::anyhow!("{e:#}; is a graph named '{}' already running? Stop it, or choose another --graph", graph.name)
-    })?;
+    // Another launcher may be removing the same leftovers at this moment: give it a little time.
+    let patience = Instant::now() + Duration::from_secs(3);
+    let _services = loop {
+        match create_services(&ports, graph) {
+            Ok(s) => break s,
+            Err(_) if Instant::now() < patience => {
+                clean_dead_nodes();
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            Err(e) => anyhow::bail!("{e:#}; is a graph named '{}' already running? Stop it, or choose another --graph", graph.name),
+        }
+    };
     let down_stream = ports.open("control", "down", Duration::from_secs(1))?;
     let up_stream = ports.open("control", "up", Duration::from_secs(1))?;
     let down = ports.outbox(&down_stream, 4096)?;

@@ -87,8 +87,9 @@ fn every_role_killed_mid_run_is_restarted_and_the_episodes_are_the_evaluators() 
 fn a_launch_over_a_crashed_graphs_leftovers_works_beside_a_graph_of_another_id() {
     let dir = tempfile::tempdir().unwrap();
     let (graph, other) = (graph_name("stale"), graph_name("beside"));
-    let combos = TRAINED;
-    let expected = eval_episodes(combos, 40, &dir.path().join("eval.jsonl"));
+    // With one combination played to the step limit, so the two graphs play at the same time.
+    let combos = &format!("{TRAINED},grid:rotations:pickup_color");
+    let expected = eval_episodes(combos, 200, &dir.path().join("eval.jsonl"));
 
     // The launcher killed: its children die with it, and what the graph had in shared memory
     // stays behind.
@@ -103,14 +104,15 @@ fn a_launch_over_a_crashed_graphs_leftovers_works_beside_a_graph_of_another_id()
     assert!(graph_processes(&graph).is_empty(), "the children die with their launcher");
     assert!(!coin_runtime::launcher::services_of(&graph).is_empty(), "a killed graph leaves its services behind");
 
-    // The same id again, and another graph at the same time on the same agent.
-    let (mut again, log_again) = spawn(&mut launch(&graph, combos, 40, 32, dir.path()));
-    let (mut beside, log_beside) = spawn(&mut launch(&other, combos, 40, 32, dir.path()));
+    // The same id again (it, or any launcher starting meanwhile, removes the dead nodes'
+    // resources first), and once it plays, another graph beside it on the same agent.
+    let (mut again, mut log_again) = spawn(&mut launch(&graph, combos, 200, 32, dir.path()));
+    log_again.wait_for("steps/s", Duration::from_secs(120));
+    let (mut beside, log_beside) = spawn(&mut launch(&other, combos, 200, 32, dir.path()));
     let (a, b) = (again.wait_within(Duration::from_secs(180)), beside.wait_within(Duration::from_secs(180)));
     let (log_again, log_beside) = (log_again.rest(), log_beside.rest());
     assert!(a.success(), "{log_again}");
     assert!(b.success(), "{log_beside}");
-    assert!(log_again.contains("removed the resources of"), "the stale nodes are cleaned:\n{log_again}");
     for g in [&graph, &other] {
         let got = std::fs::read_to_string(dir.path().join(format!("{g}.jsonl"))).unwrap();
         assert_eq!(got, expected, "graph {g} played other episodes");
