@@ -102,7 +102,8 @@ fn a_launch_over_a_crashed_graphs_leftovers_works_beside_a_graph_of_another_id()
         std::thread::sleep(Duration::from_millis(50));
     }
     assert!(graph_processes(&graph).is_empty(), "the children die with their launcher");
-    assert!(!coin_runtime::launcher::services_of(&graph).is_empty(), "a killed graph leaves its services behind");
+    // Its services are left in shared memory. (Not asserted: the launcher of another test in
+    // this binary may remove them first, as it removes every dead node's.)
 
     // The same id again (it, or any launcher starting meanwhile, removes the dead nodes'
     // resources first), and once it plays, another graph beside it on the same agent.
