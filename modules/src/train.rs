@@ -5,7 +5,7 @@
 //! Batches are encoded on a second thread while the model trains on the current one.
 
 use std::collections::BTreeSet;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
@@ -120,6 +120,26 @@ pub struct TrainSpec {
     /// A local Hugging Face GPT-2 folder (`config.json`, `model.safetensors`) for the controller.
     pub controller_weights: Option<PathBuf>,
     pub device: Device,
+}
+
+impl TrainSpec {
+    /// A fresh run of `config` on `combos` of the dataset in `data`, into `out`: every episode,
+    /// every module learning, the world's own tokenizer, on the CPU.
+    pub fn new(data: &Path, combos: &[Combination], config: RunConfig, out: &Path) -> TrainSpec {
+        TrainSpec {
+            data: data.to_path_buf(),
+            combos: combos.to_vec(),
+            episodes: None,
+            config,
+            out: out.to_path_buf(),
+            resume: false,
+            init: None,
+            learning: Learning::default(),
+            tokenizer: None,
+            controller_weights: None,
+            device: Device::Cpu,
+        }
+    }
 }
 
 /// What training reports as it goes.

@@ -284,19 +284,7 @@ fn a_dataset_of_another_format_version_gets_the_documented_error() {
     let mut m: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     m["format_version"] = json!(FORMAT_VERSION + 1);
     std::fs::write(&path, m.to_string()).unwrap();
-    let spec = TrainSpec {
-        data: data.clone(),
-        combos,
-        episodes: None,
-        config: Preset::Tiny.config(0),
-        out: dir.path().join("run"),
-        resume: false,
-        init: None,
-        learning: Learning::default(),
-        tokenizer: None,
-        controller_weights: None,
-        device: Device::Cpu,
-    };
+    let spec = TrainSpec::new(&data, &combos, Preset::Tiny.config(0), &dir.path().join("run"));
     let e = train(&spec, &mut |_| {}, &AtomicBool::new(false)).expect_err("refused");
     assert!(matches!(e, ModelError::Dataset(coin_env::dataset::DatasetError::OtherFormat { .. })), "{e}");
     let want = format!("{} holds a dataset of format version {}; this coin reads and writes version {FORMAT_VERSION}", data.display(), FORMAT_VERSION + 1);

@@ -25,19 +25,7 @@ fn dataset(dir: &Path, spec: &str, episodes: u64) -> Vec<Combination> {
 fn spec(data: &Path, combos: &[Combination], out: &Path, epochs: usize) -> TrainSpec {
     let mut config = Preset::Tiny.config(0);
     config.train.epochs = epochs;
-    TrainSpec {
-        episodes: None,
-        data: data.to_path_buf(),
-        combos: combos.to_vec(),
-        config,
-        out: out.to_path_buf(),
-        resume: false,
-        init: None,
-        learning: Learning::default(),
-        tokenizer: None,
-        controller_weights: None,
-        device: Device::Cpu,
-    }
+    TrainSpec::new(data, combos, config, out)
 }
 
 fn load(run: &Path, combos: &[Combination]) -> (CoinModel, BatchEncoder, RunManifest) {
