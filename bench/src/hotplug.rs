@@ -151,7 +151,7 @@ fn measure(a: &HotplugArgs, coin: &Path, run: &Path, dir: &Path, graph: &str) ->
     let m = RunManifest::read(&rd)?;
     let modules = m.modules(&rd)?;
     let mc = &m.config.model;
-    let (controller, _) = coin_modules::model::load_controller(&modules.module("controller", None), &Device::Cpu, true, mc.action_tokens, mc.obs_tokens, 0)?;
+    let (controller, _) = coin_modules::model::load_controller(&modules.module("controller", None), &Device::Cpu, true, mc, 0)?;
     let mut heads = std::collections::BTreeMap::new();
     let (head, _) = coin_modules::model::load_action_head(&modules.module("action_head", Some("cardinals")), &Device::Cpu, true)?;
     heads.insert(coin_env::ActionSpace::Cardinals, head);

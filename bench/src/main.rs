@@ -4,6 +4,7 @@
 mod env;
 mod graph;
 mod hotplug;
+mod learn;
 mod soak;
 mod train;
 
@@ -31,6 +32,11 @@ enum Command {
     /// Load: the largest environment count the machine sustains, then minutes at it: memory of
     /// every process over time, messages lost, step latency percentiles.
     Soak(soak::SoakArgs),
+    /// Learning: a fixed probe trained with several seeds; validation loss per space over
+    /// training, completion, input dependence; JSON and a PNG of the curves.
+    Learn(learn::LearnArgs),
+    /// A markdown table (mean ± std over seeds, minimum) of `learn` results.
+    LearnTable(learn::TableArgs),
     /// (Internal) the far end of the per-hop measurement.
     #[command(hide = true)]
     GraphEcho(graph::EchoArgs),
@@ -53,6 +59,8 @@ fn main() -> anyhow::Result<()> {
         Command::Graph(a) => graph::run(a),
         Command::Hotplug(a) => hotplug::run(a),
         Command::Soak(a) => soak::run(a),
+        Command::Learn(a) => learn::run(a),
+        Command::LearnTable(a) => learn::table(a),
         Command::GraphEcho(a) => graph::echo(a),
     }
 }

@@ -28,10 +28,10 @@ pub struct Adapter {
 }
 
 impl Adapter {
-    pub fn new(vb: VarBuilder, inputs: usize, outputs: usize, d: usize) -> Result<Adapter> {
+    pub fn new(vb: VarBuilder, inputs: usize, outputs: usize, d: usize, bias_std: f64) -> Result<Adapter> {
         Ok(Adapter {
             queries: vb.get_with_hints((outputs, d), "queries", Init::Randn { mean: 0.0, stdev: 1.0 })?,
-            bias: vb.get_with_hints((inputs, d), "position_bias", Init::Randn { mean: 0.0, stdev: 0.5 })?,
+            bias: vb.get_with_hints((inputs, d), "position_bias", Init::Randn { mean: 0.0, stdev: bias_std })?,
             ln: crate::nn::LayerNorm::new(vb.pp("ln"), d, 1e-5)?,
         })
     }

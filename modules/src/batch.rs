@@ -13,6 +13,7 @@ use coin_env::{ActionSpace, ObservationSpace, State};
 use crate::controller::Prompts;
 use crate::error::{ModelError, Result};
 use crate::perception::{InventoryInput, ObsInput};
+use crate::state_decoder::{TARGETS, write_target};
 use crate::tokenizer::CoinTokenizer;
 
 /// One row to be: a state seen through an observation space, with its prompt.
@@ -39,6 +40,8 @@ pub struct Batch {
     pub targets: Vec<u32>,
     /// `order[row]` is the index of the row's item in the slice the batch was made from.
     pub order: Vec<usize>,
+    /// `[rows, state_decoder::TARGETS]`, when the encoder makes them (for the state loss).
+    pub state_targets: Option<Vec<f32>>,
 }
 
 impl Batch {
@@ -54,6 +57,8 @@ pub struct BatchEncoder {
     observer: Observer,
     descriptions: BTreeMap<ActionSpace, Vec<u32>>,
     pad: u32,
+    /// Whether batches carry the state decoder's targets.
+    pub state_targets: bool,
 }
 
 impl BatchEncoder {
@@ -64,7 +69,7 @@ impl BatchEncoder {
             descriptions.insert(a, tokenizer.encode(&a.description())?);
         }
         let pad = tokenizer.pad_id();
-        Ok(BatchEncoder { tokenizer, observer, descriptions, pad })
+        Ok(BatchEncoder { tokenizer, observer, descriptions, pad, state_targets: false })
     }
 
     /// The tokens of a Text or Symbol observation.
@@ -95,6 +100,13 @@ impl BatchEncoder {
             prompts: Prompts::new(&prompts),
             action_spaces: order.iter().map(|&i| items[i].action).collect(),
             targets: order.iter().map(|&i| items[i].target as u32).collect(),
+            state_targets: self.state_targets.then(|| {
+                let mut t = vec![0f32; order.len() * TARGETS];
+                for (row, &i) in order.iter().enumerate() {
+                    write_target(items[i].state, &mut t[row * TARGETS..(row + 1) * TARGETS]);
+                }
+                t
+            }),
             order,
         })
     }

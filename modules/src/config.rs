@@ -16,6 +16,9 @@ fn default_activation() -> String {
 fn default_positions() -> usize {
     1024
 }
+fn default_initializer_range() -> f64 {
+    0.02
+}
 
 /// GPT-2's configuration, with Hugging Face's field names so a real `config.json` reads as is
 /// (fields we do not use are ignored).
@@ -36,6 +39,10 @@ pub struct Gpt2Config {
     pub activation_function: String,
     #[serde(default)]
     pub model_type: Option<String>,
+    /// Standard deviation of the initial weights (GPT-2's 0.02; residual projections get
+    /// it over √(2 · layers), position embeddings half of it).
+    #[serde(default = "default_initializer_range")]
+    pub initializer_range: f64,
 }
 
 impl Gpt2Config {
@@ -92,6 +99,36 @@ pub struct ModelConfig {
     /// them TopView and SideView use the small trainable CNN.
     #[serde(default)]
     pub resnet18_weights: Option<String>,
+    /// The controller's input order (absent in older configs: the paper's).
+    #[serde(default)]
+    pub token_order: crate::controller::TokenOrder,
+    /// Standard deviation of the adapter's initial position biases.
+    #[serde(default = "default_adapter_bias_std")]
+    pub adapter_bias_std: f64,
+    /// Start the encoders' biases (every layer before the adapter) at 0 instead of PyTorch's
+    /// uniform draw, so an empty cell, slot or padding encodes to nothing.
+    #[serde(default)]
+    pub zero_encoder_biases: bool,
+    /// Text and Symbol start from the controller's token embeddings times this.
+    #[serde(default = "one")]
+    pub token_embedding_scale: f64,
+    /// A layer norm over every vector the Grid, List, image and inventory encoders give,
+    /// before the adapter (Text and Symbol end in one already), so content and not the
+    /// adapter's position biases sets what the pooled vectors carry.
+    #[serde(default)]
+    pub encoder_norm: bool,
+    /// Weight of the auxiliary loss of decoding the state from every observation embedding
+    /// ([`crate::state_decoder`]); 0, the paper's, trains no decoder.
+    #[serde(default)]
+    pub state_loss: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+fn default_adapter_bias_std() -> f64 {
+    0.5
 }
 
 impl ModelConfig {
@@ -176,6 +213,7 @@ impl Preset {
             layer_norm_epsilon: 1e-5,
             activation_function: "gelu_new".into(),
             model_type: Some("gpt2".into()),
+            initializer_range: default_initializer_range(),
         };
         let model = ModelConfig {
             obs_tokens: 10,
@@ -192,6 +230,12 @@ impl Preset {
             max_obs_tokens: 96,
             head_hidden: d,
             resnet18_weights: None,
+            token_order: Default::default(),
+            adapter_bias_std: default_adapter_bias_std(),
+            zero_encoder_biases: false,
+            token_embedding_scale: 1.0,
+            state_loss: 0.0,
+            encoder_norm: false,
         };
         let train = match self {
             Preset::Tiny => TrainConfig {
@@ -240,10 +284,16 @@ impl RunConfig {
         let text = std::fs::read_to_string(path).map_err(|e| ModelError::io("read", path, e))?;
         let bad = |reason: String| ModelError::Config { path: path.to_path_buf(), what: "run configuration", reason };
         let patch: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        self.patched(&patch).map_err(bad)
+    }
+
+    /// This configuration with `patch` (any subset of its fields, as JSON) written over it;
+    /// unknown fields are refused by name.
+    pub fn patched(self, patch: &serde_json::Value) -> std::result::Result<RunConfig, String> {
         let mut base = serde_json::to_value(&self).expect("a config serializes");
-        merge(&mut base, &patch, "").map_err(bad)?;
-        let cfg: RunConfig = serde_json::from_value(base).map_err(|e| bad(e.to_string()))?;
-        cfg.check().map_err(bad)?;
+        merge(&mut base, patch, "")?;
+        let cfg: RunConfig = serde_json::from_value(base).map_err(|e| e.to_string())?;
+        cfg.check()?;
         Ok(cfg)
     }
 

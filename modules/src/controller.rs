@@ -2,14 +2,15 @@
 //! (`wte`, `wpe`, `h.N.ln_1`, `h.N.attn.c_attn` stored `[in, out]`, ..., `ln_f`), so a local
 //! DistilGPT-2 `model.safetensors` loads unchanged, plus COIN's learned action queries.
 //!
-//! Input per row: the `L` observation vectors, the prompt's token embeddings (instruction,
-//! then the action-space description) and the action queries, with position embeddings
-//! `0..T_row`. Rows are padded at the end, after their queries, so causal attention never
-//! looks at padding and a row's output does not depend on the rest of the batch. Output: the
-//! vectors at the query positions, `[B, action_tokens, d]`.
+//! Input per row: the `L` observation vectors and the prompt's token embeddings (instruction,
+//! then the action-space description) in the order [`TokenOrder`] says, then the action
+//! queries, with position embeddings `0..T_row`. Rows are padded at the end, after their
+//! queries, so causal attention never looks at padding and a row's output does not depend on
+//! the rest of the batch. Output: the vectors at the query positions, `[B, action_tokens, d]`.
 
 use candle_core::{Module, Tensor};
 use candle_nn::{Init, VarBuilder};
+use serde::{Deserialize, Serialize};
 
 use crate::config::Gpt2Config;
 use crate::error::{ModelError, Result};
@@ -36,16 +37,17 @@ impl Block {
     fn new(vb: VarBuilder, cfg: &Gpt2Config) -> Result<Block> {
         let d = cfg.n_embd;
         // GPT-2 scales the residual projections by 1/√(2 · layers).
-        let proj_std = 0.02 / (2.0 * cfg.n_layer as f64).sqrt();
+        let std = cfg.initializer_range;
+        let proj_std = std / (2.0 * cfg.n_layer as f64).sqrt();
         Ok(Block {
             ln_1: LayerNorm::new(vb.pp("ln_1"), d, cfg.layer_norm_epsilon)?,
             attn: Attention {
-                c_attn: Dense::new(vb.pp("attn").pp("c_attn"), d, 3 * d, 0.02)?,
+                c_attn: Dense::new(vb.pp("attn").pp("c_attn"), d, 3 * d, std)?,
                 c_proj: Dense::new(vb.pp("attn").pp("c_proj"), d, d, proj_std)?,
                 heads: cfg.n_head,
             },
             ln_2: LayerNorm::new(vb.pp("ln_2"), d, cfg.layer_norm_epsilon)?,
-            c_fc: Dense::new(vb.pp("mlp").pp("c_fc"), d, cfg.inner(), 0.02)?,
+            c_fc: Dense::new(vb.pp("mlp").pp("c_fc"), d, cfg.inner(), std)?,
             mlp_proj: Dense::new(vb.pp("mlp").pp("c_proj"), cfg.inner(), d, proj_std)?,
         })
     }
@@ -105,9 +107,22 @@ impl Prompts {
     }
 }
 
+/// Where the observation vectors sit in the controller's input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TokenOrder {
+    /// `[observation, prompt, queries]`, the paper's: under the causal mask the observation
+    /// vectors never see the instruction.
+    #[default]
+    ObsFirst,
+    /// `[prompt, observation, queries]`: every observation vector sees the whole prompt.
+    PromptFirst,
+}
+
 #[derive(Debug, Clone)]
 pub struct Controller {
     pub cfg: Gpt2Config,
+    pub token_order: TokenOrder,
     wte: Tensor,
     wpe: Tensor,
     blocks: Vec<Block>,
@@ -117,14 +132,15 @@ pub struct Controller {
 }
 
 impl Controller {
-    pub fn new(vb: VarBuilder, cfg: &Gpt2Config, obs_tokens: usize, action_tokens: usize) -> Result<Controller> {
+    pub fn new(vb: VarBuilder, cfg: &Gpt2Config, obs_tokens: usize, action_tokens: usize, token_order: TokenOrder) -> Result<Controller> {
         let d = cfg.n_embd;
-        let normal = Init::Randn { mean: 0.0, stdev: 0.02 };
+        let normal = Init::Randn { mean: 0.0, stdev: cfg.initializer_range };
         let blocks = (0..cfg.n_layer).map(|i| Block::new(vb.pp("h").pp(i), cfg)).collect::<Result<Vec<_>>>()?;
         Ok(Controller {
             cfg: cfg.clone(),
+            token_order,
             wte: vb.pp("wte").get_with_hints((cfg.vocab_size, d), "weight", normal)?,
-            wpe: vb.pp("wpe").get_with_hints((cfg.n_positions, d), "weight", Init::Randn { mean: 0.0, stdev: 0.01 })?,
+            wpe: vb.pp("wpe").get_with_hints((cfg.n_positions, d), "weight", Init::Randn { mean: 0.0, stdev: cfg.initializer_range / 2.0 })?,
             blocks,
             ln_f: LayerNorm::new(vb.pp("ln_f"), d, cfg.layer_norm_epsilon)?,
             queries: vb.pp("action_queries").get_with_hints((action_tokens, d), "weight", normal)?,
@@ -187,12 +203,16 @@ impl Controller {
         let mut gather = Vec::with_capacity(b * q);
         for r in 0..b {
             let row = &mut index[r * t..(r + 1) * t];
-            for (k, slot) in row[..l].iter_mut().enumerate() {
-                *slot = (r * l + k) as u32;
-            }
             let n = prompts.lens[r];
+            let (obs_at, prompt_at) = match self.token_order {
+                TokenOrder::ObsFirst => (0, l),
+                TokenOrder::PromptFirst => (n, 0),
+            };
+            for k in 0..l {
+                row[obs_at + k] = (r * l + k) as u32;
+            }
             for k in 0..n {
-                row[l + k] = (b * l + r * prompts.width + k) as u32;
+                row[prompt_at + k] = (b * l + r * prompts.width + k) as u32;
             }
             for k in 0..q {
                 row[l + n + k] = (b * l + prompts.ids.len() + k) as u32;

@@ -5,7 +5,7 @@
 use std::collections::BTreeSet;
 
 use coin_env::dataset::{Dataset, EpisodeRecord};
-use coin_env::{Combination, ObservationSpace, State, rules::apply};
+use coin_env::{Combination, Instruction, ObservationSpace, State, rules::apply};
 use rayon::prelude::*;
 
 use crate::batch::{BatchEncoder, Item};
@@ -28,6 +28,8 @@ pub struct SampleSet {
     pub samples: Vec<Sample>,
     /// Instruction tokens per episode.
     pub instructions: Vec<Vec<u32>>,
+    /// The instruction itself per episode (the expert's input, to label other states).
+    pub goals: Vec<Instruction>,
     tokens: Vec<u32>,
 }
 
@@ -71,6 +73,7 @@ impl SampleSet {
             let combo = r.episode.combo;
             let episode = part.instructions.len() as u32;
             part.instructions.push(encoder.tokenizer.encode(&r.episode.instruction.text())?);
+            part.goals.push(r.episode.instruction.clone());
             let mut s = r.episode.initial;
             for &a in &r.actions {
                 let tokens = if combo.obs.is_text() {
@@ -96,6 +99,7 @@ impl SampleSet {
         }
         self.samples.extend(other.samples);
         self.instructions.extend(other.instructions);
+        self.goals.extend(other.goals);
         self.tokens.extend(other.tokens);
     }
 

@@ -20,6 +20,7 @@ pub mod optim;
 pub mod params;
 pub mod perception;
 pub mod plug;
+pub mod state_decoder;
 pub mod tokenizer;
 pub mod train;
 

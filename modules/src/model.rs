@@ -14,10 +14,11 @@ use crate::action_head::ActionHead;
 use crate::batch::Batch;
 use crate::checkpoint::{ModuleDir, read_json, write_json};
 use crate::config::{Gpt2Config, ModelConfig, RunConfig};
-use crate::controller::Controller;
+use crate::controller::{Controller, TokenOrder};
 use crate::error::{ModelError, Result};
 use crate::params::ParamStore;
 use crate::perception::PerceptionModule;
+use crate::state_decoder::StateDecoder;
 
 /// A module of the agent, as named on the command line and in run folders.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -25,6 +26,8 @@ pub enum ModuleId {
     Controller,
     Perception(ObservationSpace),
     ActionHead(ActionSpace),
+    /// The auxiliary state decoder (training only; see [`crate::state_decoder`]).
+    StateDecoder,
 }
 
 impl ModuleId {
@@ -33,6 +36,7 @@ impl ModuleId {
             ModuleId::Controller => "controller".into(),
             ModuleId::Perception(s) => format!("perception:{s}"),
             ModuleId::ActionHead(s) => format!("action_head:{s}"),
+            ModuleId::StateDecoder => "state_decoder".into(),
         }
     }
 }
@@ -130,6 +134,8 @@ pub struct ControllerConfig {
     pub gpt2: Gpt2Config,
     pub coin_obs_tokens: usize,
     pub coin_action_tokens: usize,
+    #[serde(default)]
+    pub coin_token_order: TokenOrder,
 }
 
 /// Loads the perception module of `space` alone from its folder.
@@ -155,18 +161,24 @@ pub fn load_action_head(dir: &Path, device: &Device, frozen: bool) -> Result<(Ac
 }
 
 /// Loads the controller alone from its folder (ours, or a Hugging Face GPT-2 one, whose
-/// `transformer.` prefix is dropped and whose action queries are drawn from `seed`).
-pub fn load_controller(dir: &Path, device: &Device, frozen: bool, action_tokens: usize, obs_tokens: usize, seed: u64) -> Result<(Controller, ParamStore)> {
+/// `transformer.` prefix is dropped, whose action queries are drawn from `seed`, and whose
+/// COIN settings come from `defaults`).
+pub fn load_controller(dir: &Path, device: &Device, frozen: bool, defaults: &ModelConfig, seed: u64) -> Result<(Controller, ParamStore)> {
     let text = std::fs::read_to_string(dir.join("config.json")).map_err(|e| ModelError::io("read", &dir.join("config.json"), e))?;
     let value: serde_json::Value = serde_json::from_str(&text)
         .map_err(|e| ModelError::Config { path: dir.join("config.json"), what: "controller config", reason: e.to_string() })?;
     let gpt2 = Gpt2Config::read(&dir.join("config.json"))?;
-    let obs = value.get("coin_obs_tokens").and_then(|v| v.as_u64()).map_or(obs_tokens, |v| v as usize);
-    let act = value.get("coin_action_tokens").and_then(|v| v.as_u64()).map_or(action_tokens, |v| v as usize);
+    let obs = value.get("coin_obs_tokens").and_then(|v| v.as_u64()).map_or(defaults.obs_tokens, |v| v as usize);
+    let act = value.get("coin_action_tokens").and_then(|v| v.as_u64()).map_or(defaults.action_tokens, |v| v as usize);
+    let order = match value.get("coin_token_order") {
+        Some(v) => serde_json::from_value(v.clone())
+            .map_err(|e| ModelError::Config { path: dir.join("config.json"), what: "controller config", reason: format!("coin_token_order: {e}") })?,
+        None => defaults.token_order,
+    };
     let store = ParamStore::from_safetensors("controller", &dir.join("model.safetensors"), &["transformer."], device)?
         .drawing_missing(seed, &["action_queries"]);
     let store = if frozen { store.freezing(&[""]) } else { store };
-    let c = Controller::new(store.var_builder(), &gpt2, obs, act).map_err(|e| at(dir, e))?;
+    let c = Controller::new(store.var_builder(), &gpt2, obs, act, order).map_err(|e| at(dir, e))?;
     // Only whole layers past n_layer: a Hugging Face checkpoint also holds its tied head and,
     // in each layer, the attention's mask buffers.
     let past_the_last = |n: &str| n.strip_prefix("h.").and_then(|r| r.split('.').next()).and_then(|i| i.parse::<usize>().ok()).is_some_and(|i| i >= gpt2.n_layer);
@@ -221,6 +233,8 @@ pub struct CoinModel {
     pub controller: Controller,
     pub perception: BTreeMap<ObservationSpace, PerceptionModule>,
     pub heads: BTreeMap<ActionSpace, ActionHead>,
+    /// Present when the configuration weighs a state loss.
+    pub state_decoder: Option<StateDecoder>,
     pub stores: BTreeMap<ModuleId, ParamStore>,
     pub device: Device,
 }
@@ -257,11 +271,11 @@ impl CoinModel {
 
         let frozen_all = |learns: bool| if learns { vec![] } else { vec![""] };
         let (controller, cstore) = match existing("controller", None) {
-            Some(dir) => load_controller(&dir, device, !learning.learns(Part::Controller), q, config.model.obs_tokens, seed)?,
+            Some(dir) => load_controller(&dir, device, !learning.learns(Part::Controller), &config.model, seed)?,
             None => {
                 missing("controller".into())?;
                 let store = ParamStore::seeded("controller", seed, device).freezing(&frozen_all(learning.learns(Part::Controller)));
-                (Controller::new(store.var_builder(), &config.controller, config.model.obs_tokens, q)?, store)
+                (Controller::new(store.var_builder(), &config.controller, config.model.obs_tokens, q, config.model.token_order)?, store)
             }
         };
         stores.insert(ModuleId::Controller, cstore);
@@ -303,7 +317,16 @@ impl CoinModel {
                     let m = PerceptionModule::new(store.var_builder(), space, d, config.controller.vocab_size, &config.model)?;
                     if space.is_text() {
                         // Text and Symbol start from the controller's token embeddings.
-                        store.set("encoder.wte.weight", &controller.token_embeddings().detach())?;
+                        let wte = (controller.token_embeddings().detach() * config.model.token_embedding_scale)?;
+                        store.set("encoder.wte.weight", &wte)?;
+                    }
+                    if config.model.zero_encoder_biases {
+                        for (name, var) in store.vars() {
+                            let is_norm = name.contains(".ln.");
+                            if name.starts_with("encoder.") && name.ends_with(".bias") && !is_norm && !name.starts_with(crate::perception::image::BACKBONE_PREFIX) {
+                                store.set(&name, &var.zeros_like()?)?;
+                            }
+                        }
                     }
                     (m, store)
                 }
@@ -331,7 +354,22 @@ impl CoinModel {
             heads.insert(space, head);
             stores.insert(id, store);
         }
-        Ok(CoinModel { config: config.clone(), controller, perception, heads, stores, device: device.clone() })
+        let state_decoder = if config.model.state_loss > 0.0 {
+            let id = ModuleId::StateDecoder;
+            let frozen = frozen_all(learning.learns(Part::Controller));
+            let store = match existing("state_decoder", None) {
+                Some(dir) => ParamStore::from_safetensors(&id.name(), &dir.join("model.safetensors"), &[], device)?,
+                // A run that had none (or an older one) starts a fresh decoder.
+                None => ParamStore::seeded(&id.name(), seed, device),
+            }
+            .freezing(&frozen);
+            let decoder = StateDecoder::new(store.var_builder(), config.model.obs_tokens * d, config.model.head_hidden * 4)?;
+            stores.insert(id, store);
+            Some(decoder)
+        } else {
+            None
+        };
+        Ok(CoinModel { config: config.clone(), controller, perception, heads, state_decoder, stores, device: device.clone() })
     }
 
     /// Every parameter that learns, named `module/tensor`.
@@ -357,12 +395,17 @@ impl CoinModel {
                         gpt2: self.controller.cfg.clone(),
                         coin_obs_tokens: self.config.model.obs_tokens,
                         coin_action_tokens: self.config.model.action_tokens,
+                        coin_token_order: self.controller.token_order,
                     };
                     (run.module("controller", None), serde_json::to_value(c))
                 }
                 ModuleId::Perception(space) => {
                     let c = PerceptionConfig { space, d, vocab_size: self.controller.cfg.vocab_size, model: self.config.model.clone() };
                     (run.module("perception", Some(space.name())), serde_json::to_value(c))
+                }
+                ModuleId::StateDecoder => {
+                    let c = serde_json::json!({"input": self.config.model.obs_tokens * d, "hidden": self.config.model.head_hidden * 4});
+                    (run.module("state_decoder", None), Ok(c))
                 }
                 ModuleId::ActionHead(space) => {
                     let c = ActionHeadConfig {
@@ -380,19 +423,27 @@ impl CoinModel {
         Ok(())
     }
 
-    /// Logits per action space for the batch's rows: `(space, rows, [rows, actions])`.
-    pub fn logits(&self, batch: &Batch) -> Result<Vec<(ActionSpace, Vec<usize>, Tensor)>> {
-        let dev = &self.device;
+    /// The observation embeddings `[rows, L, d]` of the batch's rows.
+    fn observe(&self, batch: &Batch) -> Result<Tensor> {
         let mut parts = Vec::with_capacity(batch.groups.len());
         for (space, input) in &batch.groups {
             let m = self
                 .perception
                 .get(space)
                 .ok_or_else(|| ModelError::Invalid(format!("this agent has no perception module for {space}")))?;
-            parts.push(m.forward(input, dev)?);
+            parts.push(m.forward(input, &self.device)?);
         }
-        let obs = Tensor::cat(&parts, 0)?;
-        let emb = self.controller.forward(&obs, &batch.prompts)?;
+        Ok(Tensor::cat(&parts, 0)?)
+    }
+
+    /// Logits per action space for the batch's rows: `(space, rows, [rows, actions])`.
+    pub fn logits(&self, batch: &Batch) -> Result<Vec<(ActionSpace, Vec<usize>, Tensor)>> {
+        self.logits_of(batch, &self.observe(batch)?)
+    }
+
+    fn logits_of(&self, batch: &Batch, obs: &Tensor) -> Result<Vec<(ActionSpace, Vec<usize>, Tensor)>> {
+        let dev = &self.device;
+        let emb = self.controller.forward(obs, &batch.prompts)?;
         let mut out = Vec::new();
         for (space, head) in &self.heads {
             let rows: Vec<usize> = (0..batch.rows()).filter(|&r| batch.action_spaces[r] == *space).collect();
@@ -410,11 +461,17 @@ impl CoinModel {
         Ok(out)
     }
 
-    /// The mean cross-entropy over the batch's rows, and how many rows the logits get right.
+    /// The mean cross-entropy over the batch's rows (plus the weighted state loss, where the
+    /// model has a decoder and the batch its targets), and how many rows the logits get right.
     pub fn loss(&self, batch: &Batch) -> Result<(Tensor, usize)> {
         let mut total: Option<Tensor> = None;
         let mut correct = 0;
-        for (_, rows, logits) in self.logits(batch)? {
+        let obs = self.observe(batch)?;
+        if let (Some(decoder), Some(t)) = (&self.state_decoder, &batch.state_targets) {
+            let t = Tensor::from_slice(t, (batch.rows(), crate::state_decoder::TARGETS), &self.device)?;
+            total = Some((decoder.loss(&obs, &t)? * self.config.model.state_loss)?);
+        }
+        for (_, rows, logits) in self.logits_of(batch, &obs)? {
             let targets: Vec<u32> = rows.iter().map(|&r| batch.targets[r]).collect();
             let t = Tensor::from_vec(targets.clone(), targets.len(), &self.device)?;
             let ce = (candle_nn::loss::cross_entropy(&logits, &t)? * (rows.len() as f64 / batch.rows() as f64))?;
@@ -427,6 +484,18 @@ impl CoinModel {
         }
         let loss = total.unwrap_or(Tensor::zeros((), DType::F32, &self.device)?);
         Ok((loss, correct))
+    }
+
+    /// Each row's cross-entropy, in row order (no gradient).
+    pub fn row_losses(&self, batch: &Batch) -> Result<Vec<f32>> {
+        let mut losses = vec![0f32; batch.rows()];
+        for (_, rows, logits) in self.logits(batch)? {
+            let logp = candle_nn::ops::log_softmax(&logits.detach(), 1)?.to_vec2::<f32>()?;
+            for (r, lp) in rows.into_iter().zip(logp) {
+                losses[r] = -lp[batch.targets[r] as usize];
+            }
+        }
+        Ok(losses)
     }
 
     /// The greedy action of every row, in row order.

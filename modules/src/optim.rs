@@ -55,6 +55,19 @@ impl AdamW {
         Ok(total.sqrt())
     }
 
+    /// The L2 norm of each module's gradients, by the module part of the parameters' names
+    /// (`module/tensor`); the global norm is the root of their squares' sum.
+    pub fn grad_norms_by_module(&self, grads: &GradStore) -> Result<std::collections::BTreeMap<String, f64>> {
+        let mut sums = std::collections::BTreeMap::new();
+        for p in &self.params {
+            if let Some(g) = grads.get(p.var.as_tensor()) {
+                let module = p.name.split_once('/').map_or(p.name.as_str(), |(m, _)| m);
+                *sums.entry(module.to_string()).or_insert(0f64) += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+            }
+        }
+        Ok(sums.into_iter().map(|(m, s)| (m, s.sqrt())).collect())
+    }
+
     /// One update at learning rate `lr`, the gradients scaled by `grad_scale` (for clipping).
     pub fn update(&mut self, grads: &GradStore, lr: f64, grad_scale: f64) -> Result<()> {
         self.step += 1;

@@ -4,7 +4,7 @@
 //!
 //! Batches are encoded on a second thread while the model trains on the current one.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -37,6 +37,17 @@ pub struct EpochRecord {
     pub validation_accuracy: f64,
     pub seconds: f64,
     pub samples_per_second: f64,
+    /// Validation loss of the rows of each observation, action and instruction space (the
+    /// whole model's; a trainee that cannot tell its rows' losses apart leaves them empty).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub validation_by_observation: BTreeMap<String, f64>,
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub validation_by_action: BTreeMap<String, f64>,
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub validation_by_instruction: BTreeMap<String, f64>,
+    /// The mean over the epoch's steps of each module's gradient norm, before clipping.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub grad_norm_by_module: BTreeMap<String, f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -146,7 +157,8 @@ impl TrainSpec {
 #[derive(Debug, Clone)]
 pub enum Event {
     Started { epochs: usize, steps_per_epoch: usize, first_epoch: usize, samples: usize, parameters: usize, trainable: usize },
-    Step { epoch: usize, step: usize, loss: f64, accuracy: f64, learning_rate: f64 },
+    /// `grad_norm` is the global gradient norm before clipping.
+    Step { epoch: usize, step: usize, loss: f64, accuracy: f64, learning_rate: f64, grad_norm: f64 },
     Epoch(EpochRecord),
 }
 
@@ -206,6 +218,11 @@ pub trait Trainee {
     fn loss(&mut self, batch: &Batch) -> Result<(Tensor, usize)>;
     /// Writes every module it holds into `dir`.
     fn save(&self, dir: &ModuleDir) -> Result<()>;
+    /// Each row's cross-entropy (no gradient), for validation per space; `None` where the
+    /// trainee only knows the batch's mean.
+    fn row_losses(&mut self, _batch: &Batch) -> Result<Option<Vec<f32>>> {
+        Ok(None)
+    }
 }
 
 impl Trainee for CoinModel {
@@ -215,6 +232,10 @@ impl Trainee for CoinModel {
 
     fn save(&self, dir: &ModuleDir) -> Result<()> {
         CoinModel::save(self, dir)
+    }
+
+    fn row_losses(&mut self, batch: &Batch) -> Result<Option<Vec<f32>>> {
+        CoinModel::row_losses(self, batch).map(Some)
     }
 }
 
@@ -250,6 +271,7 @@ pub(crate) fn fit(
         let started = Instant::now();
         let batches = epoch_batches(train_idx, bs, cfg.train.seed, epoch);
         let (mut loss_sum, mut correct, mut rows) = (0f64, 0usize, 0usize);
+        let mut norm_sums: BTreeMap<String, f64> = BTreeMap::new();
         let outcome: Result<()> = std::thread::scope(|scope| {
             let (tx, rx) = crossbeam_channel::bounded::<Result<Batch>>(4);
             let batches = &batches;
@@ -270,7 +292,11 @@ pub(crate) fn fit(
                 let lr = learning_rate(&cfg.train, step, total);
                 let (loss, c) = model.loss(&batch)?;
                 let grads = loss.backward()?;
-                let norm = opt.grad_norm(&grads)?;
+                let by_module = opt.grad_norms_by_module(&grads)?;
+                let norm = by_module.values().map(|n| n * n).sum::<f64>().sqrt();
+                for (m, n) in by_module {
+                    *norm_sums.entry(m).or_insert(0.0) += n;
+                }
                 let scale = if norm > cfg.train.clip_norm { cfg.train.clip_norm / norm } else { 1.0 };
                 opt.update(&grads, lr, scale)?;
                 let l = loss.to_scalar::<f32>()? as f64;
@@ -280,22 +306,26 @@ pub(crate) fn fit(
                 loss_sum += l * batch.rows() as f64;
                 correct += c;
                 rows += batch.rows();
-                on_event(Event::Step { epoch, step: k + 1, loss: l, accuracy: c as f64 / batch.rows() as f64, learning_rate: lr });
+                on_event(Event::Step { epoch, step: k + 1, loss: l, accuracy: c as f64 / batch.rows() as f64, learning_rate: lr, grad_norm: norm });
             }
             Ok(())
         });
         outcome?;
         let seconds = started.elapsed().as_secs_f64();
-        let (validation_loss, validation_accuracy) =
-            if val_batches.is_empty() { (f64::NAN, f64::NAN) } else { measure(model, encoder, set, &val_batches)? };
+        let validation = if val_batches.is_empty() { Validation::none() } else { measure(model, encoder, set, &val_batches)? };
+        let steps = batches.len().max(1) as f64;
         let record = EpochRecord {
             epoch,
             train_loss: loss_sum / rows as f64,
             train_accuracy: correct as f64 / rows as f64,
-            validation_loss,
-            validation_accuracy,
+            validation_loss: validation.loss,
+            validation_accuracy: validation.accuracy,
             seconds,
             samples_per_second: rows as f64 / seconds,
+            validation_by_observation: validation.by_observation,
+            validation_by_action: validation.by_action,
+            validation_by_instruction: validation.by_instruction,
+            grad_norm_by_module: norm_sums.into_iter().map(|(m, s)| (m, s / steps)).collect(),
         };
         // The checkpoint is complete before run.json names it.
         let dir = run.checkpoint(epoch);
@@ -313,18 +343,64 @@ pub(crate) fn fit(
     Ok(())
 }
 
-/// Mean loss and accuracy of `model` on `batches` (no update).
-fn measure(model: &mut dyn Trainee, encoder: &BatchEncoder, set: &SampleSet, batches: &[Vec<usize>]) -> Result<(f64, f64)> {
+/// Loss and accuracy on the validation split, in all and per space.
+pub struct Validation {
+    pub loss: f64,
+    pub accuracy: f64,
+    pub by_observation: BTreeMap<String, f64>,
+    pub by_action: BTreeMap<String, f64>,
+    pub by_instruction: BTreeMap<String, f64>,
+}
+
+impl Validation {
+    fn none() -> Validation {
+        Validation { loss: f64::NAN, accuracy: f64::NAN, by_observation: BTreeMap::new(), by_action: BTreeMap::new(), by_instruction: BTreeMap::new() }
+    }
+}
+
+/// `model` on `batches` of `set` (no update).
+pub fn measure(model: &mut dyn Trainee, encoder: &BatchEncoder, set: &SampleSet, batches: &[Vec<usize>]) -> Result<Validation> {
     let (mut loss, mut correct, mut rows) = (0f64, 0usize, 0usize);
+    // (sum, count) of the row losses per space name.
+    let mut sums: [BTreeMap<&'static str, (f64, usize)>; 3] = Default::default();
+    let mut per_row = true;
     for b in batches {
         let items: Vec<_> = b.iter().map(|&i| set.item(i)).collect();
         let batch = encoder.encode(&items)?;
         let (l, c) = model.loss(&batch)?;
-        loss += l.to_scalar::<f32>()? as f64 * batch.rows() as f64;
         correct += c;
         rows += batch.rows();
+        // The imitation loss alone (the training loss may hold auxiliary terms).
+        let losses = model.row_losses(&batch)?;
+        loss += match &losses {
+            Some(losses) => losses.iter().map(|&x| x as f64).sum::<f64>(),
+            None => l.to_scalar::<f32>()? as f64 * batch.rows() as f64,
+        };
+        match losses {
+            Some(losses) if per_row => {
+                for (r, &x) in losses.iter().enumerate() {
+                    let combo = set.samples[b[batch.order[r]]].combo;
+                    let names = [combo.obs.name(), combo.action.name(), combo.instruction.name()];
+                    for (map, name) in sums.iter_mut().zip(names) {
+                        let e = map.entry(name).or_insert((0.0, 0));
+                        e.0 += x as f64;
+                        e.1 += 1;
+                    }
+                }
+            }
+            _ => per_row = false,
+        }
     }
-    Ok((loss / rows.max(1) as f64, correct as f64 / rows.max(1) as f64))
+    let means = |m: &BTreeMap<&'static str, (f64, usize)>| -> BTreeMap<String, f64> {
+        if per_row { m.iter().map(|(k, (s, n))| (k.to_string(), s / *n as f64)).collect() } else { BTreeMap::new() }
+    };
+    Ok(Validation {
+        loss: loss / rows.max(1) as f64,
+        accuracy: correct as f64 / rows.max(1) as f64,
+        by_observation: means(&sums[0]),
+        by_action: means(&sums[1]),
+        by_instruction: means(&sums[2]),
+    })
 }
 
 /// Trains as `spec` says, calling `on_event` as it goes; stops between steps when `stop` is
@@ -440,7 +516,8 @@ pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBoo
         (None, None) => CoinModel::build(&cfg, &obs, &actions, Source::Fresh, &learning, &spec.device)?,
     };
 
-    let encoder = BatchEncoder::new(tokenizer.clone(), cfg.model.image_size)?;
+    let mut encoder = BatchEncoder::new(tokenizer.clone(), cfg.model.image_size)?;
+    encoder.state_targets = cfg.model.state_loss > 0.0;
     let set = SampleSet::load_first(&data, &combos, &encoder, manifest.dataset.episodes_per_combo)?;
     let (train_idx, val_idx) = set.split(cfg.train.validation, cfg.train.seed);
     if train_idx.is_empty() {

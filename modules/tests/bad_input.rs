@@ -70,7 +70,7 @@ fn load(module: &str, dir: &Path) -> Result<String, String> {
     } else if module.starts_with("action_head") {
         load_action_head(dir, &dev, true).map(|(_, s)| s.digest())
     } else {
-        load_controller(dir, &dev, true, 4, 10, 0).map(|(_, s)| s.digest())
+        load_controller(dir, &dev, true, &Preset::Tiny.config(0).model, 0).map(|(_, s)| s.digest())
     };
     digest.map_err(|e| e.to_string())
 }
@@ -254,12 +254,12 @@ fn a_controller_without_action_queries_refuses_to_draw_a_huge_table() {
     let mut all = tensors(&path);
     all.remove("action_queries.weight");
     write_safetensors(&all, &path).unwrap();
-    let (c, _) = load_controller(&dir, &Device::Cpu, true, 4, 10, 0).unwrap();
+    let (c, _) = load_controller(&dir, &Device::Cpu, true, &Preset::Tiny.config(0).model, 0).unwrap();
     assert_eq!(c.action_tokens(), 4);
     let mut v: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
     v["coin_action_tokens"] = json!(1u64 << 40);
     std::fs::write(dir.join("config.json"), v.to_string()).unwrap();
-    let e = load_controller(&dir, &Device::Cpu, true, 4, 10, 0).expect_err("refused").to_string();
+    let e = load_controller(&dir, &Device::Cpu, true, &Preset::Tiny.config(0).model, 0).expect_err("refused").to_string();
     assert!(e.contains("action_queries.weight") && e.contains("1099511627776"), "{e}");
 }
 

@@ -125,6 +125,8 @@ enum Encoder {
 pub struct PerceptionModule {
     pub space: ObservationSpace,
     encoder: Encoder,
+    /// The optional norm of the encoder's vectors (`ModelConfig::encoder_norm`).
+    norm: Option<crate::nn::LayerNorm>,
     adapter: Adapter,
 }
 
@@ -145,12 +147,22 @@ impl PerceptionModule {
                 (Encoder::Image(e), len)
             }
         };
-        let adapter = Adapter::new(vb.pp("adapter"), length, cfg.obs_tokens, d)?;
-        Ok(PerceptionModule { space, encoder, adapter })
+        let adapter = Adapter::new(vb.pp("adapter"), length, cfg.obs_tokens, d, cfg.adapter_bias_std)?;
+        let norm = (cfg.encoder_norm && !space.is_text()).then(|| crate::nn::LayerNorm::new(vb.pp("encoder").pp("out_ln"), d, 1e-5)).transpose()?;
+        Ok(PerceptionModule { space, encoder, norm, adapter })
     }
 
     /// The encoder's vectors `[n, Lo, d]` and mask `[n, Lo]`, before the adapter.
     pub fn encode(&self, input: &ObsInput, device: &Device) -> Result<(Tensor, Tensor)> {
+        let (v, mask) = self.encode_raw(input, device)?;
+        match &self.norm {
+            // Positions that hold nothing stay zero.
+            Some(ln) => Ok((ln.forward(&v)?.broadcast_mul(&mask.unsqueeze(2)?)?, mask)),
+            None => Ok((v, mask)),
+        }
+    }
+
+    fn encode_raw(&self, input: &ObsInput, device: &Device) -> Result<(Tensor, Tensor)> {
         match (&self.encoder, input) {
             (Encoder::Tokens(e), ObsInput::Tokens { ids, mask, n, t }) => e.forward(ids, mask, *n, *t, device),
             (Encoder::Grid(e), ObsInput::Grid { cells, inventory }) => e.forward(cells, inventory, device),

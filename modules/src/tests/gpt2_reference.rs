@@ -78,7 +78,7 @@ fn the_controller_matches_an_independent_gpt2_and_loads_hugging_face_checkpoints
     for prefix in ["transformer.", ""] {
         let dir = tempfile::tempdir().unwrap();
         write_hf(dir.path(), &cfg, prefix);
-        let (controller, store) = load_controller(dir.path(), &Device::Cpu, true, 4, 10, 0).unwrap();
+        let (controller, store) = load_controller(dir.path(), &Device::Cpu, true, &crate::config::Preset::Tiny.config(0).model, 0).unwrap();
         assert_eq!(store.unused(), ["lm_head.weight"], "every GPT-2 tensor is used");
         let flat: Vec<u32> = ids.iter().flatten().copied().collect();
         let t = Tensor::from_vec(flat, (ids.len(), ids[0].len()), &Device::Cpu).unwrap();
@@ -100,11 +100,11 @@ fn a_checkpoint_of_the_wrong_shape_is_refused_by_name() {
     // Claim a wider model than the weights hold.
     let text = std::fs::read_to_string(dir.path().join("config.json")).unwrap().replace("\"n_embd\":8", "\"n_embd\":16");
     std::fs::write(dir.path().join("config.json"), text).unwrap();
-    let e = load_controller(dir.path(), &Device::Cpu, true, 4, 10, 0).unwrap_err().to_string();
+    let e = load_controller(dir.path(), &Device::Cpu, true, &crate::config::Preset::Tiny.config(0).model, 0).unwrap_err().to_string();
     assert!(e.contains("tensor 'h.0.ln_1.weight'") && e.contains("shape [8]") && e.contains("needs [16]"), "{e}");
     // A truncated file.
     let bytes = std::fs::read(dir.path().join("model.safetensors")).unwrap();
     std::fs::write(dir.path().join("model.safetensors"), &bytes[..bytes.len() / 2]).unwrap();
-    let e = load_controller(dir.path(), &Device::Cpu, true, 4, 10, 0).unwrap_err().to_string();
+    let e = load_controller(dir.path(), &Device::Cpu, true, &crate::config::Preset::Tiny.config(0).model, 0).unwrap_err().to_string();
     assert!(e.contains("model.safetensors") && e.contains("not a usable checkpoint"), "{e}");
 }

@@ -67,29 +67,41 @@ fn batch(rows: &Rows) -> Batch {
     encoder().encode(&rows.items()).unwrap()
 }
 
+/// The preset's configuration, and one with every model option the paper lacks switched on.
+fn every_variant() -> Vec<RunConfig> {
+    let mut all_on = tiny_config();
+    let m = &mut all_on.model;
+    m.token_order = crate::controller::TokenOrder::PromptFirst;
+    (m.zero_encoder_biases, m.encoder_norm, m.token_embedding_scale, m.state_loss) = (true, true, 50.0, 1.0);
+    vec![tiny_config(), all_on]
+}
+
 #[test]
 fn every_trainable_tensor_gets_a_nonzero_gradient() {
-    let cfg = tiny_config();
     let (obs, act) = all_spaces();
-    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
     let rows = Rows::new(2);
-    let b = batch(&rows);
-    let (loss, _) = model.loss(&b).unwrap();
-    let grads = loss.backward().unwrap();
-    let mut missing = Vec::new();
-    for (name, var) in model.trainable() {
-        match grads.get(var.as_tensor()) {
-            Some(g) => {
-                let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
-                if !(norm > 0.0 && norm.is_finite()) {
-                    missing.push(format!("{name} (norm {norm})"));
+    for cfg in every_variant() {
+        let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+        let mut encoder = encoder();
+        encoder.state_targets = cfg.model.state_loss > 0.0;
+        let b = encoder.encode(&rows.items()).unwrap();
+        let (loss, _) = model.loss(&b).unwrap();
+        let grads = loss.backward().unwrap();
+        let mut missing = Vec::new();
+        for (name, var) in model.trainable() {
+            match grads.get(var.as_tensor()) {
+                Some(g) => {
+                    let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+                    if !(norm > 0.0 && norm.is_finite()) {
+                        missing.push(format!("{name} (norm {norm})"));
+                    }
                 }
+                None => missing.push(format!("{name} (none)")),
             }
-            None => missing.push(format!("{name} (none)")),
         }
+        assert!(model.trainable().len() > 60);
+        assert!(missing.is_empty(), "no gradient for: {missing:?} with {:?}", cfg.model);
     }
-    assert!(model.trainable().len() > 60);
-    assert!(missing.is_empty(), "no gradient for: {missing:?}");
 }
 
 #[test]
@@ -139,13 +151,18 @@ fn the_same_seed_gives_bit_identical_weights_and_outputs() {
 
 #[test]
 fn save_then_load_is_bit_exact_and_modules_load_alone() {
-    let cfg = tiny_config();
+    for cfg in every_variant() {
+        save_then_load(&cfg);
+    }
+}
+
+fn save_then_load(cfg: &RunConfig) {
     let (obs, act) = all_spaces();
-    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+    let model = CoinModel::build(cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let run = crate::checkpoint::ModuleDir(dir.path().to_path_buf());
     model.save(&run).unwrap();
-    let back = CoinModel::build(&cfg, &obs, &act, Source::Run { dir: &run, fill: false }, &Learning::default(), &Device::Cpu).unwrap();
+    let back = CoinModel::build(cfg, &obs, &act, Source::Run { dir: &run, fill: false }, &Learning::default(), &Device::Cpu).unwrap();
     let rows = Rows::new(1);
     let b = batch(&rows);
     let bits = |m: &CoinModel| -> Vec<u32> {
@@ -156,13 +173,21 @@ fn save_then_load_is_bit_exact_and_modules_load_alone() {
     assert_eq!(head.space, ActionSpace::Rotations);
     let (p, _) = crate::model::load_perception(&run.module("perception", Some("top_view")), &Device::Cpu, true).unwrap();
     assert_eq!(p.space, ObservationSpace::TopView);
+    // The controller alone keeps its token order.
+    let (c, _) = crate::model::load_controller(&run.module("controller", None), &Device::Cpu, true, &Preset::Tiny.config(0).model, 0).unwrap();
+    assert_eq!(c.token_order, cfg.model.token_order);
 }
 
 #[test]
 fn a_row_does_not_depend_on_the_rest_of_its_batch() {
-    let cfg = tiny_config();
+    for cfg in every_variant() {
+        row_independence(&cfg);
+    }
+}
+
+fn row_independence(cfg: &RunConfig) {
     let (obs, act) = all_spaces();
-    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::none(), &Device::Cpu).unwrap();
+    let model = CoinModel::build(cfg, &obs, &act, Source::Fresh, &Learning::none(), &Device::Cpu).unwrap();
     let rows = Rows::new(2);
     let items = rows.items();
     let all = encoder().encode(&items).unwrap();

@@ -200,7 +200,7 @@ impl TrainProgress {
                 eprintln!("{samples} training samples, {parameters} parameters ({trainable} learning), epochs {first_epoch}..={epochs} of {steps_per_epoch} steps");
                 bar.set_length(steps_per_epoch as u64);
             }
-            Event::Step { epoch, step, loss, accuracy, learning_rate } => {
+            Event::Step { epoch, step, loss, accuracy, learning_rate, .. } => {
                 let (l, acc) = self.smooth.map_or((loss, accuracy), |(l, a)| (0.95 * l + 0.05 * loss, 0.95 * a + 0.05 * accuracy));
                 self.smooth = Some((l, acc));
                 bar.set_prefix(epoch.to_string());

@@ -92,7 +92,7 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
     let manifest = RunManifest::read(&run)?;
     let modules = manifest.modules(&run)?;
     let m = &manifest.config.model;
-    let (controller, store) = coin_modules::model::load_controller(&modules.module("controller", None), &cfg.device, true, m.action_tokens, m.obs_tokens, 0)?;
+    let (controller, store) = coin_modules::model::load_controller(&modules.module("controller", None), &cfg.device, true, m, 0)?;
     let vocab = controller.cfg.vocab_size as u32;
     let model = Model { controller, l: m.obs_tokens, d: manifest.config.d(), q: m.action_tokens, vocab, action_spaces: cfg.action_spaces.clone(), device: cfg.device.clone() };
     let weights_sha256 = store.digest();
