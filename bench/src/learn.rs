@@ -228,13 +228,14 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
         (None, Some(n)) => format!("{}-e{n}", probe.name),
         (None, None) => probe.name.to_string(),
     };
-    let data = a.dir.join("data").join(folder);
+    let data = a.dir.join("data").join(&folder);
     let spec = DatasetSpec { combos: probe.train.clone(), episodes: probe.episodes as u64, split: Split::Train };
     generate(&data, &spec, 0, &|_| {}, &AtomicBool::new(false)).with_context(|| format!("generating {}", data.display()))?;
     let mut runs = Vec::new();
     for seed in a.first_seed..a.first_seed + a.seeds {
         let cfg = probe.config(&patch, seed)?;
-        let out = a.dir.join("runs").join(probe.name).join(&a.name).join(format!("seed-{seed}"));
+        // Runs sit under their data's folder, so other data never reuses them.
+        let out = a.dir.join("runs").join(&folder).join(&a.name).join(format!("seed-{seed}"));
         eprintln!("{} / {} / seed {seed}: {}", probe.name, a.name, out.display());
         let r = run_one(&probe, &data, cfg, &out, a.swap_rows)?;
         eprintln!("  {}", summary_line(&r));
@@ -269,13 +270,22 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
 fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: usize) -> anyhow::Result<Value> {
     let run = RunDir(out.to_path_buf());
     let mut spec = TrainSpec::new(data, &probe.train, cfg.clone(), out);
-    let mut steps: Vec<(f64, f64)> = Vec::new();
+    // Every step's (loss, gradient norm), kept beside the run so a reused or resumed run
+    // still draws its whole curve.
+    let curve = out.join("steps.json");
+    let mut steps: Vec<(f64, f64)> = match std::fs::read_to_string(&curve) {
+        Ok(text) => serde_json::from_str(&text).with_context(|| format!("{} is not a step curve", curve.display()))?,
+        Err(_) => Vec::new(),
+    };
     if run.manifest().exists() {
         let m = RunManifest::read(&run)?;
         let mut theirs = m.config.clone();
         theirs.controller.vocab_size = 0;
         if theirs != cfg {
             bail!("{} holds a run of another configuration; give this variant another --name or remove it", out.display());
+        }
+        if m.dataset.manifest_sha256 != coin_modules::checkpoint::sha256_file(&data.join(coin_env::dataset::MANIFEST))? {
+            bail!("{} holds a run trained on other data than {}; remove it", out.display(), data.display());
         }
         spec.resume = m.epochs_done < cfg.train.epochs;
         if !spec.resume {
@@ -285,16 +295,21 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
     if !run.manifest().exists() || spec.resume {
         let started = Instant::now();
         let mut last = Instant::now();
-        let mut on_event = |e: Event| {
-            if let Event::Step { epoch, step, loss, grad_norm, .. } = e {
+        let mut on_event = |e: Event| match e {
+            // An interrupted epoch is trained again from its start.
+            Event::Started { steps_per_epoch, first_epoch, .. } => steps.truncate((first_epoch - 1) * steps_per_epoch),
+            Event::Step { epoch, step, loss, grad_norm, .. } => {
                 steps.push((loss, grad_norm));
                 if last.elapsed().as_secs_f64() > 10.0 {
                     last = Instant::now();
                     eprintln!("  epoch {epoch} step {step}: loss {loss:.3} ({:.0} s)", started.elapsed().as_secs_f64());
                 }
             }
+            Event::Epoch(_) => {}
         };
-        train(&spec, &mut on_event, stop())?;
+        let trained = train(&spec, &mut on_event, stop());
+        coin_modules::checkpoint::write_atomically(&curve, serde_json::to_string(&steps)?.as_bytes())?;
+        trained?;
     }
     let m = RunManifest::read(&run)?;
     let (model, encoder) = load(&run, &m)?;
@@ -324,7 +339,7 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
         "input_dependence": swaps,
         "signal": signal,
         "history": m.history,
-        // Only steps trained in this call (a reused run has none); thinned to 500 points.
+        // Thinned to 500 points (a run from before `steps.json` has only its later steps).
         "step_curve": thin(&steps, 500),
     }))
 }
