@@ -34,6 +34,7 @@ use coin_modules::model::{CoinModel, Learning, Source};
 use coin_modules::train::{Event, RunManifest, TrainSpec, train};
 use coin_modules::{CoinTokenizer, Preset, RunConfig};
 use plotters::prelude::*;
+use rayon::prelude::*;
 use serde_json::{Value, json};
 
 #[derive(Args)]
@@ -435,19 +436,27 @@ fn input_dependence(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, 
             .collect();
         let swapped = act(&items)?;
         let (mut model_changed, mut expert_changed, mut agrees, mut labelled) = (0usize, 0usize, 0usize, 0usize);
-        for (n, &(k, j)) in pairs.iter().enumerate() {
-            let i = chosen[k];
-            let s = &set.samples[i];
+        // The expert on the swapped inputs, on every core: a goal whose objects the other
+        // state lacks makes the search exhaust the state space.
+        let experts: Vec<Option<u8>> = pairs
+            .par_iter()
+            .map(|&(k, j)| {
+                let s = &set.samples[chosen[k]];
+                let (state, goal) = if swap_instruction {
+                    (&s.state, &set.goals[set.samples[j].episode as usize])
+                } else {
+                    (&set.samples[j].state, &set.goals[s.episode as usize])
+                };
+                expert_action(state, goal, s.combo.action)
+            })
+            .collect();
+        for (n, &(k, _)) in pairs.iter().enumerate() {
+            let s = &set.samples[chosen[k]];
             if swapped[n] != base[k] {
                 model_changed += 1;
             }
-            let (state, goal) = if swap_instruction {
-                (&s.state, &set.goals[set.samples[j].episode as usize])
-            } else {
-                (&set.samples[j].state, &set.goals[s.episode as usize])
-            };
             let expert_before = s.action;
-            if let Some(e) = expert_action(state, goal, s.combo.action) {
+            if let Some(e) = experts[n] {
                 labelled += 1;
                 if e != expert_before {
                     expert_changed += 1;
@@ -662,4 +671,41 @@ fn plot(result: &Value, path: &Path) -> anyhow::Result<()> {
     let png = tiny_skia::Pixmap::from_vec(rgba, size).expect("the buffer fits the size").encode_png().context("encoding the plot")?;
     coin_modules::checkpoint::write_atomically(path, &png)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `goto3` with the `tiny` preset's defaults, one seed, as `coin-bench learn --probe goto3
+    /// --seeds 1` runs it: each combination completes at least what every one of seeds 0..4
+    /// completed in `docs/results/learning/goto3-baseline.json`, less a margin for another
+    /// CPU's rounding (the same seed gives other weights where gemm picks other kernels).
+    #[test]
+    fn goto3_learns_its_three_combinations_with_the_tiny_defaults() {
+        // Seeds 0..4 completed at least 0.825, 0.225 and 0.90 (the paper's recipe: 0.35, 0.00, 0.68).
+        const AT_LEAST: [(&str, f64); 3] = [("grid:cardinals:go_to", 0.7), ("list:rotations:go_to", 0.1), ("symbol:cardinals:go_to", 0.8)];
+        let tmp = tempfile::tempdir().unwrap();
+        let json = tmp.path().join("goto3.json");
+        let args = LearnArgs {
+            probe: "goto3".into(),
+            seeds: 1,
+            first_seed: 0,
+            config: None,
+            sets: Vec::new(),
+            name: "baseline".into(),
+            json: Some(json.clone()),
+            dir: tmp.path().to_path_buf(),
+            combos: None,
+            episodes: None,
+            swap_rows: 256,
+        };
+        run(args).unwrap();
+        let result: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        let completion = &result["runs"][0]["completion"]["by_combo"];
+        for (combo, floor) in AT_LEAST {
+            let got = completion[combo].as_f64().unwrap_or_else(|| panic!("no completion of {combo} in {completion}"));
+            assert!(got >= floor, "{combo} completed {got} of its evaluation episodes, below {floor} (every seed 0..4 did better)");
+        }
+    }
 }

@@ -121,6 +121,11 @@ pub struct ModelConfig {
     /// ([`crate::state_decoder`]); 0, the paper's, trains no decoder.
     #[serde(default)]
     pub state_loss: f64,
+    /// Standard deviation of the controller's initial action queries; `None`, the paper's, is
+    /// `initializer_range`. A query's own embedding is the same in every row, so at 0 what
+    /// the query positions hold at initialisation comes from attention alone.
+    #[serde(default)]
+    pub action_query_std: Option<f64>,
 }
 
 fn one() -> f64 {
@@ -213,8 +218,18 @@ impl Preset {
             layer_norm_epsilon: 1e-5,
             activation_function: "gelu_new".into(),
             model_type: Some("gpt2".into()),
-            initializer_range: default_initializer_range(),
+            // GPT-2's 0.02 is made for width 768; at width 32 it leaves the action queries'
+            // outputs 99.7 % the same for every row. Scaled up, the controller's output
+            // follows its input from the first step (docs/results/learning, `ir0.2`).
+            initializer_range: match self {
+                Preset::Tiny | Preset::Cpu => 0.2,
+                Preset::Paper => default_initializer_range(),
+            },
         };
+        // The learning benchmark's fixes of the small model (docs/results/learning): every
+        // observation reaches the controller at initialisation, and the observation sees the
+        // instruction. `paper` keeps the paper's recipe, unmeasured at its size.
+        let small = matches!(self, Preset::Tiny | Preset::Cpu);
         let model = ModelConfig {
             obs_tokens: 10,
             action_tokens: 4,
@@ -230,12 +245,13 @@ impl Preset {
             max_obs_tokens: 96,
             head_hidden: d,
             resnet18_weights: None,
-            token_order: Default::default(),
+            token_order: if small { crate::controller::TokenOrder::PromptFirst } else { crate::controller::TokenOrder::ObsFirst },
             adapter_bias_std: default_adapter_bias_std(),
-            zero_encoder_biases: false,
-            token_embedding_scale: 1.0,
+            zero_encoder_biases: small,
+            token_embedding_scale: if small { 50.0 } else { 1.0 },
             state_loss: 0.0,
-            encoder_norm: false,
+            encoder_norm: small,
+            action_query_std: None,
         };
         let train = match self {
             Preset::Tiny => TrainConfig {

@@ -132,7 +132,8 @@ pub struct Controller {
 }
 
 impl Controller {
-    pub fn new(vb: VarBuilder, cfg: &Gpt2Config, obs_tokens: usize, action_tokens: usize, token_order: TokenOrder) -> Result<Controller> {
+    /// `query_std`: the action queries' initial standard deviation (`None`: `initializer_range`).
+    pub fn new(vb: VarBuilder, cfg: &Gpt2Config, obs_tokens: usize, action_tokens: usize, token_order: TokenOrder, query_std: Option<f64>) -> Result<Controller> {
         let d = cfg.n_embd;
         let normal = Init::Randn { mean: 0.0, stdev: cfg.initializer_range };
         let blocks = (0..cfg.n_layer).map(|i| Block::new(vb.pp("h").pp(i), cfg)).collect::<Result<Vec<_>>>()?;
@@ -143,7 +144,11 @@ impl Controller {
             wpe: vb.pp("wpe").get_with_hints((cfg.n_positions, d), "weight", Init::Randn { mean: 0.0, stdev: cfg.initializer_range / 2.0 })?,
             blocks,
             ln_f: LayerNorm::new(vb.pp("ln_f"), d, cfg.layer_norm_epsilon)?,
-            queries: vb.pp("action_queries").get_with_hints((action_tokens, d), "weight", normal)?,
+            queries: vb.pp("action_queries").get_with_hints(
+                (action_tokens, d),
+                "weight",
+                Init::Randn { mean: 0.0, stdev: query_std.unwrap_or(cfg.initializer_range) },
+            )?,
             obs_tokens,
         })
     }

@@ -178,7 +178,7 @@ pub fn load_controller(dir: &Path, device: &Device, frozen: bool, defaults: &Mod
     let store = ParamStore::from_safetensors("controller", &dir.join("model.safetensors"), &["transformer."], device)?
         .drawing_missing(seed, &["action_queries"]);
     let store = if frozen { store.freezing(&[""]) } else { store };
-    let c = Controller::new(store.var_builder(), &gpt2, obs, act, order).map_err(|e| at(dir, e))?;
+    let c = Controller::new(store.var_builder(), &gpt2, obs, act, order, defaults.action_query_std).map_err(|e| at(dir, e))?;
     // Only whole layers past n_layer: a Hugging Face checkpoint also holds its tied head and,
     // in each layer, the attention's mask buffers.
     let past_the_last = |n: &str| n.strip_prefix("h.").and_then(|r| r.split('.').next()).and_then(|i| i.parse::<usize>().ok()).is_some_and(|i| i >= gpt2.n_layer);
@@ -275,7 +275,7 @@ impl CoinModel {
             None => {
                 missing("controller".into())?;
                 let store = ParamStore::seeded("controller", seed, device).freezing(&frozen_all(learning.learns(Part::Controller)));
-                (Controller::new(store.var_builder(), &config.controller, config.model.obs_tokens, q, config.model.token_order)?, store)
+                (Controller::new(store.var_builder(), &config.controller, config.model.obs_tokens, q, config.model.token_order, config.model.action_query_std)?, store)
             }
         };
         stores.insert(ModuleId::Controller, cstore);

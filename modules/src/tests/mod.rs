@@ -73,6 +73,7 @@ fn every_variant() -> Vec<RunConfig> {
     let m = &mut all_on.model;
     m.token_order = crate::controller::TokenOrder::PromptFirst;
     (m.zero_encoder_biases, m.encoder_norm, m.token_embedding_scale, m.state_loss) = (true, true, 50.0, 1.0);
+    m.action_query_std = Some(0.0);
     vec![tiny_config(), all_on]
 }
 

@@ -46,8 +46,10 @@ fn under_sustained_load_no_message_is_lost_and_no_process_grows() {
     assert_eq!(growth.len(), 14, "every process's memory was read: {growth:?}");
     for (process, g) in &growth {
         // Flat: what an allocator settles by, not a leak (a leak of one row per step would be
-        // tens of MiB here).
-        let allowed = (g.warm_kib / 10).max(8 * 1024) as i64;
+        // hundreds of MiB here). An image module first meeting the largest batch after the
+        // warm-up point allocates its f32 input then (256 × 3 × 64 × 64 × 4 B = 12 MiB; seen
+        // once, side_view +11.6 MiB, when the other graph tests loaded the machine).
+        let allowed = (g.warm_kib / 10).max(16 * 1024) as i64;
         assert!(g.growth_kib <= allowed, "{process} grew from {} to {} KiB after warming up", g.warm_kib, g.end_kib);
     }
     assert_graph_gone(&graph);

@@ -247,7 +247,7 @@ fn agents(experiment: Experiment, scale: &Scale, seed: u64, only: &[Combination]
 
 /// Runs `experiment` for every seed into `dir`, skipping what is done there; `only`, if not
 /// empty, keeps those of the grid's combinations (for `individual`).
-pub fn run(experiment: Experiment, preset: Preset, dir: &Path, seeds: u64, only: &[Combination]) -> anyhow::Result<()> {
+pub fn run(experiment: Experiment, preset: Preset, dir: &Path, seeds: u64, only: &[Combination], config: &[String]) -> anyhow::Result<()> {
     let mut results = Results::open(dir, preset)?;
     let scale = results.scale.clone();
     if !only.is_empty() && !scale.combos().iter().any(|c| only.contains(c)) {
@@ -275,10 +275,11 @@ pub fn run(experiment: Experiment, preset: Preset, dir: &Path, seeds: u64, only:
                 std::fs::create_dir_all(run.parent().expect("a run has a parent")).with_context(|| format!("creating {}", run.display()))?;
                 let (episodes, epochs, seed) = (a.episodes.to_string(), a.epochs.to_string(), a.seed.to_string());
                 let train = format_spec(&a.train);
-                coin(&[
+                let args = [
                     "train", "--data", &s(&data), "--combos", &train, "--episodes", &episodes, "--preset", &preset_name, "--epochs", &epochs, "--seed", &seed,
                     "--out", &s(&run),
-                ])?;
+                ];
+                coin(&[&args[..], &config.iter().map(String::as_str).collect::<Vec<_>>()].concat())?;
             }
             let json = at("evals").join(format!("{}.json", a.name));
             if !json.exists() {

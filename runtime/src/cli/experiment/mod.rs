@@ -56,6 +56,10 @@ pub struct ExperimentArgs {
     /// individual: only the preset's combinations that this spec names (all by default).
     #[arg(long, value_parser = combos_arg)]
     combos: Option<Combos>,
+    /// A run configuration (JSON, any subset of `controller`, `model`, `train`) over the
+    /// preset's for every agent trained, e.g. `configs/paper-recipe.json` for the paper's recipe.
+    #[arg(long)]
+    config: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -75,16 +79,18 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
         return Err(UsageError(format!("--combos is for individual, not {}", a.experiment)).into());
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    // Passed to every `coin train` of the experiment.
+    let config: Vec<String> = a.config.iter().flat_map(|c| ["--config".to_string(), c.display().to_string()]).collect();
     match a.experiment {
         Experiment::NewObservation => {
             if a.seeds > 1 {
                 return Err(UsageError("new-observation runs one seed; drop --seeds".into()).into());
             }
-            new_observation::run(a.preset, &a.out, &a.spaces)?
+            new_observation::run(a.preset, &a.out, &a.spaces, &config)?
         }
         e => {
             let only = a.combos.map(|c| c.0).unwrap_or_default();
-            holdout::run(e, a.preset, &a.out, a.seeds, &only)?
+            holdout::run(e, a.preset, &a.out, a.seeds, &only, &config)?
         }
     }
     report::write(&a.out)

@@ -129,7 +129,7 @@ fn mean_completion(report: &Path) -> anyhow::Result<f64> {
 }
 
 /// Trains `run` as `args` say unless it is complete, going on with it if it was cut short.
-fn train(run: &Path, epochs: usize, args: &[&str]) -> anyhow::Result<()> {
+fn train(run: &Path, epochs: usize, args: &[&str], config: &[String]) -> anyhow::Result<()> {
     if trained(run, epochs) {
         println!("{} is trained already", run.display());
         return Ok(());
@@ -137,6 +137,7 @@ fn train(run: &Path, epochs: usize, args: &[&str]) -> anyhow::Result<()> {
     let e = epochs.to_string();
     let r = run.display().to_string();
     let mut all: Vec<&str> = args.to_vec();
+    all.extend(config.iter().map(String::as_str));
     all.extend(["--epochs", &e, "--out", &r]);
     if run.join("run.json").exists() {
         // `--resume` takes its settings from the run.
@@ -154,7 +155,7 @@ fn eval(run: &Path, combos: &str, episodes: usize, json: &Path) -> anyhow::Resul
     mean_completion(json)
 }
 
-pub fn run(preset: Preset, out: &Path, spaces: &[ObservationSpace]) -> anyhow::Result<()> {
+pub fn run(preset: Preset, out: &Path, spaces: &[ObservationSpace], config: &[String]) -> anyhow::Result<()> {
     let scale = Scale::of(preset);
     let preset = preset.to_string();
     let spaces: Vec<ObservationSpace> = if spaces.is_empty() { scale.observations.clone() } else { spaces.to_vec() };
@@ -182,7 +183,7 @@ pub fn run(preset: Preset, out: &Path, spaces: &[ObservationSpace]) -> anyhow::R
         let mut r = SpaceResult::default();
         println!("\n== {space}: the agent without it, trained on {others}");
         let base = dir.join("base");
-        train(&base, scale.epochs, &["train", "--data", &s(&data), "--combos", &others, "--preset", &preset])?;
+        train(&base, scale.epochs, &["train", "--data", &s(&data), "--combos", &others, "--preset", &preset], config)?;
 
         for (name, divisor) in FRACTIONS {
             let episodes = (scale.episodes / divisor).max(1);
@@ -202,12 +203,12 @@ pub fn run(preset: Preset, out: &Path, spaces: &[ObservationSpace]) -> anyhow::R
 
         println!("\n== {space}: an agent trained from scratch on its combinations alone");
         let scratch = dir.join("scratch");
-        train(&scratch, scale.epochs, &["train", "--data", &s(&data), "--combos", &mine, "--preset", &preset])?;
+        train(&scratch, scale.epochs, &["train", "--data", &s(&data), "--combos", &mine, "--preset", &preset], config)?;
         r.scratch = Some(eval(&scratch, &mine, scale.eval_episodes, &dir.join("scratch.json"))?);
 
         println!("\n== {space}: the agent fine-tuned on its combinations in process, everything learning");
         let finetune = dir.join("finetune");
-        train(&finetune, scale.finetune_epochs, &["train", "--data", &s(&data), "--combos", &mine, "--preset", &preset, "--init", &s(&base)])?;
+        train(&finetune, scale.finetune_epochs, &["train", "--data", &s(&data), "--combos", &mine, "--preset", &preset, "--init", &s(&base)], config)?;
         r.finetune = Some(eval(&finetune, &mine, scale.eval_episodes, &dir.join("finetune.json"))?);
 
         results.spaces.insert(space.name().to_string(), r);
