@@ -275,11 +275,12 @@ pub fn run(experiment: Experiment, preset: Preset, dir: &Path, seeds: u64, only:
                 std::fs::create_dir_all(run.parent().expect("a run has a parent")).with_context(|| format!("creating {}", run.display()))?;
                 let (episodes, epochs, seed) = (a.episodes.to_string(), a.epochs.to_string(), a.seed.to_string());
                 let train = format_spec(&a.train);
-                let args = [
-                    "train", "--data", &s(&data), "--combos", &train, "--episodes", &episodes, "--preset", &preset_name, "--epochs", &epochs, "--seed", &seed,
-                    "--out", &s(&run),
+                let (data, run) = (s(&data), s(&run));
+                let mut args = vec![
+                    "train", "--data", &data, "--combos", &train, "--episodes", &episodes, "--preset", &preset_name, "--epochs", &epochs, "--seed", &seed, "--out", &run,
                 ];
-                coin(&[&args[..], &config.iter().map(String::as_str).collect::<Vec<_>>()].concat())?;
+                args.extend(config.iter().map(String::as_str));
+                coin(&args)?;
             }
             let json = at("evals").join(format!("{}.json", a.name));
             if !json.exists() {
