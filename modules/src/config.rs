@@ -6,6 +6,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
+use crate::perception::image::ImageBackbone;
 
 fn default_eps() -> f64 {
     1e-5
@@ -89,6 +90,16 @@ pub struct ModelConfig {
     pub image_size: usize,
     /// Channels of the image CNN's first two layers (the third gives `n_embd`).
     pub cnn_channels: [usize; 2],
+    /// The TopView and SideView backbone without ResNet-18 weights: the small CNN or one
+    /// vector per grid cell (absent in older configs: the CNN).
+    #[serde(default)]
+    pub image_encoder: ImageBackbone,
+    /// Feed the trainable image backbones each pixel's difference from the empty world's frame
+    /// (the floor, its lines or tiles, the sky) instead of the raw colour, so an empty cell
+    /// reads as zero, as an empty Grid cell does. Not for the ResNet-18 trunk, which expects
+    /// its own inputs.
+    #[serde(default)]
+    pub image_subtract_background: bool,
     /// Hidden channels of the Grid convolutions, the List and inventory 1-D convolutions.
     pub hidden: usize,
     /// Longest Text or Symbol observation in tokens.
@@ -238,6 +249,11 @@ impl Preset {
                 Preset::Tiny | Preset::Cpu => [8, 16],
                 Preset::Paper => [32, 64],
             },
+            // TopView and SideView learn nothing at `goto3`'s budget with the CNN on raw pixels
+            // (its output collapses to a constant within an epoch); one vector per cell, read
+            // where the renderer draws it, less the empty world's frame, learns both.
+            image_encoder: if small { ImageBackbone::Cells } else { ImageBackbone::Cnn },
+            image_subtract_background: small,
             hidden: match self {
                 Preset::Tiny | Preset::Cpu => 32,
                 Preset::Paper => 256,

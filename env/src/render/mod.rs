@@ -150,6 +150,23 @@ impl Sheet {
         }
     }
 
+    /// Per cell, the smallest box `[x0, y0, x1, y1)` holding every figure that can be drawn
+    /// on it.
+    fn cell_regions(&self) -> Vec<[usize; 4]> {
+        (0..CELLS)
+            .map(|cell| {
+                let sprites = self.objects[cell * 16..(cell + 1) * 16]
+                    .iter()
+                    .chain(&self.agents[cell * 4..(cell + 1) * 4])
+                    .filter(|s| s.w > 0);
+                sprites.fold([usize::MAX, usize::MAX, 0, 0], |[x0, y0, x1, y1], s| {
+                    let h = s.rgba.len() / s.w;
+                    [x0.min(s.x0), y0.min(s.y0), x1.max(s.x0 + s.w), y1.max(s.y0 + h)]
+                })
+            })
+            .collect()
+    }
+
     fn object(&self, at: Pos, o: Object) -> &Sprite {
         &self.objects[at.cell() * 16 + o.shape.index() * 4 + o.color.index()]
     }
@@ -218,6 +235,25 @@ impl Renderer {
         }
     }
 
+    /// Where each cell is drawn in `view`, in cell order (row-major from the north-west): the
+    /// smallest pixel box `[x0, y0, x1, y1)` that holds every object and agent figure on that
+    /// cell. TopView's boxes lie inside their cells; SideView's follow the perspective, and a
+    /// near cell's figures reach up into the cells behind it.
+    pub fn cell_regions(&self, view: View) -> Vec<[usize; 4]> {
+        match view {
+            View::Top => self.top.cell_regions(),
+            View::Side => self.side.cell_regions(),
+        }
+    }
+
+    /// The empty world's frame in `view` (no agent, no objects), RGB u8 `[3, size, size]`.
+    pub fn background(&self, view: View) -> &[u8] {
+        match view {
+            View::Top => &self.top.background,
+            View::Side => &self.side.background,
+        }
+    }
+
     /// The frame as an interleaved RGBA PNG.
     pub fn png(&self, view: View, s: &State) -> Vec<u8> {
         let mut chw = vec![0u8; 3 * self.size * self.size];
@@ -241,4 +277,48 @@ pub fn chw_to_png(chw: &[u8], width: usize, height: usize) -> Vec<u8> {
     }
     pm.encode_png()
         .expect("PNG encoding of an in-memory pixmap")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Renderer, View};
+    use crate::state::{Color, Direction, Item, Object, Place, Pos, Shape, State};
+
+    /// Every pixel a state changes from the background lies in the region of a cell that holds
+    /// the agent or an object: what a cell-wise image encoder relies on.
+    #[test]
+    fn figures_stay_in_their_cells_regions() {
+        for size in [28, 64, 100] {
+            let r = Renderer::new(size).unwrap();
+            for view in [View::Top, View::Side] {
+                let regions = r.cell_regions(view);
+                assert_eq!(regions.len(), 49);
+                for (cell, &[x0, y0, x1, y1]) in regions.iter().enumerate() {
+                    assert!(x0 < x1 && y0 < y1 && x1 <= size && y1 <= size, "{view:?} {size}: cell {cell} {:?}", regions[cell]);
+                    if view == View::Top {
+                        let (cx, cy, c) = ((cell % 7) as f32, (cell / 7) as f32, size as f32 / 7.0);
+                        assert!(x0 as f32 >= (cx * c).floor() && x1 as f32 <= ((cx + 1.0) * c).ceil(), "top {size}: cell {cell}");
+                        assert!(y0 as f32 >= (cy * c).floor() && y1 as f32 <= ((cy + 1.0) * c).ceil(), "top {size}: cell {cell}");
+                    }
+                }
+                let background = r.background(view);
+                for k in 0..49usize {
+                    let agent = Pos::new((k % 7) as u8, (k * 3 % 7) as u8);
+                    let object = Pos::new(((k + 2) % 7) as u8, (k / 7) as u8);
+                    let items = [Item { object: Object::new(Shape::ALL[k % 4], Color::ALL[k / 4 % 4]), place: Place::Floor(object) }];
+                    let s = State::new(agent, Direction::ALL[k % 4], &items).unwrap();
+                    let mut frame = vec![0u8; 3 * size * size];
+                    r.render(view, &s, &mut frame);
+                    let inside = |cell: usize, x: usize, y: usize| {
+                        let [x0, y0, x1, y1] = regions[cell];
+                        (x0..x1).contains(&x) && (y0..y1).contains(&y)
+                    };
+                    for i in (0..size * size).filter(|&i| (0..3).any(|c| frame[c * size * size + i] != background[c * size * size + i])) {
+                        let (x, y) = (i % size, i / size);
+                        assert!(inside(agent.cell(), x, y) || inside(object.cell(), x, y), "{view:?} {size}: pixel ({x}, {y}) of state {k}");
+                    }
+                }
+            }
+        }
+    }
 }

@@ -980,7 +980,7 @@ mod unfold_tests {
 
     #[test]
     fn unfold_matches_narrowing_and_its_gradient() {
-        for (k, stride, pad, size) in [(3, 1, 1, 7), (4, 2, 1, 8), (7, 1, 3, 5)] {
+        for (k, stride, pad, size) in [(3, 1, 1, 7), (4, 2, 1, 8), (7, 1, 3, 5), (10, 9, 0, 64)] {
             let n = 2 * 4 * size * size;
             let v: Vec<f32> = (0..n).map(|i| (i as f32 * 0.61).sin()).collect();
             let x = Var::from_tensor(&Tensor::from_vec(v, (2, size, size, 4), &Device::Cpu).unwrap()).unwrap();

@@ -1,18 +1,41 @@
-//! TopView and SideView: a small trainable CNN, three 4×4 stride-2 convolutions with ReLU
-//! (64 px → 8×8 vectors); or a frozen ResNet-18 trunk with a trainable projection
-//! ([`super::resnet`], 64 px → 4×4 vectors); then the inventory's four.
+//! TopView and SideView, three backbones ([`ImageBackbone`]), then the inventory's four vectors:
+//! - `cnn`: a small trainable CNN, three 4×4 stride-2 convolutions with ReLU (64 px → 8×8
+//!   vectors);
+//! - `cells`: one vector per grid cell, as Grid has. Each cell's region of the picture (where
+//!   the world's renderer draws that cell's figures: a square in TopView, the perspective's
+//!   box in SideView, [`coin_env::Renderer::cell_regions`]) is resampled to one patch, and the
+//!   7×7 patches go through a patch convolution (kernel and stride one patch) and a pointwise
+//!   layer, both with ReLU, then a 3×3 convolution over the cells (→ 7×7 vectors);
+//! - `resnet18`: a frozen ResNet-18 trunk with a trainable projection ([`super::resnet`],
+//!   64 px → 4×4 vectors), when `resnet18_weights` is given.
 
 use candle_core::{Device, Module, Tensor};
 use candle_nn::VarBuilder;
+
+use coin_env::{Renderer, View};
 
 use super::resnet::{self, ResNetTrunk};
 use super::{InventoryEncoder, InventoryInput};
 use crate::error::{ModelError, Result};
 use crate::nn::{Conv, Dense};
 
+/// The trainable backbone of TopView and SideView (`ModelConfig::image_encoder`; absent in
+/// older configs: `cnn`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageBackbone {
+    #[default]
+    Cnn,
+    Cells,
+}
+
+/// Grid cells per side.
+const CELLS: usize = 7;
+
 #[derive(Debug, Clone)]
 enum Backbone {
     Cnn { conv1: Conv, conv2: Conv, conv3: Conv },
+    Cells { mosaic: Mosaic, patch: Conv, point: Conv, mix: Conv },
     ResNet { trunk: ResNetTrunk, proj: Dense },
 }
 
@@ -21,15 +44,40 @@ pub struct ImageEncoder {
     backbone: Backbone,
     inventory: InventoryEncoder,
     size: usize,
+    /// The empty world's frame `[3, size, size]`, subtracted from every image when
+    /// `subtract_background` is on.
+    background: Option<std::sync::Arc<[u8]>>,
 }
 
 /// Where the frozen ResNet-18 trunk's tensors live in a perception module.
 pub const BACKBONE_PREFIX: &str = "encoder.backbone.";
 
 impl ImageEncoder {
-    pub fn new(vb: VarBuilder, channels: [usize; 2], hidden: usize, d: usize, size: usize, resnet: bool) -> Result<ImageEncoder> {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        vb: VarBuilder,
+        view: View,
+        kind: ImageBackbone,
+        subtract_background: bool,
+        channels: [usize; 2],
+        hidden: usize,
+        d: usize,
+        size: usize,
+        resnet: bool,
+    ) -> Result<ImageEncoder> {
+        let renderer = || Renderer::new(size).map_err(|e| ModelError::Invalid(format!("image_size: {e}")));
+        let background = if subtract_background && !resnet { Some(renderer()?.background(view).into()) } else { None };
         let backbone = if resnet {
             Backbone::ResNet { trunk: ResNetTrunk::new(vb.pp("backbone"))?, proj: Dense::kaiming(vb.pp("proj"), resnet::CHANNELS, d)? }
+        } else if kind == ImageBackbone::Cells {
+            let mosaic = Mosaic::new(&renderer()?, view, size);
+            let side = mosaic.side;
+            Backbone::Cells {
+                mosaic,
+                patch: Conv::new(vb.pp("patch"), 2, 3, hidden, side, side, (0, 0))?,
+                point: Conv::new(vb.pp("point"), 2, hidden, hidden, 1, 1, (0, 0))?,
+                mix: Conv::new(vb.pp("mix"), 2, hidden, d, 3, 1, (1, 1))?,
+            }
         } else {
             let halve = |vb, i, o| Conv::new(vb, 2, i, o, 4, 2, (1, 1));
             Backbone::Cnn {
@@ -38,17 +86,17 @@ impl ImageEncoder {
                 conv3: halve(vb.pp("conv3"), channels[1], d)?,
             }
         };
-        Ok(ImageEncoder { backbone, inventory: InventoryEncoder::new(vb.pp("inventory"), hidden, d)?, size })
+        Ok(ImageEncoder { backbone, inventory: InventoryEncoder::new(vb.pp("inventory"), hidden, d)?, size, background })
     }
 
     /// Vectors per observation: one per cell of the final feature map, plus the inventory's.
     pub fn length(&self) -> usize {
-        Self::length_for(self.size, matches!(self.backbone, Backbone::ResNet { .. }))
-    }
-
-    pub fn length_for(size: usize, resnet: bool) -> usize {
-        // Saturating: a config's image_size may be anything, and then no checkpoint matches.
-        (size / if resnet { 16 } else { 8 }).saturating_pow(2).saturating_add(4)
+        let side = match self.backbone {
+            Backbone::Cnn { .. } => self.size / 8,
+            Backbone::Cells { .. } => CELLS,
+            Backbone::ResNet { .. } => self.size / 16,
+        };
+        side * side + 4
     }
 
     pub fn forward(&self, pixels: &[u8], size: usize, inv: &InventoryInput, dev: &Device) -> Result<(Tensor, Tensor)> {
@@ -58,20 +106,12 @@ impl ImageEncoder {
         let n = inv.len();
         let cells = match &self.backbone {
             Backbone::Cnn { conv1, conv2, conv3 } => {
-                // RGB u8 [n, 3, s, s] to f32 in [0, 1], channels last.
-                let plane = size * size;
-                let mut x = vec![0f32; pixels.len()];
-                for (k, img) in pixels.chunks_exact(3 * plane).enumerate() {
-                    for p in 0..plane {
-                        for c in 0..3 {
-                            x[k * 3 * plane + p * 3 + c] = img[c * plane + p] as f32 * (1.0 / 255.0);
-                        }
-                    }
-                }
-                let x = Tensor::from_vec(x, (n, size, size, 3), dev)?;
-                let y = conv3.forward_2d(&conv2.forward_2d_relu(&conv1.forward_2d_relu(&x)?)?)?;
-                let (_, h, w, d) = y.dims4()?;
-                y.reshape((n, h * w, d))?
+                let x = channels_last(pixels, n, size, self.background.as_deref(), None, dev)?;
+                flatten(conv3.forward_2d(&conv2.forward_2d_relu(&conv1.forward_2d_relu(&x)?)?)?)?
+            }
+            Backbone::Cells { mosaic, patch, point, mix } => {
+                let x = channels_last(pixels, n, size, self.background.as_deref(), Some(mosaic), dev)?;
+                flatten(mix.forward_2d(&point.forward_2d_relu(&patch.forward_2d_relu(&x)?)?)?)?
             }
             Backbone::ResNet { trunk, proj } => {
                 let x: Vec<f32> = pixels.iter().map(|&p| p as f32 * (1.0 / 255.0)).collect();
@@ -84,4 +124,63 @@ impl ImageEncoder {
         let mask = Tensor::cat(&[&Tensor::ones((n, cells.dim(1)?), candle_core::DType::F32, dev)?, &im], 1)?;
         Ok((Tensor::cat(&[&cells, &iv], 1)?, mask))
     }
+}
+
+/// Each cell's region of the picture resampled (nearest pixel) to a `side`×`side` patch, the
+/// patches laid out as the cells are: a `[7 · side, 7 · side]` mosaic. `side` is the largest
+/// region's side, so no region loses pixels.
+#[derive(Debug, Clone)]
+struct Mosaic {
+    side: usize,
+    /// The image pixel (`y · size + x`) each mosaic pixel reads, row-major.
+    source: std::sync::Arc<[u32]>,
+}
+
+impl Mosaic {
+    fn new(renderer: &Renderer, view: View, size: usize) -> Mosaic {
+        let regions = renderer.cell_regions(view);
+        let side = regions.iter().map(|&[x0, y0, x1, y1]| (x1 - x0).max(y1 - y0)).max().unwrap_or(1);
+        let width = CELLS * side;
+        let mut source = vec![0u32; width * width];
+        for (cell, &[x0, y0, x1, y1]) in regions.iter().enumerate() {
+            let (cx, cy) = (cell % CELLS, cell / CELLS);
+            for v in 0..side {
+                // The centre of patch pixel v, in the region's pixels.
+                let y = y0 + (2 * v + 1) * (y1 - y0) / (2 * side);
+                for u in 0..side {
+                    let x = x0 + (2 * u + 1) * (x1 - x0) / (2 * side);
+                    source[(cy * side + v) * width + cx * side + u] = (y * size + x) as u32;
+                }
+            }
+        }
+        Mosaic { side, source: source.into() }
+    }
+}
+
+/// RGB u8 `[n, 3, s, s]` to f32 channels last, `[n, s, s, 3]` or through a mosaic `[n, 7 ·
+/// side, 7 · side, 3]`: in [0, 1], or less a `background` frame in [-1, 1], so that what the
+/// empty world shows reads as zero.
+fn channels_last(pixels: &[u8], n: usize, size: usize, background: Option<&[u8]>, mosaic: Option<&Mosaic>, dev: &Device) -> Result<Tensor> {
+    let plane = size * size;
+    let width = mosaic.map_or(size, |m| CELLS * m.side);
+    let out = width * width;
+    let mut x = vec![0f32; n * 3 * out];
+    let value = |img: &[u8], i: usize| (img[i] as f32 - background.map_or(0.0, |b| b[i] as f32)) * (1.0 / 255.0);
+    for (k, img) in pixels.chunks_exact(3 * plane).enumerate() {
+        let dst = &mut x[k * 3 * out..(k + 1) * 3 * out];
+        for c in 0..3 {
+            let channel = dst.iter_mut().skip(c).step_by(3);
+            match mosaic {
+                Some(m) => channel.zip(m.source.iter()).for_each(|(d, &p)| *d = value(img, c * plane + p as usize)),
+                None => channel.enumerate().for_each(|(p, d)| *d = value(img, c * plane + p)),
+            }
+        }
+    }
+    Ok(Tensor::from_vec(x, (n, width, width, 3), dev)?)
+}
+
+/// `[n, h, w, d]` → `[n, h · w, d]`.
+fn flatten(y: Tensor) -> Result<Tensor> {
+    let (n, h, w, d) = y.dims4()?;
+    Ok(y.reshape((n, h * w, d))?)
 }

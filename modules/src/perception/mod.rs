@@ -6,7 +6,7 @@
 //! | Text, Symbol | token + position embeddings, 1-D convolutions of kernels 7, 2, 1 with ReLU, layer norm | one per token |
 //! | Grid | two 3×3 2-D convolutions with ReLU | 49 cells + 4 inventory slots |
 //! | List | two 1-D convolutions (kernel 1) with ReLU over the rows | 5 rows + 4 inventory slots |
-//! | TopView, SideView | a small CNN (three 4×4 stride-2 convolutions with ReLU), or a frozen ResNet-18 trunk and a projection | `(size / 8)²` or `(size / 16)²` + 4 inventory slots |
+//! | TopView, SideView | a small CNN (three 4×4 stride-2 convolutions with ReLU); or `cells`, each cell's region as one patch, a patch convolution, a pointwise layer and a 3×3 convolution; or a frozen ResNet-18 trunk and a projection | `(size / 8)²`, 49 or `(size / 16)²` + 4 inventory slots |
 //!
 //! The inventory `[4, 8]` is embedded by two 1-D convolutions (kernel 1). The last layer of
 //! the Grid, List, image and inventory encoders is linear: behind a ReLU it could die and cut
@@ -142,7 +142,8 @@ impl PerceptionModule {
             ObservationSpace::Grid => (Encoder::Grid(grid::GridEncoder::new(enc, cfg.hidden, d)?), grid::LENGTH),
             ObservationSpace::List => (Encoder::List(list::ListEncoder::new(enc, cfg.hidden, d)?), list::LENGTH),
             ObservationSpace::TopView | ObservationSpace::SideView => {
-                let e = image::ImageEncoder::new(enc, cfg.cnn_channels, cfg.hidden, d, cfg.image_size, cfg.resnet18())?;
+                let view = if space == ObservationSpace::TopView { coin_env::View::Top } else { coin_env::View::Side };
+                let e = image::ImageEncoder::new(enc, view, cfg.image_encoder, cfg.image_subtract_background, cfg.cnn_channels, cfg.hidden, d, cfg.image_size, cfg.resnet18())?;
                 let len = e.length();
                 (Encoder::Image(e), len)
             }

@@ -67,14 +67,17 @@ fn batch(rows: &Rows) -> Batch {
     encoder().encode(&rows.items()).unwrap()
 }
 
-/// The preset's configuration, and one with every model option the paper lacks switched on.
+/// The preset's configuration, one with every model option the paper lacks switched on, and
+/// one with the image CNN on raw pixels.
 fn every_variant() -> Vec<RunConfig> {
     let mut all_on = tiny_config();
     let m = &mut all_on.model;
     m.token_order = crate::controller::TokenOrder::PromptFirst;
     (m.zero_encoder_biases, m.encoder_norm, m.token_embedding_scale, m.state_loss) = (true, true, 50.0, 1.0);
     m.action_query_std = Some(0.0);
-    vec![tiny_config(), all_on]
+    let mut cnn = tiny_config();
+    (cnn.model.image_encoder, cnn.model.image_subtract_background) = (crate::perception::image::ImageBackbone::Cnn, false);
+    vec![tiny_config(), all_on, cnn]
 }
 
 #[test]
