@@ -65,12 +65,17 @@ impl ImageEncoder {
         size: usize,
         resnet: bool,
     ) -> Result<ImageEncoder> {
-        let renderer = || Renderer::new(size).map_err(|e| ModelError::Invalid(format!("image_size: {e}")));
-        let background = if subtract_background && !resnet { Some(renderer()?.background(view).into()) } else { None };
+        let cells = !resnet && kind == ImageBackbone::Cells;
+        let renderer = if cells || (subtract_background && !resnet) {
+            Some(Renderer::new(size).map_err(|e| ModelError::Invalid(format!("image_size: {e}")))?)
+        } else {
+            None
+        };
+        let background = renderer.as_ref().filter(|_| subtract_background && !resnet).map(|r| r.background(view).into());
         let backbone = if resnet {
             Backbone::ResNet { trunk: ResNetTrunk::new(vb.pp("backbone"))?, proj: Dense::kaiming(vb.pp("proj"), resnet::CHANNELS, d)? }
-        } else if kind == ImageBackbone::Cells {
-            let mosaic = Mosaic::new(&renderer()?, view, size);
+        } else if let Some(renderer) = renderer.as_ref().filter(|_| cells) {
+            let mosaic = Mosaic::new(renderer, view, size);
             let side = mosaic.side;
             Backbone::Cells {
                 mosaic,
@@ -96,7 +101,8 @@ impl ImageEncoder {
             Backbone::Cells { .. } => CELLS,
             Backbone::ResNet { .. } => self.size / 16,
         };
-        side * side + 4
+        // Saturating: a config's image_size may be anything, and then no checkpoint matches.
+        side.saturating_mul(side).saturating_add(4)
     }
 
     pub fn forward(&self, pixels: &[u8], size: usize, inv: &InventoryInput, dev: &Device) -> Result<(Tensor, Tensor)> {
