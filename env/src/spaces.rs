@@ -119,6 +119,15 @@ impl ObservationSpace {
     pub fn is_text(self) -> bool {
         matches!(self, ObservationSpace::Text | ObservationSpace::Symbol)
     }
+
+    /// The image view of TopView and SideView; `None` for the other spaces.
+    pub fn view(self) -> Option<crate::render::View> {
+        match self {
+            ObservationSpace::TopView => Some(crate::render::View::Top),
+            ObservationSpace::SideView => Some(crate::render::View::Side),
+            _ => None,
+        }
+    }
 }
 
 /// One environment instance's spaces: `(O_m, A_n, I_k)` in the paper.

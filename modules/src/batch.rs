@@ -7,7 +7,6 @@ use std::collections::BTreeMap;
 use coin_env::observation::{
     GRID_LEN, INVENTORY_LEN, INVENTORY_ROWS, LIST_LEN, LIST_ROWS, Observer, symbol, text, write_grid, write_inventory, write_list,
 };
-use coin_env::render::View;
 use coin_env::{ActionSpace, ObservationSpace, State};
 
 use crate::controller::Prompts;
@@ -153,7 +152,7 @@ impl BatchEncoder {
                 ObsInput::List { rows, mask, inventory: Self::inventory(members) }
             }
             ObservationSpace::TopView | ObservationSpace::SideView => {
-                let view = if space == ObservationSpace::TopView { View::Top } else { View::Side };
+                let view = space.view().expect("an image space");
                 let size = self.observer.renderer().size();
                 let frame = 3 * size * size;
                 let mut pixels = vec![0u8; n * frame];

@@ -13,7 +13,7 @@ pub use tensor::{
 };
 pub use text::{symbol, text};
 
-use crate::render::{RenderError, Renderer, View};
+use crate::render::{RenderError, Renderer};
 use crate::spaces::ObservationSpace;
 use crate::state::State;
 
@@ -111,11 +111,7 @@ impl Observer {
                 }
             }
             ObservationSpace::TopView | ObservationSpace::SideView => {
-                let view = if space == ObservationSpace::TopView {
-                    View::Top
-                } else {
-                    View::Side
-                };
+                let view = space.view().expect("an image space");
                 let size = self.renderer.size();
                 let mut rgb = vec![0; 3 * size * size];
                 self.renderer.render(view, s, &mut rgb);

@@ -16,6 +16,7 @@ use coin_env::{Renderer, View};
 
 use super::resnet::{self, ResNetTrunk};
 use super::{InventoryEncoder, InventoryInput};
+use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
 use crate::nn::{Conv, Dense};
 
@@ -53,25 +54,18 @@ pub struct ImageEncoder {
 pub const BACKBONE_PREFIX: &str = "encoder.backbone.";
 
 impl ImageEncoder {
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        vb: VarBuilder,
-        view: View,
-        kind: ImageBackbone,
-        subtract_background: bool,
-        channels: [usize; 2],
-        hidden: usize,
-        d: usize,
-        size: usize,
-        resnet: bool,
-    ) -> Result<ImageEncoder> {
-        let cells = !resnet && kind == ImageBackbone::Cells;
-        let renderer = if cells || (subtract_background && !resnet) {
+    pub fn new(vb: VarBuilder, view: View, cfg: &ModelConfig, d: usize) -> Result<ImageEncoder> {
+        let (size, hidden, channels) = (cfg.image_size, cfg.hidden, cfg.cnn_channels);
+        let resnet = cfg.resnet18();
+        // The world's renderer, for the cells' regions and the empty frame (not for ResNet-18).
+        let cells = !resnet && cfg.image_encoder == ImageBackbone::Cells;
+        let subtract_background = !resnet && cfg.image_subtract_background;
+        let renderer = if cells || subtract_background {
             Some(Renderer::new(size).map_err(|e| ModelError::Invalid(format!("image_size: {e}")))?)
         } else {
             None
         };
-        let background = renderer.as_ref().filter(|_| subtract_background && !resnet).map(|r| r.background(view).into());
+        let background = renderer.as_ref().filter(|_| subtract_background).map(|r| r.background(view).into());
         let backbone = if resnet {
             Backbone::ResNet { trunk: ResNetTrunk::new(vb.pp("backbone"))?, proj: Dense::kaiming(vb.pp("proj"), resnet::CHANNELS, d)? }
         } else if let Some(renderer) = renderer.as_ref().filter(|_| cells) {

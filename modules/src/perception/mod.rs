@@ -142,8 +142,7 @@ impl PerceptionModule {
             ObservationSpace::Grid => (Encoder::Grid(grid::GridEncoder::new(enc, cfg.hidden, d)?), grid::LENGTH),
             ObservationSpace::List => (Encoder::List(list::ListEncoder::new(enc, cfg.hidden, d)?), list::LENGTH),
             ObservationSpace::TopView | ObservationSpace::SideView => {
-                let view = if space == ObservationSpace::TopView { coin_env::View::Top } else { coin_env::View::Side };
-                let e = image::ImageEncoder::new(enc, view, cfg.image_encoder, cfg.image_subtract_background, cfg.cnn_channels, cfg.hidden, d, cfg.image_size, cfg.resnet18())?;
+                let e = image::ImageEncoder::new(enc, space.view().expect("an image space"), cfg, d)?;
                 let len = e.length();
                 (Encoder::Image(e), len)
             }
