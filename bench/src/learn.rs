@@ -306,6 +306,9 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
                     eprintln!("  epoch {epoch} step {step}: loss {loss:.3} ({:.0} s)", started.elapsed().as_secs_f64());
                 }
             }
+            Event::Dagger { epoch, episodes, samples, seconds } => {
+                eprintln!("  DAgger before epoch {epoch}: {episodes} learner episodes, {samples} states ({seconds:.0} s)")
+            }
             Event::Epoch(_) => {}
         };
         let trained = train(&spec, &mut on_event, stop());

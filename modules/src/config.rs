@@ -167,6 +167,20 @@ pub struct TrainConfig {
     /// Fraction of episodes held out for validation.
     pub validation: f64,
     pub seed: u64,
+    /// DAgger ([`crate::dagger`]): from this epoch on (0: never), each epoch starts with the
+    /// learner playing `dagger_episodes` training episodes of each combination, and the states
+    /// it visits, labelled by the expert, join what the epochs draw their batches from.
+    #[serde(default)]
+    pub dagger_from: usize,
+    #[serde(default)]
+    pub dagger_episodes: usize,
+}
+
+impl TrainConfig {
+    /// Whether epoch `epoch` starts with a DAgger round.
+    pub fn dagger_round(&self, epoch: usize) -> bool {
+        self.dagger_from > 0 && epoch >= self.dagger_from
+    }
 }
 
 /// A named set of sizes.
@@ -265,7 +279,11 @@ impl Preset {
             adapter_bias_std: default_adapter_bias_std(),
             zero_encoder_biases: small,
             token_embedding_scale: if small { 50.0 } else { 1.0 },
-            state_loss: 0.0,
+            // Decoding the state from every space's adapter output: on the `cpu` probe's mix
+            // seen 0.40 -> 0.46, unseen 0.26 -> 0.33 (2 seeds); on `goto3`'s three GoTo
+            // combinations it was no help (validation loss 0.162 -> 0.232, 5 seeds), so `tiny`
+            // goes without (docs/results/learning, `state1`).
+            state_loss: if self == Preset::Cpu { 1.0 } else { 0.0 },
             encoder_norm: small,
             action_query_std: None,
         };
@@ -279,6 +297,8 @@ impl Preset {
                 clip_norm: 1.0,
                 validation: 0.05,
                 seed: 0,
+                dagger_from: 0,
+                dagger_episodes: 0,
             },
             Preset::Cpu => TrainConfig {
                 learning_rate: 2e-3,
@@ -289,6 +309,8 @@ impl Preset {
                 clip_norm: 1.0,
                 validation: 0.02,
                 seed: 0,
+                dagger_from: 0,
+                dagger_episodes: 0,
             },
             // The paper's: AdamW 3e-4 with a linear schedule, batch 8, 80 epochs.
             Preset::Paper => TrainConfig {
@@ -300,6 +322,8 @@ impl Preset {
                 clip_norm: 1.0,
                 validation: 0.02,
                 seed: 0,
+                dagger_from: 0,
+                dagger_episodes: 0,
             },
         };
         RunConfig { preset: self, controller, model, train }
@@ -340,6 +364,9 @@ impl RunConfig {
         }
         if !(0.0..0.5).contains(&t.validation) || !(0.0..1.0).contains(&t.warmup) {
             return Err(format!("validation {} must be in [0, 0.5) and warmup {} in [0, 1)", t.validation, t.warmup));
+        }
+        if t.dagger_from > 0 && t.dagger_episodes == 0 {
+            return Err(format!("dagger_from {} plays no episodes with dagger_episodes 0", t.dagger_from));
         }
         let m = &self.model;
         if !m.image_size.is_multiple_of(8) || m.image_size < 32 {

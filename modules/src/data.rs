@@ -30,6 +30,8 @@ pub struct SampleSet {
     pub instructions: Vec<Vec<u32>>,
     /// The instruction itself per episode (the expert's input, to label other states).
     pub goals: Vec<Instruction>,
+    /// The index of each episode's first step.
+    starts: Vec<usize>,
     tokens: Vec<u32>,
 }
 
@@ -74,25 +76,45 @@ impl SampleSet {
             let episode = part.instructions.len() as u32;
             part.instructions.push(encoder.tokenizer.encode(&r.episode.instruction.text())?);
             part.goals.push(r.episode.instruction.clone());
+            part.starts.push(part.samples.len());
             let mut s = r.episode.initial;
             for &a in &r.actions {
-                let tokens = if combo.obs.is_text() {
-                    let t = encoder.observation_tokens(combo.obs, &s)?;
-                    let at = (part.tokens.len() as u32, t.len() as u16);
-                    part.tokens.extend(t);
-                    at
-                } else {
-                    (0, 0)
-                };
-                part.samples.push(Sample { combo, state: s, action: a, episode, tokens });
+                part.push_step(combo, s, a, episode, encoder)?;
                 apply(&mut s, combo.action.action(a).expect("dataset actions are checked on read"));
             }
         }
         Ok(part)
     }
 
+    /// Adds one step of episode `episode`: `action` taught in `state`. Returns its index.
+    pub fn push_step(&mut self, combo: Combination, state: State, action: u8, episode: u32, encoder: &BatchEncoder) -> Result<usize> {
+        let tokens = if combo.obs.is_text() {
+            let t = encoder.observation_tokens(combo.obs, &state)?;
+            let at = (self.tokens.len() as u32, t.len() as u16);
+            self.tokens.extend(t);
+            at
+        } else {
+            (0, 0)
+        };
+        self.samples.push(Sample { combo, state, action, episode, tokens });
+        Ok(self.samples.len() - 1)
+    }
+
+    /// The first step of episode `episode`: its combination and initial state.
+    pub fn first_step(&self, episode: u32) -> &Sample {
+        &self.samples[self.starts[episode as usize]]
+    }
+
+    /// The episodes whose steps are all among `indices` (a split's side), in order.
+    pub fn episodes_of(&self, indices: &[usize]) -> Vec<u32> {
+        let mut episodes: Vec<u32> = indices.iter().map(|&i| self.samples[i].episode).collect();
+        episodes.dedup();
+        episodes
+    }
+
     fn append(&mut self, mut other: SampleSet) {
         let (e0, t0) = (self.instructions.len() as u32, self.tokens.len() as u32);
+        self.starts.extend(other.starts.iter().map(|s| s + self.samples.len()));
         for s in &mut other.samples {
             s.episode += e0;
             s.tokens.0 += t0;

@@ -9,6 +9,7 @@ pub mod batch;
 pub mod checkpoint;
 pub mod config;
 pub mod controller;
+pub mod dagger;
 pub mod data;
 pub mod error;
 pub mod eval;

@@ -214,8 +214,8 @@ pub fn train_plugged(spec: &PlugSpec, rest: &mut dyn FrozenRest, on_event: &mut 
     }
 
     let encoder = BatchEncoder::new(tokenizer.clone(), cfg.model.image_size)?;
-    let set = SampleSet::load_first(&data, &spec.combos, &encoder, spec.episodes)?;
-    let (train_idx, val_idx) = set.split(cfg.train.validation, cfg.train.seed);
+    let mut set = SampleSet::load_first(&data, &spec.combos, &encoder, spec.episodes)?;
+    let (mut train_idx, val_idx) = set.split(cfg.train.validation, cfg.train.seed);
     if train_idx.is_empty() {
         return Err(ModelError::Invalid("no training samples: every episode went to validation".into()));
     }
@@ -231,6 +231,6 @@ pub fn train_plugged(spec: &PlugSpec, rest: &mut dyn FrozenRest, on_event: &mut 
     manifest.trainable_parameters = store.trainable().iter().map(|(_, v)| v.elem_count()).sum();
     write_json(&manifest, &run.manifest())?;
     let mut trainee = PluggedModule { module, store, config, rest };
-    fit(&mut trainee, &mut opt, &mut manifest, &run, &encoder, &set, (&train_idx, &val_idx), on_event, stop)?;
+    fit(&mut trainee, &mut opt, &mut manifest, &run, &encoder, &mut set, (&mut train_idx, &val_idx), on_event, stop)?;
     Ok(manifest)
 }

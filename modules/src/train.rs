@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::batch::{Batch, BatchEncoder};
 use crate::checkpoint::{ModuleDir, RunDir, read_json, sha256_file, write_json};
 use crate::config::RunConfig;
+use crate::dagger;
 use crate::data::SampleSet;
 use crate::error::{ModelError, Result};
 use crate::model::{CoinModel, Learning, Part, Source};
@@ -159,6 +160,8 @@ pub enum Event {
     Started { epochs: usize, steps_per_epoch: usize, first_epoch: usize, samples: usize, parameters: usize, trainable: usize },
     /// `grad_norm` is the global gradient norm before clipping.
     Step { epoch: usize, step: usize, loss: f64, accuracy: f64, learning_rate: f64, grad_norm: f64 },
+    /// A DAgger round before `epoch`: the learner played `episodes`, which added `samples`.
+    Dagger { epoch: usize, episodes: usize, samples: usize, seconds: f64 },
     Epoch(EpochRecord),
 }
 
@@ -223,6 +226,15 @@ pub trait Trainee {
     fn row_losses(&mut self, _batch: &Batch) -> Result<Option<Vec<f32>>> {
         Ok(None)
     }
+    /// The agent that acts, where the trainee is a whole one (for DAgger).
+    fn policy(&self) -> Option<&CoinModel> {
+        None
+    }
+}
+
+/// Where a run keeps the learner episodes of epoch `epoch`'s DAgger round.
+fn dagger_file(run: &RunDir, epoch: usize) -> std::path::PathBuf {
+    run.0.join("dagger").join(format!("epoch-{epoch:03}.json"))
 }
 
 impl Trainee for CoinModel {
@@ -237,6 +249,10 @@ impl Trainee for CoinModel {
     fn row_losses(&mut self, batch: &Batch) -> Result<Option<Vec<f32>>> {
         CoinModel::row_losses(self, batch).map(Some)
     }
+
+    fn policy(&self) -> Option<&CoinModel> {
+        Some(self)
+    }
 }
 
 /// The epochs of a run from `manifest.epochs_done + 1`: a step per batch, validation, and a
@@ -248,14 +264,25 @@ pub(crate) fn fit(
     manifest: &mut RunManifest,
     run: &RunDir,
     encoder: &BatchEncoder,
-    set: &SampleSet,
-    (train_idx, val_idx): (&[usize], &[usize]),
+    set: &mut SampleSet,
+    (train_idx, val_idx): (&mut Vec<usize>, &[usize]),
     on_event: &mut dyn FnMut(Event),
     stop: &AtomicBool,
 ) -> Result<()> {
     let cfg = manifest.config.clone();
     let bs = cfg.train.batch_size;
+    // Fixed by the expert's samples: DAgger's add to what an epoch draws from, not to its steps.
     let steps_per_epoch = train_idx.len().div_ceil(bs);
+    let expert_episodes = set.episodes_of(train_idx);
+    // The rounds of the epochs already done, replayed from what they recorded.
+    for epoch in 1..=manifest.epochs_done {
+        if cfg.train.dagger_round(epoch) {
+            let round: Vec<dagger::LearnerEpisode> = read_json(&dagger_file(run, epoch), "DAgger round")?;
+            for l in &round {
+                train_idx.extend(dagger::add_to(set, l, encoder)?);
+            }
+        }
+    }
     let total = steps_per_epoch * cfg.train.epochs;
     let val_batches: Vec<Vec<usize>> = val_idx.chunks(256).map(|c| c.to_vec()).collect();
     on_event(Event::Started {
@@ -268,8 +295,23 @@ pub(crate) fn fit(
     });
 
     for epoch in manifest.epochs_done + 1..=cfg.train.epochs {
+        if cfg.train.dagger_round(epoch) {
+            let started = Instant::now();
+            let policy = model.policy().ok_or_else(|| ModelError::Invalid("DAgger needs the whole agent to play; it cannot train a module alone".into()))?;
+            let episodes = dagger::round_episodes(set, &expert_episodes, cfg.train.dagger_episodes);
+            let round = dagger::play(policy, encoder, set, &episodes, 256, stop)?;
+            // Written before the epoch's checkpoint is named in run.json, so a resumed run finds it.
+            write_json(&round, &dagger_file(run, epoch))?;
+            let before = train_idx.len();
+            for l in &round {
+                train_idx.extend(dagger::add_to(set, l, encoder)?);
+            }
+            on_event(Event::Dagger { epoch, episodes: round.len(), samples: train_idx.len() - before, seconds: started.elapsed().as_secs_f64() });
+        }
         let started = Instant::now();
-        let batches = epoch_batches(train_idx, bs, cfg.train.seed, epoch);
+        let mut batches = epoch_batches(train_idx, bs, cfg.train.seed, epoch);
+        batches.truncate(steps_per_epoch);
+        let set: &SampleSet = set;
         let (mut loss_sum, mut correct, mut rows) = (0f64, 0usize, 0usize);
         let mut norm_sums: BTreeMap<String, f64> = BTreeMap::new();
         let outcome: Result<()> = std::thread::scope(|scope| {
@@ -518,8 +560,8 @@ pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBoo
 
     let mut encoder = BatchEncoder::new(tokenizer.clone(), cfg.model.image_size)?;
     encoder.state_targets = cfg.model.state_loss > 0.0;
-    let set = SampleSet::load_first(&data, &combos, &encoder, manifest.dataset.episodes_per_combo)?;
-    let (train_idx, val_idx) = set.split(cfg.train.validation, cfg.train.seed);
+    let mut set = SampleSet::load_first(&data, &combos, &encoder, manifest.dataset.episodes_per_combo)?;
+    let (mut train_idx, val_idx) = set.split(cfg.train.validation, cfg.train.seed);
     if train_idx.is_empty() {
         return Err(ModelError::Invalid("no training samples: every episode went to validation".into()));
     }
@@ -545,7 +587,7 @@ pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBoo
     write_json(&manifest, &run.manifest())?;
 
     let mut model = model;
-    fit(&mut model, &mut opt, &mut manifest, &run, &encoder, &set, (&train_idx, &val_idx), on_event, stop)?;
+    fit(&mut model, &mut opt, &mut manifest, &run, &encoder, &mut set, (&mut train_idx, &val_idx), on_event, stop)?;
     let _ = std::fs::remove_dir_all(run.0.join("checkpoints").join("initial"));
     Ok(manifest)
 }

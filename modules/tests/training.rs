@@ -1,5 +1,6 @@
 //! Training end to end, in process: a `tiny` agent learns GoTo; an interrupted run resumed
-//! ends bit-identical to one never interrupted; frozen modules do not move.
+//! ends bit-identical to one never interrupted, with DAgger rounds too; the expert labels the
+//! states a learner visits; frozen modules do not move.
 
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -10,6 +11,8 @@ use coin_env::dataset::{DatasetSpec, generate};
 use coin_env::{Combination, Split, parse_spec};
 use coin_modules::batch::BatchEncoder;
 use coin_modules::checkpoint::RunDir;
+use coin_modules::dagger::{LearnerEpisode, add_to};
+use coin_modules::data::SampleSet;
 use coin_modules::eval::evaluate;
 use coin_modules::model::{CoinModel, Learning, Source};
 use coin_modules::train::{Event, RunManifest, TrainSpec, train};
@@ -55,9 +58,10 @@ fn weights(model: &CoinModel) -> Vec<(String, Vec<u32>)> {
 #[test]
 fn a_tiny_agent_learns_go_to_and_completes_its_episodes() {
     let dir = tempfile::tempdir().unwrap();
-    let combos = dataset(&dir.path().join("data"), "grid:cardinals:go_to,text:cardinals:go_to,list:cardinals:go_to", 500);
+    // 300 episodes a combination and 10 epochs complete 99 % of them here.
+    let combos = dataset(&dir.path().join("data"), "grid:cardinals:go_to,text:cardinals:go_to,list:cardinals:go_to", 300);
     let run = dir.path().join("run");
-    let m = train(&spec(&dir.path().join("data"), &combos, &run, 12), &mut |_| {}, &AtomicBool::new(false)).unwrap();
+    let m = train(&spec(&dir.path().join("data"), &combos, &run, 10), &mut |_| {}, &AtomicBool::new(false)).unwrap();
     let first = &m.history[0];
     let last = m.history.last().unwrap();
     assert!(last.train_loss < 0.5 * first.train_loss, "the loss fell from {} to {}", first.train_loss, last.train_loss);
@@ -95,6 +99,62 @@ fn an_interrupted_run_resumed_ends_where_an_uninterrupted_one_does() {
     let m = train(&resume, &mut |_| {}, &AtomicBool::new(false)).unwrap();
     assert_eq!(m.epochs_done, 3);
     assert_eq!(weights(&load(&cut, &combos).0), weights(&load(&whole, &combos).0));
+}
+
+#[test]
+fn with_dagger_rounds_an_interrupted_run_resumed_ends_where_an_uninterrupted_one_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let combos = dataset(&data, "grid:rotations:pickup_color", 60);
+    let dagger = |out: &Path| {
+        let mut s = spec(&data, &combos, out, 3);
+        (s.config.train.dagger_from, s.config.train.dagger_episodes) = (2, 10);
+        s
+    };
+    let whole = dir.path().join("whole");
+    let mut rounds = Vec::new();
+    let mut on_event = |e: Event| {
+        if let Event::Dagger { epoch, episodes, samples, .. } = e {
+            rounds.push((epoch, episodes, samples));
+        }
+    };
+    train(&dagger(&whole), &mut on_event, &AtomicBool::new(false)).unwrap();
+    assert_eq!(rounds.iter().map(|r| (r.0, r.1)).collect::<Vec<_>>(), [(2, 10), (3, 10)], "a round of 10 episodes before epochs 2 and 3");
+    assert!(rounds.iter().all(|r| r.2 > 0), "{rounds:?}");
+
+    // Cut in epoch 3: epoch 2's round comes back from its file, epoch 3's is played again.
+    let cut = dir.path().join("cut");
+    let stop = AtomicBool::new(false);
+    let mut on_event = |e: Event| {
+        if let Event::Step { epoch: 3, step: 3, .. } = e {
+            stop.store(true, Ordering::Relaxed);
+        }
+    };
+    assert!(matches!(train(&dagger(&cut), &mut on_event, &stop).unwrap_err(), ModelError::Interrupted));
+    let mut resume = dagger(&cut);
+    resume.resume = true;
+    train(&resume, &mut |_| {}, &AtomicBool::new(false)).unwrap();
+    assert_eq!(weights(&load(&cut, &combos).0), weights(&load(&whole, &combos).0));
+}
+
+#[test]
+fn the_expert_labels_the_states_of_its_own_episodes_with_its_own_actions() {
+    let dir = tempfile::tempdir().unwrap();
+    let combos = dataset(dir.path(), "grid:rotations:pickup_color,text:move_nw:bring_object,symbol:cardinals:pickup_in_order", 20);
+    let encoder = BatchEncoder::new(CoinTokenizer::train_world().unwrap(), 64).unwrap();
+    let set = SampleSet::load(&coin_env::dataset::Dataset::open(dir.path()).unwrap(), &combos, &encoder).unwrap();
+    let mut grown = set.clone();
+    for e in 0..set.instructions.len() as u32 {
+        let steps: Vec<usize> = (0..set.samples.len()).filter(|&i| set.samples[i].episode == e).collect();
+        let learner = LearnerEpisode { episode: e, actions: steps.iter().map(|&i| set.samples[i].action).collect() };
+        let added = add_to(&mut grown, &learner, &encoder).unwrap();
+        // The expert's episodes visit no state twice, so every one of its steps comes back.
+        assert_eq!(added.len(), steps.len(), "episode {e}");
+        for (&new, &old) in added.iter().zip(&steps) {
+            let (a, b) = (grown.item(new), set.item(old));
+            assert!(a.state == b.state && a.target == b.target && a.obs_tokens == b.obs_tokens && a.instruction == b.instruction, "episode {e}");
+        }
+    }
 }
 
 #[test]

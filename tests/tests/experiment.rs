@@ -4,6 +4,7 @@
 use std::collections::BTreeSet;
 use std::path::Path;
 use std::process::Stdio;
+use std::sync::{Mutex, MutexGuard};
 
 use coin_tests::coin;
 use serde_json::Value;
@@ -16,12 +17,20 @@ fn run_ok(args: &[&str], out: &Path) -> String {
     stdout
 }
 
+/// One experiment at a time: each trains on every core, and candle's worker threads spin
+/// between operations, so two at once took longer than one after the other (250 s against 185).
+fn alone() -> MutexGuard<'static, ()> {
+    static ONE: Mutex<()> = Mutex::new(());
+    ONE.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 fn results(out: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap()
 }
 
 #[test]
 fn new_observation_at_the_tiny_preset_runs_and_resumes_from_what_it_has() {
+    let _alone = alone();
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("exp");
     let run = || {
@@ -52,6 +61,7 @@ fn new_observation_at_the_tiny_preset_runs_and_resumes_from_what_it_has() {
 
 #[test]
 fn the_hold_out_experiments_at_the_tiny_preset_share_their_agents_resume_and_report() {
+    let _alone = alone();
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("exp");
     let hard = ["side_view:cardinals:bring_object", "side_view:move_nw:bring_object", "top_view:cardinals:bring_object", "top_view:move_nw:bring_object"];

@@ -2,12 +2,14 @@
 //! the in-process evaluator plays, across every observation and action space at once; it stops
 //! cleanly at the end and on Ctrl-C; a killed module whose policy is never to restart it ends
 //! the launch; malformed messages from a rogue process are refused while the graph keeps
-//! going. Crashes and restarts are in `graph/crash.rs`, sustained load in `graph/soak.rs`.
-//! Every test ends by checking that nothing of its graph is left.
+//! going. Crashes and restarts are in `graph/crash.rs`, sustained load in `graph/soak.rs`,
+//! hot-plug in `graph/hotplug.rs`. Every test ends by checking that nothing of its graph is left.
 
-// In this test binary, so the agent every test needs is trained once.
+// In this test binary, so the agent every test needs is trained once (about 90 s).
 #[path = "graph/crash.rs"]
 mod crash;
+#[path = "graph/hotplug.rs"]
+mod hotplug;
 #[path = "graph/soak.rs"]
 mod soak;
 

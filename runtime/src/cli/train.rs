@@ -207,6 +207,10 @@ impl TrainProgress {
                 bar.set_position(step as u64);
                 bar.set_message(format!("loss {l:.3} acc {:.1}% lr {learning_rate:.1e}", 100.0 * acc));
             }
+            Event::Dagger { epoch, episodes, samples, seconds } => {
+                let line = format!("DAgger before epoch {epoch}: the learner played {episodes} episodes, {samples} states labelled by the expert, {seconds:.0} s");
+                if bar.is_hidden() { eprintln!("{line}") } else { bar.println(line) }
+            }
             Event::Epoch(r) => {
                 let line = format!(
                     "epoch {}: train loss {:.4} acc {:.1}%, validation loss {:.4} acc {:.1}%, {:.0} s ({:.0} samples/s)",

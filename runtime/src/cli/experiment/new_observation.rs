@@ -53,7 +53,7 @@ impl Scale {
                 instructions: vec![InstructionSpace::GoTo],
                 actions: vec![ActionSpace::Cardinals, ActionSpace::MoveNw],
                 episodes: 200,
-                epochs: 12,
+                epochs: 8,
                 finetune_epochs: 3,
                 eval_episodes: 20,
             },
