@@ -14,9 +14,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use coin_env::{Env, Episode, Status, expert_action};
 use serde::{Deserialize, Serialize};
 
-use crate::batch::{BatchEncoder, Item};
+use crate::batch::BatchEncoder;
 use crate::data::SampleSet;
 use crate::error::{ModelError, Result};
+use crate::eval::greedy_actions;
 use crate::model::CoinModel;
 
 /// What the learner did from the first state of one episode of a [`SampleSet`].
@@ -61,23 +62,7 @@ pub fn play(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, episodes
         if stop.load(Ordering::Relaxed) {
             return Err(ModelError::Interrupted);
         }
-        let items: Vec<Item> = running
-            .iter()
-            .map(|(env, l)| Item {
-                obs: env.combo().obs,
-                action: env.combo().action,
-                state: env.state(),
-                instruction: &set.instructions[l.episode as usize],
-                obs_tokens: None,
-                target: 0,
-            })
-            .collect();
-        let batch = encoder.encode(&items)?;
-        let actions = model.act(&batch)?;
-        let mut chosen = vec![0u8; running.len()];
-        for (row, &item) in batch.order.iter().enumerate() {
-            chosen[item] = actions[row];
-        }
+        let mut chosen = greedy_actions(model, encoder, running.iter().map(|(env, l)| (env, &set.instructions[l.episode as usize][..])))?;
         let mut k = 0;
         while k < running.len() {
             let status = running[k].0.step(chosen[k]).map_err(|e| ModelError::Invalid(e.to_string()))?;

@@ -122,6 +122,20 @@ pub fn digest(actions: &[u8]) -> u64 {
     actions.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
 }
 
+/// The agent's greedy action in each environment, given its instruction's tokens: one batch.
+pub fn greedy_actions<'a>(model: &CoinModel, encoder: &BatchEncoder, envs: impl Iterator<Item = (&'a Env, &'a [u32])>) -> Result<Vec<u8>> {
+    let items: Vec<Item> = envs
+        .map(|(env, instruction)| Item { obs: env.combo().obs, action: env.combo().action, state: env.state(), instruction, obs_tokens: None, target: 0 })
+        .collect();
+    let batch = encoder.encode(&items)?;
+    let actions = model.act(&batch)?;
+    let mut chosen = vec![0u8; items.len()];
+    for (row, &item) in batch.order.iter().enumerate() {
+        chosen[item] = actions[row];
+    }
+    Ok(chosen)
+}
+
 /// One environment being played, with its prompt's tokens.
 struct Running {
     combo: usize,
@@ -166,23 +180,7 @@ pub fn evaluate(
         if stop.load(Ordering::Relaxed) {
             return Err(ModelError::Interrupted);
         }
-        let items: Vec<Item> = running
-            .iter()
-            .map(|r| Item {
-                obs: combos[r.combo].obs,
-                action: combos[r.combo].action,
-                state: r.env.state(),
-                instruction: &r.instruction,
-                obs_tokens: None,
-                target: 0,
-            })
-            .collect();
-        let batch = encoder.encode(&items)?;
-        let actions = model.act(&batch)?;
-        let mut chosen = vec![0u8; running.len()];
-        for (row, &item) in batch.order.iter().enumerate() {
-            chosen[item] = actions[row];
-        }
+        let mut chosen = greedy_actions(model, encoder, running.iter().map(|r| (&r.env, &r.instruction[..])))?;
         let mut k = 0;
         while k < running.len() {
             let status = running[k].env.step(chosen[k]).map_err(|e| ModelError::Invalid(e.to_string()))?;

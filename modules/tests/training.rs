@@ -1,6 +1,8 @@
-//! Training end to end, in process: a `tiny` agent learns GoTo; an interrupted run resumed
-//! ends bit-identical to one never interrupted, with DAgger rounds too; the expert labels the
-//! states a learner visits; frozen modules do not move.
+//! Training end to end, in process: an interrupted run resumed ends bit-identical to one never
+//! interrupted, with DAgger rounds too; the expert labels the states a learner visits; frozen
+//! modules do not move. That a `tiny` agent learns GoTo is checked where the same agent is
+//! trained for the process graph's tests (`tests/tests/graph.rs`), and by `goto3` in
+//! `bench/src/learn.rs`.
 
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -13,7 +15,6 @@ use coin_modules::batch::BatchEncoder;
 use coin_modules::checkpoint::RunDir;
 use coin_modules::dagger::{LearnerEpisode, add_to};
 use coin_modules::data::SampleSet;
-use coin_modules::eval::evaluate;
 use coin_modules::model::{CoinModel, Learning, Source};
 use coin_modules::train::{Event, RunManifest, TrainSpec, train};
 use coin_modules::{CoinTokenizer, ModelError, Preset};
@@ -53,25 +54,6 @@ fn weights(model: &CoinModel) -> Vec<(String, Vec<u32>)> {
             })
         })
         .collect()
-}
-
-#[test]
-fn a_tiny_agent_learns_go_to_and_completes_its_episodes() {
-    let dir = tempfile::tempdir().unwrap();
-    // 300 episodes a combination and 10 epochs complete 99 % of them here.
-    let combos = dataset(&dir.path().join("data"), "grid:cardinals:go_to,text:cardinals:go_to,list:cardinals:go_to", 300);
-    let run = dir.path().join("run");
-    let m = train(&spec(&dir.path().join("data"), &combos, &run, 10), &mut |_| {}, &AtomicBool::new(false)).unwrap();
-    let first = &m.history[0];
-    let last = m.history.last().unwrap();
-    assert!(last.train_loss < 0.5 * first.train_loss, "the loss fell from {} to {}", first.train_loss, last.train_loss);
-    let (model, encoder, manifest) = load(&run, &combos);
-    let (report, _) = evaluate(&model, &encoder, &combos, 60, &manifest.seen(), 64, &mut |_, _| {}, &AtomicBool::new(false)).unwrap();
-    for r in &report.combos {
-        eprintln!("{} completed {:.0}%", r.combo, 100.0 * r.completion);
-        assert!(r.seen);
-        assert!(r.completion >= 0.9, "{} completed {:.0}%", r.combo, 100.0 * r.completion);
-    }
 }
 
 #[test]

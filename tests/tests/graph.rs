@@ -29,6 +29,27 @@ fn launch(graph: &str, combos: &str, episodes: usize, envs: usize, episodes_out:
     c
 }
 
+/// The agent every test here plays with learned what it was trained on: the `tiny` preset's
+/// GoTo recipe (300 episodes a combination, 10 epochs) completes 99 % of them here.
+#[test]
+fn the_tiny_agent_learns_its_go_to_combinations_and_completes_their_episodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let report = dir.path().join("eval.json");
+    let out = coin().args(["eval", "--combos", TRAINED, "--episodes", "60", "--run"]).arg(tiny_run()).arg("--json").arg(&report).stdout(Stdio::null()).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    for c in report["combos"].as_array().unwrap() {
+        assert_eq!(c["seen"], true, "{c}");
+        assert!(c["completion"].as_f64().unwrap() >= 0.9, "{c}");
+    }
+    assert_eq!(report["combos"].as_array().unwrap().len(), 3, "{report}");
+    // Its GoTo training, before the other spaces' modules were added.
+    let run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(tiny_run().parent().unwrap().join("goto-run/run.json")).unwrap()).unwrap();
+    let history = run["history"].as_array().unwrap();
+    let loss = |h: &serde_json::Value| h["train_loss"].as_f64().unwrap();
+    assert!(loss(history.last().unwrap()) < 0.5 * loss(&history[0]), "the loss fell from {} to {}", loss(&history[0]), loss(history.last().unwrap()));
+}
+
 #[test]
 fn the_graph_plays_exactly_the_episodes_of_the_in_process_evaluator_across_every_space() {
     let dir = tempfile::tempdir().unwrap();
