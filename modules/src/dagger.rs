@@ -104,3 +104,12 @@ pub fn add_to(set: &mut SampleSet, learner: &LearnerEpisode, encoder: &BatchEnco
     }
     Ok(added)
 }
+
+/// [`add_to`] for every episode of a round, in order.
+pub fn add_round(set: &mut SampleSet, round: &[LearnerEpisode], encoder: &BatchEncoder) -> Result<Vec<usize>> {
+    let mut added = Vec::new();
+    for l in round {
+        added.extend(add_to(set, l, encoder)?);
+    }
+    Ok(added)
+}

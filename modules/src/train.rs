@@ -278,9 +278,7 @@ pub(crate) fn fit(
     for epoch in 1..=manifest.epochs_done {
         if cfg.train.dagger_round(epoch) {
             let round: Vec<dagger::LearnerEpisode> = read_json(&dagger_file(run, epoch), "DAgger round")?;
-            for l in &round {
-                train_idx.extend(dagger::add_to(set, l, encoder)?);
-            }
+            train_idx.extend(dagger::add_round(set, &round, encoder)?);
         }
     }
     let total = steps_per_epoch * cfg.train.epochs;
@@ -302,11 +300,9 @@ pub(crate) fn fit(
             let round = dagger::play(policy, encoder, set, &episodes, 256, stop)?;
             // Written before the epoch's checkpoint is named in run.json, so a resumed run finds it.
             write_json(&round, &dagger_file(run, epoch))?;
-            let before = train_idx.len();
-            for l in &round {
-                train_idx.extend(dagger::add_to(set, l, encoder)?);
-            }
-            on_event(Event::Dagger { epoch, episodes: round.len(), samples: train_idx.len() - before, seconds: started.elapsed().as_secs_f64() });
+            let added = dagger::add_round(set, &round, encoder)?;
+            on_event(Event::Dagger { epoch, episodes: round.len(), samples: added.len(), seconds: started.elapsed().as_secs_f64() });
+            train_idx.extend(added);
         }
         let started = Instant::now();
         let mut batches = epoch_batches(train_idx, bs, cfg.train.seed, epoch);
