@@ -41,6 +41,9 @@ pub struct Batch {
     pub order: Vec<usize>,
     /// `[rows, state_decoder::TARGETS]`, when the encoder makes them (for the state loss).
     pub state_targets: Option<Vec<f32>>,
+    /// The rows not seen through Grid, and their states as Grid sees them, when the encoder
+    /// makes them (for the alignment loss).
+    pub grid_anchor: Option<(Vec<usize>, ObsInput)>,
 }
 
 impl Batch {
@@ -58,6 +61,8 @@ pub struct BatchEncoder {
     pad: u32,
     /// Whether batches carry the state decoder's targets.
     pub state_targets: bool,
+    /// Whether batches carry every other row's state as Grid sees it.
+    pub grid_anchor: bool,
 }
 
 impl BatchEncoder {
@@ -68,7 +73,7 @@ impl BatchEncoder {
             descriptions.insert(a, tokenizer.encode(&a.description())?);
         }
         let pad = tokenizer.pad_id();
-        Ok(BatchEncoder { tokenizer, observer, descriptions, pad, state_targets: false })
+        Ok(BatchEncoder { tokenizer, observer, descriptions, pad, state_targets: false, grid_anchor: false })
     }
 
     /// The tokens of a Text or Symbol observation.
@@ -106,6 +111,14 @@ impl BatchEncoder {
                 }
                 t
             }),
+            grid_anchor: match self.grid_anchor {
+                true => {
+                    let rows: Vec<usize> = (0..order.len()).filter(|&r| items[order[r]].obs != ObservationSpace::Grid).collect();
+                    let members: Vec<&Item> = rows.iter().map(|&r| &items[order[r]]).collect();
+                    Some((rows, self.group(ObservationSpace::Grid, &members)?))
+                }
+                false => None,
+            },
             order,
         })
     }

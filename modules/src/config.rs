@@ -132,6 +132,12 @@ pub struct ModelConfig {
     /// ([`crate::state_decoder`]); 0, the paper's, trains no decoder.
     #[serde(default)]
     pub state_loss: f64,
+    /// Weight of the auxiliary loss pulling every other space's observation embedding toward
+    /// Grid's embedding of the same state (Grid's held fixed for it: a target, not a pull on
+    /// Grid): the controller then reads one form of the state whatever the space. 0, the
+    /// paper's, adds nothing; above 0 the agent needs a Grid module.
+    #[serde(default)]
+    pub align_loss: f64,
     /// Standard deviation of the controller's initial action queries; `None`, the paper's, is
     /// `initializer_range`. A query's own embedding is the same in every row, so at 0 what
     /// the query positions hold at initialisation comes from attention alone.
@@ -284,6 +290,7 @@ impl Preset {
             // combinations it was no help (validation loss 0.162 -> 0.232, 5 seeds), so `tiny`
             // goes without (docs/results/learning, `state1`).
             state_loss: if self == Preset::Cpu { 1.0 } else { 0.0 },
+            align_loss: 0.0,
             encoder_norm: small,
             action_query_std: None,
         };
@@ -371,6 +378,9 @@ impl RunConfig {
         let m = &self.model;
         if !m.image_size.is_multiple_of(8) || m.image_size < 32 {
             return Err(format!("image_size {} must be a multiple of 8, at least 32", m.image_size));
+        }
+        if !(m.state_loss >= 0.0 && m.state_loss.is_finite() && m.align_loss >= 0.0 && m.align_loss.is_finite()) {
+            return Err(format!("state_loss {} and align_loss {} must be finite, at least 0", m.state_loss, m.align_loss));
         }
         if m.obs_tokens == 0 || m.action_tokens == 0 {
             return Err("obs_tokens and action_tokens must be positive".into());

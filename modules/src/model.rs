@@ -471,6 +471,12 @@ impl CoinModel {
             let t = Tensor::from_slice(t, (batch.rows(), crate::state_decoder::TARGETS), &self.device)?;
             total = Some((decoder.loss(&obs, &t)? * self.config.model.state_loss)?);
         }
+        if let Some(align) = self.align_loss(batch, &obs)? {
+            total = Some(match total {
+                Some(x) => (x + align)?,
+                None => align,
+            });
+        }
         for (_, rows, logits) in self.logits_of(batch, &obs)? {
             let targets: Vec<u32> = rows.iter().map(|&r| batch.targets[r]).collect();
             let t = Tensor::from_vec(targets.clone(), targets.len(), &self.device)?;
@@ -484,6 +490,23 @@ impl CoinModel {
         }
         let loss = total.unwrap_or(Tensor::zeros((), DType::F32, &self.device)?);
         Ok((loss, correct))
+    }
+
+    /// The weighted alignment loss: the squared distance of every non-Grid row's embedding to
+    /// Grid's embedding of its state (held fixed), over the latter's mean square, so the weight
+    /// means the same whatever the embeddings' scale. `None` where the batch has no such rows.
+    fn align_loss(&self, batch: &Batch, obs: &Tensor) -> Result<Option<Tensor>> {
+        let weight = self.config.model.align_loss;
+        let Some((rows, grid)) = batch.grid_anchor.as_ref().filter(|(rows, _)| weight > 0.0 && !rows.is_empty()) else {
+            return Ok(None);
+        };
+        let m = (self.perception.get(&ObservationSpace::Grid))
+            .ok_or_else(|| ModelError::Invalid("align_loss needs a Grid perception module to align to".into()))?;
+        let target = m.forward(grid, &self.device)?.detach();
+        let idx = Tensor::from_vec(rows.iter().map(|&r| r as u32).collect::<Vec<_>>(), rows.len(), &self.device)?;
+        let gap = (obs.index_select(&idx, 0)? - &target)?.sqr()?.mean_all()?;
+        let scale = target.sqr()?.mean_all()?.to_scalar::<f32>()? as f64;
+        Ok(Some((gap * (weight / scale.max(1e-8)))?))
     }
 
     /// Each row's cross-entropy, in row order (no gradient).

@@ -73,7 +73,7 @@ fn every_variant() -> Vec<RunConfig> {
     let mut all_on = tiny_config();
     let m = &mut all_on.model;
     m.token_order = crate::controller::TokenOrder::PromptFirst;
-    (m.zero_encoder_biases, m.encoder_norm, m.token_embedding_scale, m.state_loss) = (true, true, 50.0, 1.0);
+    (m.zero_encoder_biases, m.encoder_norm, m.token_embedding_scale, m.state_loss, m.align_loss) = (true, true, 50.0, 1.0, 1.0);
     m.action_query_std = Some(0.0);
     let mut cnn = tiny_config();
     (cnn.model.image_encoder, cnn.model.image_subtract_background) = (crate::perception::image::ImageBackbone::Cnn, false);
@@ -88,6 +88,7 @@ fn every_trainable_tensor_gets_a_nonzero_gradient() {
         let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
         let mut encoder = encoder();
         encoder.state_targets = cfg.model.state_loss > 0.0;
+        encoder.grid_anchor = cfg.model.align_loss > 0.0;
         let b = encoder.encode(&rows.items()).unwrap();
         let (loss, _) = model.loss(&b).unwrap();
         let grads = loss.backward().unwrap();
@@ -106,6 +107,37 @@ fn every_trainable_tensor_gets_a_nonzero_gradient() {
         assert!(model.trainable().len() > 60);
         assert!(missing.is_empty(), "no gradient for: {missing:?} with {:?}", cfg.model);
     }
+}
+
+#[test]
+fn the_alignment_loss_moves_the_other_spaces_toward_grid_and_not_grid() {
+    let mut cfg = tiny_config();
+    cfg.model.align_loss = 1.0;
+    let (obs, act) = all_spaces();
+    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+    let rows = Rows::new(1);
+    let mut encoder = encoder();
+    let plain = model.loss(&encoder.encode(&rows.items()).unwrap()).unwrap().0;
+    encoder.grid_anchor = true;
+    let b = encoder.encode(&rows.items()).unwrap();
+    let (anchor_rows, _) = b.grid_anchor.as_ref().unwrap();
+    assert_eq!(anchor_rows.len(), b.rows() - rows.states.iter().filter(|(c, ..)| c.obs == ObservationSpace::Grid).count());
+    assert!(anchor_rows.iter().all(|&r| rows.states[b.order[r]].0.obs != ObservationSpace::Grid));
+    // The same batch with and without the anchors: the difference is the alignment term.
+    let align = (model.loss(&b).unwrap().0 - plain).unwrap();
+    assert!(align.to_scalar::<f32>().unwrap() > 0.0);
+    let grads = align.backward().unwrap();
+    let norm = |prefix: &str| -> f32 {
+        (model.trainable().iter().filter(|(n, _)| n.starts_with(prefix)))
+            .filter_map(|(_, v)| grads.get(v.as_tensor()))
+            .map(|g| g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())
+            .sum()
+    };
+    for space in ["perception:text", "perception:symbol", "perception:list", "perception:top_view", "perception:side_view"] {
+        assert!(norm(space) > 0.0, "{space} gets no gradient from the alignment");
+    }
+    assert!(norm("perception:grid") <= 1e-9 * norm("perception:text"), "the alignment moved Grid: {}", norm("perception:grid"));
+    assert!(norm("controller") <= 1e-9 * norm("perception:text"), "the alignment moved the controller");
 }
 
 #[test]
