@@ -438,5 +438,7 @@ mod tests {
         assert!(e.to_string().contains("unknown setting 'train.epoch'"), "{e}");
         std::fs::write(&p, r#"{"train": {"batch_size": 0}}"#).unwrap();
         assert!(Preset::Tiny.config(50).with_overrides(&p).unwrap_err().to_string().contains("batch_size 0"));
+        std::fs::write(&p, r#"{"model": {"align_loss": -1.0}}"#).unwrap();
+        assert!(Preset::Tiny.config(50).with_overrides(&p).unwrap_err().to_string().contains("align_loss -1"));
     }
 }
