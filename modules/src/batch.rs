@@ -76,6 +76,12 @@ impl BatchEncoder {
         Ok(BatchEncoder { tokenizer, observer, descriptions, pad, state_targets: false, grid_anchor: false })
     }
 
+    /// Batches that carry what the model's auxiliary losses need (state targets, Grid anchors).
+    pub fn for_losses_of(mut self, m: &crate::config::ModelConfig) -> BatchEncoder {
+        (self.state_targets, self.grid_anchor) = (m.state_loss > 0.0, m.align_loss > 0.0);
+        self
+    }
+
     /// The tokens of a Text or Symbol observation.
     pub fn observation_tokens(&self, obs: ObservationSpace, s: &State) -> Result<Vec<u32>> {
         match obs {

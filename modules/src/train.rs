@@ -554,9 +554,7 @@ pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBoo
         (None, None) => CoinModel::build(&cfg, &obs, &actions, Source::Fresh, &learning, &spec.device)?,
     };
 
-    let mut encoder = BatchEncoder::new(tokenizer.clone(), cfg.model.image_size)?;
-    encoder.state_targets = cfg.model.state_loss > 0.0;
-    encoder.grid_anchor = cfg.model.align_loss > 0.0;
+    let encoder = BatchEncoder::new(tokenizer.clone(), cfg.model.image_size)?.for_losses_of(&cfg.model);
     let mut set = SampleSet::load_first(&data, &combos, &encoder, manifest.dataset.episodes_per_combo)?;
     let (mut train_idx, val_idx) = set.split(cfg.train.validation, cfg.train.seed);
     if train_idx.is_empty() {

@@ -86,9 +86,7 @@ fn every_trainable_tensor_gets_a_nonzero_gradient() {
     let rows = Rows::new(2);
     for cfg in every_variant() {
         let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
-        let mut encoder = encoder();
-        encoder.state_targets = cfg.model.state_loss > 0.0;
-        encoder.grid_anchor = cfg.model.align_loss > 0.0;
+        let encoder = encoder().for_losses_of(&cfg.model);
         let b = encoder.encode(&rows.items()).unwrap();
         let (loss, _) = model.loss(&b).unwrap();
         let grads = loss.backward().unwrap();
