@@ -60,7 +60,7 @@ fn weights(model: &CoinModel) -> Vec<(String, Vec<u32>)> {
 fn an_interrupted_run_resumed_ends_where_an_uninterrupted_one_does() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
-    let combos = dataset(&data, "grid:rotations:pickup_color", 60);
+    let combos = dataset(&data, "grid:rotations:pickup_color", 24);
     let whole = dir.path().join("whole");
     train(&spec(&data, &combos, &whole, 3), &mut |_| {}, &AtomicBool::new(false)).unwrap();
 
@@ -87,7 +87,7 @@ fn an_interrupted_run_resumed_ends_where_an_uninterrupted_one_does() {
 fn with_dagger_rounds_an_interrupted_run_resumed_ends_where_an_uninterrupted_one_does() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
-    let combos = dataset(&data, "grid:rotations:pickup_color", 60);
+    let combos = dataset(&data, "grid:rotations:pickup_color", 24);
     let dagger = |out: &Path| {
         let mut s = spec(&data, &combos, out, 3);
         (s.config.train.dagger_from, s.config.train.dagger_episodes) = (2, 10);

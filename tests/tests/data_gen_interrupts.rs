@@ -45,11 +45,15 @@ fn wait_for_a_file(out: &Path) {
     }
 }
 
-fn clean_manifest() -> Vec<u8> {
-    let dir = tempfile::tempdir().unwrap();
-    let o = generate(dir.path()).output().unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    std::fs::read(dir.path().join("manifest.json")).unwrap()
+/// The manifest of an uninterrupted run, made once for both tests.
+fn clean_manifest() -> &'static [u8] {
+    static MANIFEST: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
+    MANIFEST.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let o = generate(dir.path()).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        std::fs::read(dir.path().join("manifest.json")).unwrap()
+    })
 }
 
 #[test]
