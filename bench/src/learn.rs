@@ -29,7 +29,7 @@ use coin_env::{ActionSpace, Combination, InstructionSpace, ObservationSpace, Spl
 use coin_modules::batch::{BatchEncoder, Item};
 use coin_modules::checkpoint::RunDir;
 use coin_modules::data::SampleSet;
-use coin_modules::eval::evaluate;
+use coin_modules::eval::{ComboResult, EvalReport, evaluate};
 use coin_modules::model::{CoinModel, Learning, Source};
 use coin_modules::train::{Event, RunManifest, TrainSpec, train};
 use coin_modules::{CoinTokenizer, Preset, RunConfig};
@@ -88,8 +88,8 @@ pub struct TableArgs {
 
 /// A markdown table of learning results: per variant the seeds' mean ± std and minimum.
 pub fn table(a: TableArgs) -> anyhow::Result<()> {
-    println!("| probe | variant | seeds | validation loss | step accuracy | completion seen (min) | unseen | per combination | train s | samples/s |");
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("| probe | variant | seeds | validation loss | step accuracy | completion seen (min) | unseen | seen / unseen at the unseen's instructions | per combination | train s | samples/s |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for f in &a.files {
         let r: Value = serde_json::from_str(&std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?)
             .with_context(|| format!("{} is not JSON", f.display()))?;
@@ -110,7 +110,7 @@ pub fn table(a: TableArgs) -> anyhow::Result<()> {
             .collect();
         let per_combo = if per_combo.len() <= 4 { per_combo.join("; ") } else { format!("{} combinations", per_combo.len()) };
         println!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {:.0} | {:.0} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} | {:.0} |",
             r["probe"].as_str().unwrap_or("?"),
             r["variant"].as_str().unwrap_or("?"),
             s["seeds"].as_array().map_or(0, |v| v.len()),
@@ -118,12 +118,26 @@ pub fn table(a: TableArgs) -> anyhow::Result<()> {
             ms(&s["validation_accuracy"], 3),
             with_min(&s["completion_seen"]),
             with_min(&s["completion_unseen"]),
+            at_unseen_instructions(&r).map_or("–".into(), |(seen, unseen)| format!("{seen:.2} / {unseen:.2}")),
             per_combo,
             s["train_seconds"]["mean"].as_f64().unwrap_or(f64::NAN),
             s["samples_per_second"]["mean"].as_f64().unwrap_or(f64::NAN),
         );
     }
     Ok(())
+}
+
+/// [`EvalReport::at_unseen_instructions`] of the seeds' mean completion per combination (the
+/// weights are the split's, so this is the mean over seeds too); files written before the
+/// measure existed get it as well.
+fn at_unseen_instructions(r: &Value) -> Option<(f64, f64)> {
+    let trained: BTreeSet<&str> = r["trained_on"].as_array()?.iter().filter_map(|c| c.as_str()).collect();
+    let combos = r["summary"]["completion_by_combo"]
+        .as_object()?
+        .iter()
+        .map(|(c, v)| ComboResult { combo: c.clone(), seen: trained.contains(c.as_str()), episodes: 0, completion: v["mean"].as_f64().unwrap_or(0.0), mean_steps: None })
+        .collect();
+    EvalReport::new(combos).at_unseen_instructions()
 }
 
 /// A fixed set of combinations, data and budget.
@@ -338,6 +352,7 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
         "validation_accuracy": last.validation_accuracy,
         "train_loss": last.train_loss,
         "completion": {"seen": report.seen, "unseen": report.unseen,
+            "at_unseen_instructions": report.at_unseen_instructions().map(|(seen, unseen)| json!({"seen": seen, "unseen": unseen})),
             "by_combo": report.combos.iter().map(|c| (c.combo.clone(), c.completion)).collect::<BTreeMap<_, _>>(),
             "by_observation": report.by_observation, "by_action": report.by_action, "by_instruction": report.by_instruction},
         "input_dependence": swaps,
@@ -538,11 +553,13 @@ fn between_fraction(x: &candle_core::Tensor, keep: Option<&candle_core::Tensor>)
 fn summary_line(r: &Value) -> String {
     let f = |v: &Value| v.as_f64().map_or("-".into(), |x| format!("{x:.3}"));
     format!(
-        "validation loss {} acc {}, completion seen {} unseen {}, instruction swap model {} / expert {}, {:.0} s ({:.0} samples/s)",
+        "validation loss {} acc {}, completion seen {} unseen {} (at the unseen's instructions {} / {}), instruction swap model {} / expert {}, {:.0} s ({:.0} samples/s)",
         f(&r["validation_loss"]),
         f(&r["validation_accuracy"]),
         f(&r["completion"]["seen"]),
         f(&r["completion"]["unseen"]),
+        f(&r["completion"]["at_unseen_instructions"]["seen"]),
+        f(&r["completion"]["at_unseen_instructions"]["unseen"]),
         f(&r["input_dependence"]["instruction_swap"]["model_changed"]),
         f(&r["input_dependence"]["instruction_swap"]["expert_changed"]),
         r["train_seconds"].as_f64().unwrap_or(0.0),
@@ -575,6 +592,8 @@ fn aggregate(runs: &[Value]) -> Value {
         "validation_accuracy": stat(&at(&["validation_accuracy"])),
         "completion_seen": stat(&at(&["completion", "seen"])),
         "completion_unseen": stat(&at(&["completion", "unseen"])),
+        "completion_seen_at_unseen_instructions": stat(&at(&["completion", "at_unseen_instructions", "seen"])),
+        "completion_unseen_at_unseen_instructions": stat(&at(&["completion", "at_unseen_instructions", "unseen"])),
         "completion_by_combo": by_combo,
         "instruction_swap_changed": stat(&at(&["input_dependence", "instruction_swap", "model_changed"])),
         "instruction_swap_expert_changed": stat(&at(&["input_dependence", "instruction_swap", "expert_changed"])),

@@ -83,6 +83,31 @@ impl EvalReport {
             .collect());
         EvalReport { combos, seen, unseen, by_observation, by_action, by_instruction }
     }
+
+    /// Seen and unseen completion with the instruction spaces weighted alike: per instruction
+    /// space that has both, its mean seen and mean unseen rate, each weighted by its number of
+    /// unseen combinations. A small hold-out can hold out most of one instruction's
+    /// combinations and almost none of another's (the `cpu` probe's 12 unseen are 6 of
+    /// PickupColor and 1 of GoTo, its 36 seen 6 and 11), so the plain means compare
+    /// instructions more than seen against unseen.
+    pub fn at_unseen_instructions(&self) -> Option<(f64, f64)> {
+        let (mut seen, mut unseen, mut weight) = (0.0, 0.0, 0.0);
+        for space in InstructionSpace::ALL {
+            let rates = |want: bool| -> Vec<f64> {
+                let of_space = |r: &&ComboResult| r.combo.parse::<Combination>().expect("our own names").instruction == *space;
+                self.combos.iter().filter(|r| r.seen == want).filter(of_space).map(|r| r.completion).collect()
+            };
+            let (s, u) = (rates(true), rates(false));
+            if s.is_empty() || u.is_empty() {
+                continue;
+            }
+            let n = u.len() as f64;
+            seen += n * s.iter().sum::<f64>() / s.len() as f64;
+            unseen += u.iter().sum::<f64>();
+            weight += n;
+        }
+        (weight > 0.0).then(|| (seen / weight, unseen / weight))
+    }
 }
 
 /// How one episode went: enough to compare two evaluators episode by episode.
@@ -237,4 +262,32 @@ pub fn table(report: &EvalReport) -> String {
     }
     writeln!(out, "\n{:<20} {:>8} {:>8}", "all", pct(report.seen), pct(report.unseen)).expect("string");
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn result(combo: &str, seen: bool, completion: f64) -> ComboResult {
+        ComboResult { combo: combo.into(), seen, episodes: 10, completion, mean_steps: None }
+    }
+
+    #[test]
+    fn the_instruction_weighted_rates_compare_like_with_like() {
+        let report = EvalReport::new(vec![
+            result("grid:cardinals:go_to", true, 1.0),
+            result("text:cardinals:go_to", true, 1.0),
+            result("list:cardinals:go_to", true, 1.0),
+            result("grid:cardinals:pickup_color", true, 0.6),
+            result("text:cardinals:pickup_color", false, 0.5),
+            result("list:cardinals:pickup_color", false, 0.4),
+            // No seen combination of its instruction: left out of both.
+            result("grid:cardinals:bring_object", false, 0.0),
+        ]);
+        assert!((report.seen.unwrap() - 0.9).abs() < 1e-12, "{:?}", report.seen);
+        let (seen, unseen) = report.at_unseen_instructions().unwrap();
+        assert!((seen - 0.6).abs() < 1e-12 && (unseen - 0.45).abs() < 1e-12, "{seen} {unseen}");
+        // Nothing unseen: nothing to compare.
+        assert_eq!(EvalReport::new(vec![result("grid:cardinals:go_to", true, 1.0)]).at_unseen_instructions(), None);
+    }
 }
