@@ -120,6 +120,8 @@ fn bad_input_is_a_usage_error_that_names_the_value() {
             "--size 3",
         ),
         (&["data", "stats", out], "not a dataset folder"),
+        (&["experiment", "random-holdout", "--preset", "tiny", "--episodes", "0", "--out", out], "--episodes 0"),
+        (&["experiment", "new-observation", "--preset", "tiny", "--episodes", "50", "--out", out], "not new-observation"),
     ];
     for (args, needle) in cases {
         let o = coin(args);

@@ -157,9 +157,19 @@ impl Results {
 
     /// The results in `dir`, or new ones; a folder of another preset or scale is refused, as
     /// its runs would mix with these.
-    fn open(dir: &Path, preset: Preset) -> anyhow::Result<Results> {
-        let scale = Scale::of(preset);
+    fn open(dir: &Path, preset: Preset, scale: Scale) -> anyhow::Result<Results> {
         match Results::read(dir)? {
+            // Only the episodes per combination differ: say which, and how to go on.
+            Some(r) if r.preset == preset.to_string() && r.scale != scale && Scale { episodes: scale.episodes, ..r.scale.clone() } == scale => {
+                Err(UsageError(format!(
+                    "{} holds agents trained on {} episodes per combination, and this asks for {}; give --episodes {} or another --out",
+                    dir.display(),
+                    r.scale.episodes,
+                    scale.episodes,
+                    r.scale.episodes
+                ))
+                .into())
+            }
             Some(r) if r.preset != preset.to_string() || r.scale != scale => Err(UsageError(format!(
                 "{} holds results of the {} preset at another scale; give another --out",
                 dir.display(),
@@ -247,8 +257,14 @@ fn agents(experiment: Experiment, scale: &Scale, seed: u64, only: &[Combination]
 
 /// Runs `experiment` for every seed into `dir`, skipping what is done there; `only`, if not
 /// empty, keeps those of the grid's combinations (for `individual`).
-pub fn run(experiment: Experiment, preset: Preset, dir: &Path, seeds: u64, only: &[Combination], config: &[String]) -> anyhow::Result<()> {
-    let mut results = Results::open(dir, preset)?;
+/// `episodes` replaces the scale's episodes per combination of the hold-out and
+/// single-combination agents.
+pub fn run(experiment: Experiment, preset: Preset, episodes: Option<usize>, dir: &Path, seeds: u64, only: &[Combination], config: &[String]) -> anyhow::Result<()> {
+    let mut scale = Scale::of(preset);
+    if let Some(n) = episodes {
+        scale.episodes = n;
+    }
+    let mut results = Results::open(dir, preset, scale)?;
     let scale = results.scale.clone();
     if !only.is_empty() && !scale.combos().iter().any(|c| only.contains(c)) {
         return Err(UsageError(format!("--combos names none of the {preset} scale's combinations ({})", format_spec(&scale.combos()))).into());
@@ -325,6 +341,19 @@ mod tests {
         }
         assert_eq!(Scale::of(Preset::Paper).hard().len(), 20);
         assert_eq!(Scale::of(Preset::Cpu).hard().len(), 8);
+    }
+
+    #[test]
+    fn a_folder_of_agents_trained_on_other_episodes_is_refused_naming_both() {
+        let dir = tempfile::tempdir().unwrap();
+        let at = |episodes| Scale { episodes, ..Scale::of(Preset::Cpu) };
+        let results = Results { preset: "cpu".into(), scale: at(200), runs: BTreeMap::new() };
+        coin_modules::checkpoint::write_json(&results, &Results::path(dir.path())).unwrap();
+        let err = Results::open(dir.path(), Preset::Cpu, at(600)).unwrap_err().to_string();
+        assert!(err.contains("trained on 200 episodes") && err.contains("asks for 600") && err.contains("--episodes 200"), "{err}");
+        assert_eq!(Results::open(dir.path(), Preset::Cpu, at(200)).unwrap().scale, at(200));
+        let err = Results::open(dir.path(), Preset::Tiny, Scale::of(Preset::Tiny)).unwrap_err().to_string();
+        assert!(err.contains("cpu preset at another scale"), "{err}");
     }
 
     #[test]

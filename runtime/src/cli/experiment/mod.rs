@@ -56,6 +56,10 @@ pub struct ExperimentArgs {
     /// individual: only the preset's combinations that this spec names (all by default).
     #[arg(long, value_parser = combos_arg)]
     combos: Option<Combos>,
+    /// Expert episodes per combination of the hold-out and single-combination agents (the
+    /// preset's scale by default); fixed-budget's agents keep their budgets.
+    #[arg(long)]
+    episodes: Option<usize>,
     /// A run configuration (JSON, any subset of `controller`, `model`, `train`) over the
     /// preset's for every agent trained, e.g. `configs/paper-recipe.json` for the paper's recipe.
     #[arg(long)]
@@ -75,6 +79,12 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
     if !a.spaces.is_empty() && a.experiment != Experiment::NewObservation {
         return Err(UsageError(format!("--spaces is for new-observation, not {}", a.experiment)).into());
     }
+    if a.episodes.is_some() && a.experiment == Experiment::NewObservation {
+        return Err(UsageError("--episodes is for the hold-out experiments and individual, not new-observation".into()).into());
+    }
+    if a.episodes == Some(0) {
+        return Err(UsageError("--episodes 0 trains on nothing; give at least 1".into()).into());
+    }
     if a.combos.is_some() && a.experiment != Experiment::Individual {
         return Err(UsageError(format!("--combos is for individual, not {}", a.experiment)).into());
     }
@@ -90,7 +100,7 @@ pub fn run(a: ExperimentArgs) -> anyhow::Result<()> {
         }
         e => {
             let only = a.combos.map(|c| c.0).unwrap_or_default();
-            holdout::run(e, a.preset, &a.out, a.seeds, &only, &config)?
+            holdout::run(e, a.preset, a.episodes, &a.out, a.seeds, &only, &config)?
         }
     }
     report::write(&a.out)
