@@ -43,7 +43,7 @@ pub struct Scale {
 
 impl Scale {
     /// `paper` is the paper's grid and budgets (episodes and epochs as the `paper` preset).
-    /// `cpu` is a documented sub-grid that runs on 2 cores in about an hour per experiment:
+    /// `cpu` is a documented sub-grid that runs on 2 cores in one to two hours per experiment:
     /// every observation space, Cardinals and MoveNW, GoTo, PickupColor and the two hard
     /// instructions (48 combinations). `tiny` runs in the tests.
     pub fn of(preset: Preset) -> Scale {
@@ -68,7 +68,9 @@ impl Scale {
                 observations: ObservationSpace::ALL.to_vec(),
                 actions: vec![A::Cardinals, A::MoveNw],
                 instructions: vec![I::GoTo, I::PickupColor, I::BringObject, I::PickupInOrder],
-                episodes: 200,
+                // 600 and not 200: six passes over 600 episodes reached 0.64 seen on the `cpu`
+                // probe (2 seeds), over 200 0.46, and 18 passes over 200 0.58 (overfitting).
+                episodes: 600,
                 epochs: 6,
                 individual_epochs: 12,
                 eval_episodes: 30,
