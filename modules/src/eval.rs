@@ -84,26 +84,20 @@ impl EvalReport {
         EvalReport { combos, seen, unseen, by_observation, by_action, by_instruction }
     }
 
-    /// Seen and unseen completion with the instruction spaces weighted alike: per instruction
-    /// space that has both, its mean seen and mean unseen rate, each weighted by its number of
-    /// unseen combinations. A small hold-out can hold out most of one instruction's
+    /// Seen and unseen completion with the instruction spaces weighted alike: the seen and
+    /// unseen means of [`EvalReport::by_instruction`] of every space that has both, each
+    /// weighted by the space's number of unseen combinations. A small hold-out can hold out most of one instruction's
     /// combinations and almost none of another's (the `cpu` probe's 12 unseen are 6 of
     /// PickupColor and 1 of GoTo, its 36 seen 6 and 11), so the plain means compare
     /// instructions more than seen against unseen.
     pub fn at_unseen_instructions(&self) -> Option<(f64, f64)> {
         let (mut seen, mut unseen, mut weight) = (0.0, 0.0, 0.0);
-        for space in InstructionSpace::ALL {
-            let rates = |want: bool| -> Vec<f64> {
-                let of_space = |r: &&ComboResult| r.combo.parse::<Combination>().expect("our own names").instruction == *space;
-                self.combos.iter().filter(|r| r.seen == want).filter(of_space).map(|r| r.completion).collect()
-            };
-            let (s, u) = (rates(true), rates(false));
-            if s.is_empty() || u.is_empty() {
-                continue;
-            }
-            let n = u.len() as f64;
-            seen += n * s.iter().sum::<f64>() / s.len() as f64;
-            unseen += u.iter().sum::<f64>();
+        for a in &self.by_instruction {
+            let (Some(s), Some(u)) = (a.seen, a.unseen) else { continue };
+            let of_space = |r: &&ComboResult| r.combo.parse::<Combination>().expect("our own names").instruction.name() == a.space;
+            let n = self.combos.iter().filter(|r| !r.seen).filter(of_space).count() as f64;
+            seen += n * s;
+            unseen += n * u;
             weight += n;
         }
         (weight > 0.0).then(|| (seen / weight, unseen / weight))
