@@ -135,7 +135,7 @@ fn at_unseen_instructions(r: &Value) -> Option<(f64, f64)> {
     let combos = r["summary"]["completion_by_combo"]
         .as_object()?
         .iter()
-        .map(|(c, v)| ComboResult { combo: c.clone(), seen: trained.contains(c.as_str()), episodes: 0, completion: v["mean"].as_f64().unwrap_or(0.0), mean_steps: None })
+        .map(|(c, v)| ComboResult { combo: c.clone(), seen: trained.contains(c.as_str()), episodes: 0, completion: v["mean"].as_f64().unwrap_or(0.0), mean_steps: None, looped: None })
         .collect();
     EvalReport::new(combos).at_unseen_instructions()
 }
@@ -354,6 +354,9 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
         "completion": {"seen": report.seen, "unseen": report.unseen,
             "at_unseen_instructions": report.at_unseen_instructions().map(|(seen, unseen)| json!({"seen": seen, "unseen": unseen})),
             "by_combo": report.combos.iter().map(|c| (c.combo.clone(), c.completion)).collect::<BTreeMap<_, _>>(),
+            // Failed episodes that came back to a state (a greedy agent then loops to the limit).
+            "failed_looped": report.failures_looped().map(|(failed, looped)| json!({"failed": failed, "looped": looped})),
+            "looped_by_combo": report.combos.iter().map(|c| (c.combo.clone(), c.looped)).collect::<BTreeMap<_, _>>(),
             "by_observation": report.by_observation, "by_action": report.by_action, "by_instruction": report.by_instruction},
         "input_dependence": swaps,
         "signal": signal,
@@ -550,16 +553,24 @@ fn between_fraction(x: &candle_core::Tensor, keep: Option<&candle_core::Tensor>)
     Ok(if total > 0.0 { between / total } else { 0.0 })
 }
 
+/// The share of a run's failed episodes that looped.
+fn looped_share(r: &Value) -> Option<f64> {
+    let f = &r["completion"]["failed_looped"];
+    let failed = f["failed"].as_f64()?;
+    (failed > 0.0).then(|| f["looped"].as_f64().unwrap_or(0.0) / failed)
+}
+
 fn summary_line(r: &Value) -> String {
     let f = |v: &Value| v.as_f64().map_or("-".into(), |x| format!("{x:.3}"));
     format!(
-        "validation loss {} acc {}, completion seen {} unseen {} (at the unseen's instructions {} / {}), instruction swap model {} / expert {}, {:.0} s ({:.0} samples/s)",
+        "validation loss {} acc {}, completion seen {} unseen {} (at the unseen's instructions {} / {}), {} of the failed episodes looped, instruction swap model {} / expert {}, {:.0} s ({:.0} samples/s)",
         f(&r["validation_loss"]),
         f(&r["validation_accuracy"]),
         f(&r["completion"]["seen"]),
         f(&r["completion"]["unseen"]),
         f(&r["completion"]["at_unseen_instructions"]["seen"]),
         f(&r["completion"]["at_unseen_instructions"]["unseen"]),
+        f(&looped_share(r).into()),
         f(&r["input_dependence"]["instruction_swap"]["model_changed"]),
         f(&r["input_dependence"]["instruction_swap"]["expert_changed"]),
         r["train_seconds"].as_f64().unwrap_or(0.0),
@@ -595,6 +606,7 @@ fn aggregate(runs: &[Value]) -> Value {
         "completion_seen_at_unseen_instructions": stat(&at(&["completion", "at_unseen_instructions", "seen"])),
         "completion_unseen_at_unseen_instructions": stat(&at(&["completion", "at_unseen_instructions", "unseen"])),
         "completion_by_combo": by_combo,
+        "failures_looped": stat(&looped_share),
         "instruction_swap_changed": stat(&at(&["input_dependence", "instruction_swap", "model_changed"])),
         "instruction_swap_expert_changed": stat(&at(&["input_dependence", "instruction_swap", "expert_changed"])),
         "observation_swap_changed": stat(&at(&["input_dependence", "observation_swap", "model_changed"])),

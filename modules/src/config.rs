@@ -180,6 +180,13 @@ pub struct TrainConfig {
     pub dagger_from: usize,
     #[serde(default)]
     pub dagger_episodes: usize,
+    /// Other instructions for the expert's states ([`crate::data::SampleSet::relabel`]): for
+    /// this share of the training samples (0 to 1), the same state with another instruction of
+    /// its space, labelled with the expert's action for it, joins what the epochs draw their
+    /// batches from. The expert's states say much of where its instruction leads, so an agent
+    /// can get most steps right from the state alone and be lost once off the expert's path.
+    #[serde(default)]
+    pub relabel: f64,
 }
 
 impl TrainConfig {
@@ -306,6 +313,7 @@ impl Preset {
                 seed: 0,
                 dagger_from: 0,
                 dagger_episodes: 0,
+                relabel: 0.0,
             },
             Preset::Cpu => TrainConfig {
                 learning_rate: 2e-3,
@@ -318,6 +326,7 @@ impl Preset {
                 seed: 0,
                 dagger_from: 0,
                 dagger_episodes: 0,
+                relabel: 0.0,
             },
             // The paper's: AdamW 3e-4 with a linear schedule, batch 8, 80 epochs.
             Preset::Paper => TrainConfig {
@@ -331,6 +340,7 @@ impl Preset {
                 seed: 0,
                 dagger_from: 0,
                 dagger_episodes: 0,
+                relabel: 0.0,
             },
         };
         RunConfig { preset: self, controller, model, train }
@@ -371,6 +381,9 @@ impl RunConfig {
         }
         if !(0.0..0.5).contains(&t.validation) || !(0.0..1.0).contains(&t.warmup) {
             return Err(format!("validation {} must be in [0, 0.5) and warmup {} in [0, 1)", t.validation, t.warmup));
+        }
+        if !(0.0..=1.0).contains(&t.relabel) {
+            return Err(format!("relabel {} must be in [0, 1]", t.relabel));
         }
         if t.dagger_from > 0 && t.dagger_episodes == 0 {
             return Err(format!("dagger_from {} plays no episodes with dagger_episodes 0", t.dagger_from));

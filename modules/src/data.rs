@@ -5,7 +5,8 @@
 use std::collections::BTreeSet;
 
 use coin_env::dataset::{Dataset, EpisodeRecord};
-use coin_env::{Combination, Instruction, ObservationSpace, State, rules::apply};
+use coin_env::rng::EpisodeRng;
+use coin_env::{Combination, Instruction, ObservationSpace, State, expert_action, rules::apply};
 use rayon::prelude::*;
 
 use crate::batch::{BatchEncoder, Item};
@@ -33,6 +34,15 @@ pub struct SampleSet {
     /// The index of each episode's first step.
     starts: Vec<usize>,
     tokens: Vec<u32>,
+}
+
+/// A hash of `seed` and `x`, uniform in [0, 1).
+fn unit_hash(seed: u64, x: u64) -> f64 {
+    let mut h = seed ^ x.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    h ^= h >> 31;
+    h = h.wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    h ^= h >> 29;
+    (h >> 11) as f64 / (1u64 << 53) as f64
 }
 
 impl SampleSet {
@@ -128,14 +138,46 @@ impl SampleSet {
     /// Splits off a fraction of the episodes (chosen by a hash of the seed and episode) for
     /// validation: `(training, validation)`.
     pub fn split(&self, fraction: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
-        let held = |episode: u32| {
-            let mut x = seed ^ (episode as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
-            x ^= x >> 31;
-            x = x.wrapping_mul(0xbf58_476d_1ce4_e5b9);
-            x ^= x >> 29;
-            (x >> 11) as f64 / (1u64 << 53) as f64 <= fraction
-        };
-        (0..self.samples.len()).partition(|&i| !held(self.samples[i].episode))
+        (0..self.samples.len()).partition(|&i| unit_hash(seed, self.samples[i].episode as u64) > fraction)
+    }
+
+    /// For a `share` of the samples `indices` (chosen by a hash of `seed` and the index), adds
+    /// the sample's state with another instruction of its space, drawn for that state as an
+    /// episode's first one is, labelled with the expert's action for it. Each is an episode of
+    /// one step. A state with no object on the floor, a draw that gives the sample's own
+    /// instruction and one the expert has no action for add nothing. Returns the new samples' indices, in the order of `indices`.
+    pub fn relabel(&mut self, indices: &[usize], share: f64, seed: u64, encoder: &BatchEncoder) -> Result<Vec<usize>> {
+        // Apart from the validation split's hash, so which samples get another instruction
+        // does not follow which episodes are held out.
+        let seed = seed ^ 0x5245_4c41_4245_4c00;
+        let drawn: Vec<(usize, Instruction, u8)> = indices
+            .par_iter()
+            .filter(|&&i| unit_hash(seed, i as u64) < share)
+            .filter_map(|&i| {
+                let s = &self.samples[i];
+                // Instructions are drawn over the floor's objects, as for a first state.
+                s.state.floor_objects().next()?;
+                let mut rng = EpisodeRng::for_episode(s.combo, seed ^ i as u64);
+                let goal = Instruction::sample(s.combo.instruction, &s.state, &mut rng)?;
+                if goal == self.goals[s.episode as usize] || goal.is_satisfied(&s.state) {
+                    return None;
+                }
+                let label = expert_action(&s.state, &goal, s.combo.action)?;
+                Some((i, goal, label))
+            })
+            .collect();
+        let tokens: Vec<Vec<u32>> = drawn.par_iter().map(|(_, goal, _)| encoder.tokenizer.encode(&goal.text())).collect::<Result<_>>()?;
+        let mut added = Vec::with_capacity(drawn.len());
+        for ((i, goal, label), tokens) in drawn.into_iter().zip(tokens) {
+            // The same state: the observation's tokens are the sample's own.
+            let s = Sample { action: label, episode: self.instructions.len() as u32, ..self.samples[i] };
+            self.instructions.push(tokens);
+            self.goals.push(goal);
+            self.starts.push(self.samples.len());
+            self.samples.push(s);
+            added.push(self.samples.len() - 1);
+        }
+        Ok(added)
     }
 
     pub fn item(&self, i: usize) -> Item<'_> {

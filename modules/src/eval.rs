@@ -2,10 +2,10 @@
 //! forward per step for all of them, whatever their spaces), on evaluation seeds, each
 //! episode to success or the 100-step limit.
 
-use std::collections::{BTreeSet, VecDeque};
+use std::collections::{BTreeSet, HashSet, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use coin_env::{ActionSpace, Combination, Env, InstructionSpace, ObservationSpace, Split, Status};
+use coin_env::{ActionSpace, Combination, Env, InstructionSpace, ObservationSpace, Split, State, Status};
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{BatchEncoder, Item};
@@ -20,6 +20,12 @@ pub struct ComboResult {
     pub completion: f64,
     /// Mean steps of the successful episodes (none without a success).
     pub mean_steps: Option<f64>,
+    /// Failed episodes in which the agent came back to a state it had been in. A greedy agent
+    /// that sees only the present state then goes round the same states to the step limit:
+    /// what DAgger's labels on the learner's own states are for. `None` where the evaluator
+    /// does not see the states (the process graph, in-context episodes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub looped: Option<usize>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -102,6 +108,14 @@ impl EvalReport {
         }
         (weight > 0.0).then(|| (seen / weight, unseen / weight))
     }
+
+    /// Failed episodes, and how many of them looped ([`ComboResult::looped`]), over the
+    /// combinations whose evaluator counted loops.
+    pub fn failures_looped(&self) -> Option<(usize, usize)> {
+        let counted: Vec<&ComboResult> = self.combos.iter().filter(|r| r.looped.is_some()).collect();
+        let failed = counted.iter().map(|r| r.episodes - (r.completion * r.episodes as f64).round() as usize).sum();
+        (!counted.is_empty()).then(|| (failed, counted.iter().filter_map(|r| r.looped).sum()))
+    }
 }
 
 /// How one episode went: enough to compare two evaluators episode by episode.
@@ -162,6 +176,9 @@ struct Running {
     env: Env,
     instruction: Vec<u32>,
     actions: Vec<u8>,
+    /// Every state the episode has been in, and whether one came back.
+    visited: HashSet<State>,
+    looped: bool,
 }
 
 /// Plays `episodes` evaluation episodes of each combination with up to `parallel`
@@ -185,13 +202,15 @@ pub fn evaluate(
     let mut running: Vec<Running> = Vec::new();
     let mut wins = vec![0usize; combos.len()];
     let mut win_steps = vec![0usize; combos.len()];
+    let mut loops = vec![0usize; combos.len()];
     let mut finished = 0;
     loop {
         while running.len() < parallel.max(1) {
             let Some((k, i)) = queue.pop_front() else { break };
             let env = Env::new(combos[k], Split::Eval.seed(i));
             let instruction = encoder.tokenizer.encode(&env.instruction().text())?;
-            running.push(Running { combo: k, episode: i, env, instruction, actions: Vec::new() });
+            let visited = HashSet::from([*env.state()]);
+            running.push(Running { combo: k, episode: i, env, instruction, actions: Vec::new(), visited, looped: false });
         }
         if running.is_empty() {
             break;
@@ -203,7 +222,11 @@ pub fn evaluate(
         let mut k = 0;
         while k < running.len() {
             let status = running[k].env.step(chosen[k]).map_err(|e| ModelError::Invalid(e.to_string()))?;
-            running[k].actions.push(chosen[k]);
+            let run = &mut running[k];
+            run.actions.push(chosen[k]);
+            if !run.visited.insert(*run.env.state()) {
+                run.looped = true;
+            }
             if status == Status::Running {
                 k += 1;
                 continue;
@@ -214,6 +237,7 @@ pub fn evaluate(
                 wins[r.combo] += 1;
                 win_steps[r.combo] += r.env.steps();
             }
+            loops[r.combo] += (r.looped && status != Status::Succeeded) as usize;
             records.push(EpisodeRecord {
                 combo: r.combo,
                 episode: r.episode,
@@ -234,6 +258,7 @@ pub fn evaluate(
             episodes,
             completion: wins[k] as f64 / episodes.max(1) as f64,
             mean_steps: (wins[k] > 0).then(|| win_steps[k] as f64 / wins[k] as f64),
+            looped: Some(loops[k]),
         })
         .collect();
     Ok((EvalReport::new(results), records))
@@ -255,6 +280,9 @@ pub fn table(report: &EvalReport) -> String {
         }
     }
     writeln!(out, "\n{:<20} {:>8} {:>8}", "all", pct(report.seen), pct(report.unseen)).expect("string");
+    if let Some((failed, looped)) = report.failures_looped() {
+        writeln!(out, "\n{looped} of the {failed} failed episodes came back to a state they had been in").expect("string");
+    }
     out
 }
 
@@ -263,7 +291,7 @@ mod tests {
     use super::*;
 
     fn result(combo: &str, seen: bool, completion: f64) -> ComboResult {
-        ComboResult { combo: combo.into(), seen, episodes: 10, completion, mean_steps: None }
+        ComboResult { combo: combo.into(), seen, episodes: 10, completion, mean_steps: None, looped: None }
     }
 
     #[test]

@@ -271,9 +271,15 @@ pub(crate) fn fit(
 ) -> Result<()> {
     let cfg = manifest.config.clone();
     let bs = cfg.train.batch_size;
-    // Fixed by the expert's samples: DAgger's add to what an epoch draws from, not to its steps.
+    // Fixed by the expert's samples: DAgger's and other instructions' add to what an epoch
+    // draws from, not to its steps.
     let steps_per_epoch = train_idx.len().div_ceil(bs);
     let expert_episodes = set.episodes_of(train_idx);
+    // Drawn from the seed alone, so a resumed run draws the same before replaying its rounds.
+    if cfg.train.relabel > 0.0 {
+        let added = set.relabel(train_idx, cfg.train.relabel, cfg.train.seed, encoder)?;
+        train_idx.extend(added);
+    }
     // The rounds of the epochs already done, replayed from what they recorded.
     for epoch in 1..=manifest.epochs_done {
         if cfg.train.dagger_round(epoch) {

@@ -1,5 +1,6 @@
 //! Training end to end, in process: an interrupted run resumed ends bit-identical to one never
-//! interrupted, with DAgger rounds too; the expert labels the states a learner visits; frozen
+//! interrupted, with DAgger rounds and other instructions too; the expert labels the states a
+//! learner visits, and the expert's states under other instructions; frozen
 //! modules do not move. That a `tiny` agent learns GoTo is checked where the same agent is
 //! trained for the process graph's tests (`tests/tests/graph.rs`), and by `goto3` in
 //! `bench/src/learn.rs`.
@@ -10,7 +11,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use candle_core::Device;
 use coin_env::dataset::{DatasetSpec, generate};
-use coin_env::{Combination, Split, parse_spec};
+use coin_env::{Combination, Split, expert_action, parse_spec};
 use coin_modules::batch::BatchEncoder;
 use coin_modules::checkpoint::RunDir;
 use coin_modules::dagger::{LearnerEpisode, add_to};
@@ -84,13 +85,13 @@ fn an_interrupted_run_resumed_ends_where_an_uninterrupted_one_does() {
 }
 
 #[test]
-fn with_dagger_rounds_an_interrupted_run_resumed_ends_where_an_uninterrupted_one_does() {
+fn with_dagger_rounds_and_other_instructions_an_interrupted_run_resumed_ends_where_an_uninterrupted_one_does() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
     let combos = dataset(&data, "grid:rotations:pickup_color", 24);
     let dagger = |out: &Path| {
         let mut s = spec(&data, &combos, out, 3);
-        (s.config.train.dagger_from, s.config.train.dagger_episodes) = (2, 10);
+        (s.config.train.dagger_from, s.config.train.dagger_episodes, s.config.train.relabel) = (2, 10, 0.5);
         s
     };
     let whole = dir.path().join("whole");
@@ -161,4 +162,36 @@ fn frozen_modules_are_bit_identical_after_training_and_new_spaces_get_fresh_modu
     assert!(!before.is_empty());
     assert_eq!(before, after_frozen);
     assert!(after.iter().any(|(n, _)| n.starts_with("perception:symbol/")), "a fresh symbol module");
+}
+
+#[test]
+fn other_instructions_label_the_experts_states_with_the_experts_action_for_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let combos = dataset(dir.path(), "grid:rotations:pickup_color,text:move_nw:bring_object,symbol:cardinals:pickup_in_order,list:cardinals:go_to", 20);
+    let encoder = BatchEncoder::new(CoinTokenizer::train_world().unwrap(), 64).unwrap();
+    let set = SampleSet::load(&coin_env::dataset::Dataset::open(dir.path()).unwrap(), &combos, &encoder).unwrap();
+    let all: Vec<usize> = (0..set.samples.len()).collect();
+    let mut grown = set.clone();
+    let added = grown.relabel(&all, 0.5, 7, &encoder).unwrap();
+    assert_eq!(grown.samples.len(), set.samples.len() + added.len(), "the expert's samples stay as they were");
+    // About half are drawn; a few draws give the sample's own instruction and are dropped.
+    assert!(added.len() > all.len() / 4 && added.len() < all.len() * 6 / 10, "{} of {}", added.len(), all.len());
+    let mut from = BTreeSet::new();
+    for &new in &added {
+        let s = grown.samples[new];
+        let goal = &grown.goals[s.episode as usize];
+        let old = (0..set.samples.len()).find(|&i| set.samples[i].combo == s.combo && set.samples[i].state == s.state).expect("the state of an expert sample");
+        from.insert(set.samples[old].combo.instruction);
+        assert_eq!(goal.space(), s.combo.instruction);
+        assert_ne!(goal, &set.goals[set.samples[old].episode as usize], "another instruction");
+        assert!(!goal.is_satisfied(&s.state), "{goal:?} already holds");
+        assert_eq!(Some(s.action), expert_action(&s.state, goal, s.combo.action), "the expert's action for the new instruction");
+        let (a, b) = (grown.item(new), set.item(old));
+        assert_eq!(a.obs_tokens, b.obs_tokens, "the same observation");
+        assert_eq!(a.instruction, &encoder.tokenizer.encode(&goal.text()).unwrap()[..]);
+    }
+    assert_eq!(from.len(), 4, "every instruction space gets other instructions");
+    // The same seed draws the same; another draws others.
+    assert_eq!(set.clone().relabel(&all, 0.5, 7, &encoder).unwrap(), added);
+    assert_ne!(set.clone().relabel(&all, 0.5, 8, &encoder).unwrap(), added);
 }

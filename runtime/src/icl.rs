@@ -222,6 +222,7 @@ pub fn evaluate(
                 episodes: spec.episodes,
                 completion: wins.len() as f64 / spec.episodes.max(1) as f64,
                 mean_steps: (!wins.is_empty()).then(|| wins.iter().sum::<usize>() as f64 / wins.len() as f64),
+                looped: None,
             }
         })
         .collect();

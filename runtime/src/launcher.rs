@@ -515,6 +515,7 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
                 episodes: n,
                 completion: wins as f64 / n.max(1) as f64,
                 mean_steps: (wins > 0).then(|| steps as f64 / wins as f64),
+                looped: None,
             })
             .collect();
         Ok(LaunchReport {

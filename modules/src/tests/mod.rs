@@ -343,3 +343,23 @@ fn gradients_through_the_frozen_controller_and_heads_equal_in_process_autograd()
     }
     assert!(compared > 30, "{compared} tensors");
 }
+
+#[test]
+fn every_failure_of_an_untrained_greedy_agent_is_counted_as_a_loop() {
+    // An untrained agent's action is some fixed function of the state, so within 100 steps it
+    // comes back to a state it was in (all but surely: the world has a few hundred states per
+    // episode) and then goes round to the step limit. Its successes, if any, are not loops.
+    let cfg = tiny_config();
+    let (obs, act) = all_spaces();
+    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+    let combos: Vec<Combination> = ["grid:cardinals:go_to", "text:rotations:pickup_color"].iter().map(|c| c.parse().unwrap()).collect();
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let (report, records) = crate::eval::evaluate(&model, &encoder(), &combos, 6, &BTreeSet::new(), 4, &mut |_, _| {}, &stop).unwrap();
+    let failed = records.iter().filter(|r| !r.success).count();
+    assert!(failed > 0, "an untrained agent failed nothing: {report:?}");
+    assert!(records.iter().filter(|r| !r.success).all(|r| r.steps == coin_env::MAX_STEPS), "a failure ends at the step limit");
+    assert_eq!(report.failures_looped(), Some((failed, failed)), "{report:?}");
+    for (k, c) in report.combos.iter().enumerate() {
+        assert_eq!(c.looped, Some(records.iter().filter(|r| r.combo == k && !r.success).count()), "{c:?}");
+    }
+}
