@@ -145,7 +145,8 @@ impl SampleSet {
     /// the sample's state with another instruction of its space, drawn for that state as an
     /// episode's first one is, labelled with the expert's action for it. Each is an episode of
     /// one step. A state with no object on the floor, a draw that gives the sample's own
-    /// instruction and one the expert has no action for add nothing. Returns the new samples' indices, in the order of `indices`.
+    /// instruction and one the expert has no action for add nothing. Returns the new samples'
+    /// indices, in the order of `indices`.
     pub fn relabel(&mut self, indices: &[usize], share: f64, seed: u64, encoder: &BatchEncoder) -> Result<Vec<usize>> {
         // Apart from the validation split's hash, so which samples get another instruction
         // does not follow which episodes are held out.
