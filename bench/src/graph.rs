@@ -253,7 +253,7 @@ fn end_to_end(run: &Path, combos: &[coin_env::Combination], envs: usize, episode
     let model = CoinModel::build(&m.config, &obs, &acts, Source::Run { dir: &m.modules(&dir)?, fill: false }, &Learning::none(), &candle_core::Device::Cpu)?;
     let encoder = coin_modules::batch::BatchEncoder::new(coin_modules::CoinTokenizer::from_file(&dir.tokenizer())?, m.config.model.image_size)?;
     let t0 = Instant::now();
-    let (_, records) = coin_modules::eval::evaluate(&model, &encoder, combos, episodes, &m.seen(), envs, &mut |_, _| {}, &AtomicBool::new(false))?;
+    let (_, records) = coin_modules::eval::evaluate(&model, &encoder, combos, episodes, &m.seen(), envs, coin_modules::eval::Policy::Greedy, &mut |_, _| {}, &AtomicBool::new(false))?;
     let in_process = records.iter().map(|r| r.steps).sum::<usize>() as f64 / t0.elapsed().as_secs_f64();
 
     let graph = coin_runtime::graph::Graph::new(&format!("bench-{}-{envs}", std::process::id()), run, combos.to_vec(), episodes, envs, None)

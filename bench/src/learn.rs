@@ -29,7 +29,7 @@ use coin_env::{ActionSpace, Combination, InstructionSpace, ObservationSpace, Spl
 use coin_modules::batch::{BatchEncoder, Item};
 use coin_modules::checkpoint::RunDir;
 use coin_modules::data::SampleSet;
-use coin_modules::eval::{ComboResult, EvalReport, evaluate};
+use coin_modules::eval::{ComboResult, EvalReport, Policy, evaluate};
 use coin_modules::model::{CoinModel, Learning, Source};
 use coin_modules::train::{Event, RunManifest, TrainSpec, train};
 use coin_modules::{CoinTokenizer, Preset, RunConfig};
@@ -75,6 +75,10 @@ pub struct LearnArgs {
     /// Validation states for the input-dependence measure.
     #[arg(long, default_value_t = 1024)]
     swap_rows: usize,
+    /// The evaluation's policy: 0 plays the most likely action, T > 0 samples from
+    /// softmax(logits / T) (as `coin eval --temperature`). A finished run is only evaluated again.
+    #[arg(long, default_value_t = 0.0)]
+    temperature: f64,
 }
 
 #[derive(Clone)]
@@ -235,6 +239,7 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
         (probe.combos, probe.train) = (c.0.clone(), c.0.clone());
     }
     let patch = overrides(&a)?;
+    let policy = Policy::with_temperature(a.temperature)?;
     if let Some(n) = a.episodes {
         probe.episodes = n;
     }
@@ -252,7 +257,7 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
         // Runs sit under their data's folder, so other data never reuses them.
         let out = a.dir.join("runs").join(&folder).join(&a.name).join(format!("seed-{seed}"));
         eprintln!("{} / {} / seed {seed}: {}", probe.name, a.name, out.display());
-        let r = run_one(&probe, &data, cfg, &out, a.swap_rows)?;
+        let r = run_one(&probe, &data, cfg, &out, a.swap_rows, policy)?;
         eprintln!("  {}", summary_line(&r));
         runs.push(r);
     }
@@ -282,7 +287,7 @@ pub fn run(a: LearnArgs) -> anyhow::Result<()> {
 }
 
 /// Trains (or reuses, or resumes) one seed's run and measures it.
-fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: usize) -> anyhow::Result<Value> {
+fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: usize, policy: Policy) -> anyhow::Result<Value> {
     let run = RunDir(out.to_path_buf());
     let mut spec = TrainSpec::new(data, &probe.train, cfg.clone(), out);
     // Every step's (loss, gradient norm), kept beside the run so a reused or resumed run
@@ -332,7 +337,7 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
     let m = RunManifest::read(&run)?;
     let (model, encoder) = load(&run, &m)?;
     let seen: BTreeSet<Combination> = probe.train.iter().copied().collect();
-    let (report, _) = evaluate(&model, &encoder, &probe.combos, probe.eval_episodes, &seen, 256, &mut |_, _| {}, &AtomicBool::new(false))?;
+    let (report, _) = evaluate(&model, &encoder, &probe.combos, probe.eval_episodes, &seen, 256, policy, &mut |_, _| {}, &AtomicBool::new(false))?;
     let dataset = Dataset::open(data)?;
     let set = SampleSet::load_first(&dataset, &probe.train, &encoder, m.dataset.episodes_per_combo)?;
     let (_, val_idx) = set.split(m.config.train.validation, m.config.train.seed);
@@ -345,6 +350,7 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
     Ok(json!({
         "seed": m.config.train.seed,
         "config": m.config,
+        "temperature": match policy { Policy::Greedy => 0.0, Policy::Sampled { temperature } => temperature },
         "train_seconds": m.history.iter().map(|r| r.seconds).sum::<f64>(),
         "samples_per_second": m.history.iter().map(|r| r.samples_per_second).sum::<f64>() / m.history.len() as f64,
         "steps": steps.len(),
@@ -733,6 +739,7 @@ mod tests {
             combos: None,
             episodes: None,
             swap_rows: 256,
+            temperature: 0.0,
         };
         run(args).unwrap();
         let result: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();

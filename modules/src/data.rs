@@ -37,7 +37,7 @@ pub struct SampleSet {
 }
 
 /// A hash of `seed` and `x`, uniform in [0, 1).
-fn unit_hash(seed: u64, x: u64) -> f64 {
+pub(crate) fn unit_hash(seed: u64, x: u64) -> f64 {
     let mut h = seed ^ x.wrapping_mul(0x9e37_79b9_7f4a_7c15);
     h ^= h >> 31;
     h = h.wrapping_mul(0xbf58_476d_1ce4_e5b9);

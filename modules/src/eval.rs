@@ -1,4 +1,4 @@
-//! In-process evaluation: the agent acts greedily in many environments at once (one batched
+//! In-process evaluation: the agent acts (greedily, or sampling its policy) in many environments at once (one batched
 //! forward per step for all of them, whatever their spaces), on evaluation seeds, each
 //! episode to success or the 100-step limit.
 
@@ -9,6 +9,7 @@ use coin_env::{ActionSpace, Combination, Env, InstructionSpace, ObservationSpace
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{BatchEncoder, Item};
+use crate::data::unit_hash;
 use crate::error::{ModelError, Result};
 use crate::model::CoinModel;
 
@@ -155,13 +156,70 @@ pub fn digest(actions: &[u8]) -> u64 {
     actions.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
 }
 
-/// The agent's greedy action in each environment, given its instruction's tokens: one batch.
-pub fn greedy_actions<'a>(model: &CoinModel, encoder: &BatchEncoder, envs: impl Iterator<Item = (&'a Env, &'a [u32])>) -> Result<Vec<u8>> {
+/// How the agent picks its action from its logits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Policy {
+    /// The most likely action (candle's argmax, as the process graph's action heads take it).
+    Greedy,
+    /// Drawn from softmax(logits / temperature). The draw is a hash of the combination, the
+    /// episode's seed and the step, so an agent plays the same episodes however they are
+    /// batched or ordered.
+    Sampled { temperature: f64 },
+}
+
+impl Policy {
+    /// Temperature 0 is greedy; a negative or non-finite one is refused, naming it.
+    pub fn with_temperature(temperature: f64) -> Result<Policy> {
+        match temperature {
+            t if t == 0.0 => Ok(Policy::Greedy),
+            t if t.is_finite() && t > 0.0 => Ok(Policy::Sampled { temperature: t }),
+            t => Err(ModelError::Invalid(format!("temperature {t}: expected 0 (greedy) or a finite number above 0"))),
+        }
+    }
+
+    /// The uniform draw of `combo`'s episode with seed `seed` at step `step`.
+    pub fn uniform(combo: Combination, seed: u64, step: usize) -> f64 {
+        unit_hash(seed ^ (combo.index() as u64).wrapping_mul(0xd6e8_feb8_6659_fd93), step as u64)
+    }
+}
+
+/// The action whose cumulative share of softmax(logits / temperature) first exceeds `u`.
+fn draw(logits: &[f32], temperature: f64, u: f64) -> u8 {
+    let max = logits.iter().fold(f64::NEG_INFINITY, |m, &x| m.max(x as f64));
+    let weights: Vec<f64> = logits.iter().map(|&x| ((x as f64 - max) / temperature).exp()).collect();
+    let total: f64 = weights.iter().sum();
+    let mut below = 0.0;
+    for (a, w) in weights.iter().enumerate() {
+        below += w / total;
+        if u < below {
+            return a as u8;
+        }
+    }
+    (weights.len() - 1) as u8
+}
+
+/// The agent's action in each environment, given its instruction's tokens and, for a sampled
+/// policy, its uniform draw: one batch.
+pub fn actions<'a>(
+    model: &CoinModel,
+    encoder: &BatchEncoder,
+    envs: impl Iterator<Item = (&'a Env, &'a [u32])>,
+    policy: Policy,
+    uniforms: &[f64],
+) -> Result<Vec<u8>> {
     let items: Vec<Item> = envs
         .map(|(env, instruction)| Item { obs: env.combo().obs, action: env.combo().action, state: env.state(), instruction, obs_tokens: None, target: 0 })
         .collect();
     let batch = encoder.encode(&items)?;
-    let actions = model.act(&batch)?;
+    let actions = match policy {
+        Policy::Greedy => model.act(&batch)?,
+        Policy::Sampled { temperature } => model
+            .row_logits(&batch)?
+            .iter()
+            .zip(&batch.order)
+            .map(|(logits, &item)| draw(logits, temperature, uniforms[item]))
+            .collect(),
+    };
     let mut chosen = vec![0u8; items.len()];
     for (row, &item) in batch.order.iter().enumerate() {
         chosen[item] = actions[row];
@@ -169,10 +227,16 @@ pub fn greedy_actions<'a>(model: &CoinModel, encoder: &BatchEncoder, envs: impl 
     Ok(chosen)
 }
 
+/// The agent's greedy action in each environment, given its instruction's tokens: one batch.
+pub fn greedy_actions<'a>(model: &CoinModel, encoder: &BatchEncoder, envs: impl Iterator<Item = (&'a Env, &'a [u32])>) -> Result<Vec<u8>> {
+    actions(model, encoder, envs, Policy::Greedy, &[])
+}
+
 /// One environment being played, with its prompt's tokens.
 struct Running {
     combo: usize,
     episode: u64,
+    seed: u64,
     env: Env,
     instruction: Vec<u32>,
     actions: Vec<u8>,
@@ -182,7 +246,7 @@ struct Running {
 }
 
 /// Plays `episodes` evaluation episodes of each combination with up to `parallel`
-/// environments at once; `progress(done, total)` after each finished episode. Returns the
+/// environments at once, acting by `policy`; `progress(done, total)` after each finished episode. Returns the
 /// report and the record of every episode, in the order they finished.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(
@@ -192,6 +256,7 @@ pub fn evaluate(
     episodes: usize,
     seen: &BTreeSet<Combination>,
     parallel: usize,
+    policy: Policy,
     progress: &mut dyn FnMut(usize, usize),
     stop: &AtomicBool,
 ) -> Result<(EvalReport, Vec<EpisodeRecord>)> {
@@ -207,10 +272,11 @@ pub fn evaluate(
     loop {
         while running.len() < parallel.max(1) {
             let Some((k, i)) = queue.pop_front() else { break };
-            let env = Env::new(combos[k], Split::Eval.seed(i));
+            let seed = Split::Eval.seed(i);
+            let env = Env::new(combos[k], seed);
             let instruction = encoder.tokenizer.encode(&env.instruction().text())?;
             let visited = HashSet::from([*env.state()]);
-            running.push(Running { combo: k, episode: i, env, instruction, actions: Vec::new(), visited, looped: false });
+            running.push(Running { combo: k, episode: i, seed, env, instruction, actions: Vec::new(), visited, looped: false });
         }
         if running.is_empty() {
             break;
@@ -218,7 +284,8 @@ pub fn evaluate(
         if stop.load(Ordering::Relaxed) {
             return Err(ModelError::Interrupted);
         }
-        let mut chosen = greedy_actions(model, encoder, running.iter().map(|r| (&r.env, &r.instruction[..])))?;
+        let uniforms: Vec<f64> = running.iter().map(|r| Policy::uniform(combos[r.combo], r.seed, r.env.steps())).collect();
+        let mut chosen = actions(model, encoder, running.iter().map(|r| (&r.env, &r.instruction[..])), policy, &uniforms)?;
         let mut k = 0;
         while k < running.len() {
             let status = running[k].env.step(chosen[k]).map_err(|e| ModelError::Invalid(e.to_string()))?;
@@ -311,5 +378,18 @@ mod tests {
         assert!((seen - 0.6).abs() < 1e-12 && (unseen - 0.45).abs() < 1e-12, "{seen} {unseen}");
         // Nothing unseen: nothing to compare.
         assert_eq!(EvalReport::new(vec![result("grid:cardinals:go_to", true, 1.0)]).at_unseen_instructions(), None);
+    }
+
+    #[test]
+    fn a_draw_takes_the_action_whose_cumulative_share_passes_the_uniform() {
+        // softmax([0, ln 3]) = [0.25, 0.75]; at temperature 2 it is [1/(1+√3), √3/(1+√3)] ≈ [0.366, 0.634].
+        let logits = [0.0, 3f32.ln()];
+        assert_eq!(draw(&logits, 1.0, 0.2), 0);
+        assert_eq!(draw(&logits, 1.0, 0.3), 1);
+        assert_eq!(draw(&logits, 2.0, 0.3), 0);
+        assert_eq!(draw(&logits, 2.0, 0.4), 1);
+        assert_eq!(draw(&logits, 1.0, 1.0 - 1e-12), 1);
+        // Large logits do not overflow.
+        assert_eq!(draw(&[1e4, 1e4 + 1.0, -1e4], 0.01, 0.5), 1);
     }
 }

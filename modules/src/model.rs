@@ -522,6 +522,17 @@ impl CoinModel {
     }
 
     /// The greedy action of every row, in row order.
+    /// Every row's action logits, in row order (each as long as its action space).
+    pub fn row_logits(&self, batch: &Batch) -> Result<Vec<Vec<f32>>> {
+        let mut out = vec![Vec::new(); batch.rows()];
+        for (_, rows, logits) in self.logits(batch)? {
+            for (r, l) in rows.into_iter().zip(logits.to_vec2::<f32>()?) {
+                out[r] = l;
+            }
+        }
+        Ok(out)
+    }
+
     pub fn act(&self, batch: &Batch) -> Result<Vec<u8>> {
         let mut actions = vec![0u8; batch.rows()];
         for (_, rows, logits) in self.logits(batch)? {

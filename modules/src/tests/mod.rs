@@ -354,12 +354,44 @@ fn every_failure_of_an_untrained_greedy_agent_is_counted_as_a_loop() {
     let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
     let combos: Vec<Combination> = ["grid:cardinals:go_to", "text:rotations:pickup_color"].iter().map(|c| c.parse().unwrap()).collect();
     let stop = std::sync::atomic::AtomicBool::new(false);
-    let (report, records) = crate::eval::evaluate(&model, &encoder(), &combos, 6, &BTreeSet::new(), 4, &mut |_, _| {}, &stop).unwrap();
+    let (report, records) = crate::eval::evaluate(&model, &encoder(), &combos, 6, &BTreeSet::new(), 4, crate::eval::Policy::Greedy, &mut |_, _| {}, &stop).unwrap();
     let failed = records.iter().filter(|r| !r.success).count();
     assert!(failed > 0, "an untrained agent failed nothing: {report:?}");
     assert!(records.iter().filter(|r| !r.success).all(|r| r.steps == coin_env::MAX_STEPS), "a failure ends at the step limit");
     assert_eq!(report.failures_looped(), Some((failed, failed)), "{report:?}");
     for (k, c) in report.combos.iter().enumerate() {
         assert_eq!(c.looped, Some(records.iter().filter(|r| r.combo == k && !r.success).count()), "{c:?}");
+    }
+}
+
+#[test]
+fn a_sampled_policy_plays_the_same_episodes_however_they_are_batched() {
+    use crate::eval::{Policy, evaluate};
+    let cfg = tiny_config();
+    let (obs, act) = all_spaces();
+    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+    let combos: Vec<Combination> = ["grid:cardinals:go_to", "text:rotations:pickup_color"].iter().map(|c| c.parse().unwrap()).collect();
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let play = |parallel, policy| {
+        let (_, mut records) = evaluate(&model, &encoder(), &combos, 5, &BTreeSet::new(), parallel, policy, &mut |_, _| {}, &stop).unwrap();
+        records.sort_by_key(|r| (r.combo, r.episode));
+        records.iter().map(|r| (r.combo, r.episode, r.success, r.steps, r.actions)).collect::<Vec<_>>()
+    };
+    let sampled = Policy::with_temperature(1.0).unwrap();
+    assert_eq!(play(1, sampled), play(7, sampled), "the draw depends on the batch");
+    let greedy = play(3, Policy::Greedy);
+    assert_ne!(play(3, sampled), greedy, "sampling at temperature 1 played the greedy episodes");
+    // As the temperature falls the draw becomes the most likely action.
+    assert_eq!(play(3, Policy::with_temperature(1e-6).unwrap()), greedy);
+}
+
+#[test]
+fn a_temperature_must_be_zero_or_a_positive_number() {
+    use crate::eval::Policy;
+    assert_eq!(Policy::with_temperature(0.0).unwrap(), Policy::Greedy);
+    assert_eq!(Policy::with_temperature(0.5).unwrap(), Policy::Sampled { temperature: 0.5 });
+    for bad in [-1.0, f64::NAN, f64::INFINITY] {
+        let err = Policy::with_temperature(bad).unwrap_err().to_string();
+        assert!(err.contains(&format!("temperature {bad}")), "{err}");
     }
 }

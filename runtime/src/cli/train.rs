@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use clap::Args;
 use coin_modules::checkpoint::RunDir;
-use coin_modules::eval::{EpisodeRecord, EvalReport, evaluate, table, write_episodes};
+use coin_modules::eval::{EpisodeRecord, EvalReport, Policy, evaluate, table, write_episodes};
 use coin_modules::model::{CoinModel, Learning, Part, Source};
 use coin_modules::train::{Event, RunManifest, TrainSpec, train};
 use coin_modules::{CoinTokenizer, Preset};
@@ -90,6 +90,10 @@ pub struct EvalArgs {
     /// Environments played at once (with --run).
     #[arg(long, default_value_t = 256)]
     parallel: usize,
+    /// With --run: 0 plays the most likely action (as `coin launch` does); T > 0 samples it
+    /// from softmax(logits / T), drawn from the episode's seed and step.
+    #[arg(long, default_value_t = 0.0)]
+    temperature: f64,
     #[arg(long, default_value = "cpu")]
     device: String,
     /// Seconds the policy command may take for one step (default 60).
@@ -242,6 +246,9 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
             eval_run(&a, run)?
         }
         (None, Some(command)) => {
+            if a.temperature != 0.0 {
+                return Err(UsageError("--temperature is for --run: the policy command picks its own action".into()).into());
+            }
             for path in a.json.iter().chain(&a.episodes_out) {
                 super::icl::check_writable(path)?;
             }
@@ -262,8 +269,9 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The trained agent in `run_dir`, played greedily in-process.
+/// The trained agent in `run_dir`, played in-process.
 fn eval_run(a: &EvalArgs, run_dir: &Path) -> anyhow::Result<(EvalReport, Vec<EpisodeRecord>)> {
+    let policy = Policy::with_temperature(a.temperature)?;
     let dev = device(&a.device)?;
     let run = RunDir(run_dir.to_path_buf());
     let manifest = RunManifest::read(&run).with_context(|| format!("reading the run in {}", run_dir.display()))?;
@@ -279,7 +287,7 @@ fn eval_run(a: &EvalArgs, run_dir: &Path) -> anyhow::Result<(EvalReport, Vec<Epi
     );
     let stop = super::stop_on_ctrl_c();
     let result =
-        evaluate(&model, &encoder, &a.combos.0, a.episodes, &manifest.seen(), a.parallel, &mut |d, _| bar.set_position(d as u64), &stop);
+        evaluate(&model, &encoder, &a.combos.0, a.episodes, &manifest.seen(), a.parallel, policy, &mut |d, _| bar.set_position(d as u64), &stop);
     bar.finish_and_clear();
     Ok(result?)
 }
