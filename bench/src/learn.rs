@@ -342,6 +342,7 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
     let set = SampleSet::load_first(&dataset, &probe.train, &encoder, m.dataset.episodes_per_combo)?;
     let (_, val_idx) = set.split(m.config.train.validation, m.config.train.seed);
     let swaps = input_dependence(&model, &encoder, &set, &val_idx, swap_rows)?;
+    let mistakes = crate::mistakes::of_agent(&model, &encoder, &probe.combos, probe.eval_episodes)?;
     let obs: BTreeSet<_> = m.observation_spaces.iter().copied().collect();
     let acts: BTreeSet<_> = m.action_spaces.iter().copied().collect();
     let fresh = CoinModel::build(&m.config, &obs, &acts, Source::Fresh, &Learning::none(), &Device::Cpu)?;
@@ -365,6 +366,8 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
             "looped_by_combo": report.combos.iter().map(|c| (c.combo.clone(), c.looped)).collect::<BTreeMap<_, _>>(),
             "by_observation": report.by_observation, "by_action": report.by_action, "by_instruction": report.by_instruction},
         "input_dependence": swaps,
+        // The greedy agent's first step off the expert's plan, per evaluation episode.
+        "first_mistakes": mistakes,
         "signal": signal,
         "history": m.history,
         // Thinned to 500 points (a run from before `steps.json` has only its later steps).

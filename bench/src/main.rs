@@ -5,6 +5,7 @@ mod env;
 mod graph;
 mod hotplug;
 mod learn;
+mod mistakes;
 mod soak;
 mod train;
 

@@ -1,0 +1,156 @@
+//! Where a greedy agent's episodes first go wrong: the first step at which its action does
+//! not bring the expert's plan one step closer (the expert is optimal on the `cpu` probes'
+//! instructions, so a plan that does not shrink means a wasted or wrong step), and what the
+//! expert would have done there instead.
+
+use std::collections::BTreeMap;
+
+use coin_env::{Action, Combination, Env, Split, Status, plan};
+use coin_modules::batch::BatchEncoder;
+use coin_modules::eval::{Policy, actions};
+use coin_modules::model::CoinModel;
+use rayon::prelude::*;
+use serde_json::{Value, json};
+
+/// The kind of an action: the movements are one kind, whatever the space.
+fn kind(action: Action) -> &'static str {
+    match action {
+        Action::Pick => "pick",
+        Action::Drop => "drop",
+        Action::Done => "done",
+        _ => "move",
+    }
+}
+
+struct Play {
+    combo: Combination,
+    env: Env,
+    /// The plan from the present state, until the first mistake.
+    plan: Option<Vec<u8>>,
+    first: usize,
+    mistake: Option<Mistake>,
+}
+
+struct Mistake {
+    step: usize,
+    expert: &'static str,
+    agent: &'static str,
+    /// Share of the plan from the start done before the mistake.
+    progress: f64,
+    holding: bool,
+}
+
+/// The greedy agent's first mistakes in `episodes` evaluation episodes of each combination.
+pub fn of_agent(model: &CoinModel, encoder: &BatchEncoder, combos: &[Combination], episodes: usize) -> anyhow::Result<Value> {
+    first_mistakes(combos, episodes, &mut |envs| {
+        let tokens = envs.iter().map(|e| encoder.tokenizer.encode(&e.instruction().text())).collect::<Result<Vec<_>, _>>()?;
+        Ok(actions(model, encoder, envs.iter().copied().zip(tokens.iter().map(|t| &t[..])), Policy::Greedy, &[])?)
+    })
+}
+
+/// Plays `episodes` evaluation episodes of each combination by `act` (one action per
+/// environment) and counts, for the failed and the completed ones, the first mistake by (the
+/// expert's action kind, the agent's).
+fn first_mistakes(combos: &[Combination], episodes: usize, act: &mut dyn FnMut(&[&Env]) -> anyhow::Result<Vec<u8>>) -> anyhow::Result<Value> {
+    let plan_of = |env: &Env| plan(env.state(), env.instruction(), env.combo().action).map(|p| p.actions);
+    let mut queue: Vec<(Combination, u64)> = combos.iter().flat_map(|&c| (0..episodes as u64).map(move |i| (c, i))).rev().collect();
+    let mut finished: Vec<(Play, bool)> = Vec::new();
+    let mut running: Vec<Play> = Vec::new();
+    loop {
+        while running.len() < 256 {
+            let Some((combo, i)) = queue.pop() else { break };
+            let env = Env::new(combo, Split::Eval.seed(i));
+            let plan = plan_of(&env);
+            let first = plan.as_ref().map_or(0, Vec::len);
+            running.push(Play { combo, env, plan, first, mistake: None });
+        }
+        if running.is_empty() {
+            break;
+        }
+        let chosen = act(&running.iter().map(|p| &p.env).collect::<Vec<_>>())?;
+        let statuses: Vec<Status> = running
+            .par_iter_mut()
+            .zip(chosen)
+            .map(|(p, a)| {
+                let before = p.plan.take();
+                let status = p.env.step(a).expect("the policy's actions are the space's");
+                if let Some(before) = before {
+                    let after = plan_of(&p.env);
+                    let shrank = after.as_ref().is_some_and(|l| l.len() + 1 == before.len()) || status == Status::Succeeded;
+                    if a != before[0] && !shrank {
+                        let space = p.combo.action;
+                        p.mistake = Some(Mistake {
+                            step: p.env.steps() - 1,
+                            expert: kind(space.action(before[0]).expect("a plan's ids are the space's")),
+                            agent: kind(space.action(a).expect("checked by the step")),
+                            progress: (p.first - before.len()) as f64 / p.first.max(1) as f64,
+                            holding: p.env.state().inventory_len() > 0,
+                        });
+                    } else {
+                        p.plan = after;
+                    }
+                }
+                status
+            })
+            .collect();
+        let mut k = statuses.len();
+        while k > 0 {
+            k -= 1;
+            if statuses[k] != Status::Running {
+                finished.push((running.swap_remove(k), statuses[k] == Status::Succeeded));
+            }
+        }
+    }
+    let summary = |won: bool| {
+        let plays: Vec<&Play> = finished.iter().filter(|(_, w)| *w == won).map(|(p, _)| p).collect();
+        let mistaken: Vec<&Mistake> = plays.iter().filter_map(|p| p.mistake.as_ref()).collect();
+        let mut by_kind: BTreeMap<String, usize> = BTreeMap::new();
+        let mut by_instruction: BTreeMap<String, BTreeMap<String, usize>> = BTreeMap::new();
+        for p in &plays {
+            let Some(m) = &p.mistake else { continue };
+            let key = format!("expert {} / agent {}", m.expert, m.agent);
+            *by_kind.entry(key.clone()).or_default() += 1;
+            *by_instruction.entry(p.combo.instruction.name().to_string()).or_default().entry(key).or_default() += 1;
+        }
+        let mean = |f: &dyn Fn(&Mistake) -> f64| (!mistaken.is_empty()).then(|| mistaken.iter().map(|m| f(m)).sum::<f64>() / mistaken.len() as f64);
+        json!({
+            "episodes": plays.len(),
+            "with_a_mistake": mistaken.len(),
+            "by_kind": by_kind,
+            "by_instruction": by_instruction,
+            "mean_step": mean(&|m| m.step as f64),
+            "mean_progress": mean(&|m| m.progress),
+            "holding_after": mean(&|m| m.holding as u8 as f64),
+        })
+    };
+    Ok(json!({"failed": summary(false), "completed": summary(true)}))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn combos() -> Vec<Combination> {
+        ["grid:cardinals:pickup_color", "text:rotations:bring_object"].iter().map(|c| c.parse().unwrap()).collect()
+    }
+
+    #[test]
+    fn the_expert_makes_no_mistake_and_a_policy_that_only_says_done_makes_one_at_once() {
+        let expert = |envs: &[&Env]| Ok(envs.iter().map(|e| plan(e.state(), e.instruction(), e.combo().action).unwrap().actions[0]).collect());
+        let r = first_mistakes(&combos(), 5, &mut { expert }).unwrap();
+        assert_eq!(r["completed"]["episodes"], 10, "{r}");
+        assert_eq!(r["completed"]["with_a_mistake"], 0, "{r}");
+        assert_eq!(r["failed"]["episodes"], 0, "{r}");
+
+        let done = |envs: &[&Env]| Ok(envs.iter().map(|e| e.combo().action.num_actions() as u8 - 1).collect());
+        let r = first_mistakes(&combos(), 5, &mut { done }).unwrap();
+        assert_eq!(r["failed"]["episodes"], 10, "{r}");
+        assert_eq!(r["failed"]["with_a_mistake"], 10, "{r}");
+        assert_eq!(r["failed"]["mean_step"], 0.0, "{r}");
+        assert_eq!(r["failed"]["mean_progress"], 0.0, "{r}");
+        // No episode of these instructions starts with the expert saying done or dropping.
+        let kinds = r["failed"]["by_kind"].as_object().unwrap();
+        assert!(kinds.keys().all(|k| k.ends_with("/ agent done") && !k.starts_with("expert done")), "{r}");
+        assert_eq!(kinds.values().map(|v| v.as_u64().unwrap()).sum::<u64>(), 10, "{r}");
+    }
+}
