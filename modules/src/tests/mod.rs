@@ -344,15 +344,19 @@ fn gradients_through_the_frozen_controller_and_heads_equal_in_process_autograd()
     assert!(compared > 30, "{compared} tensors");
 }
 
+/// A fresh `tiny` model over every space, and a GoTo and an object task to play.
+fn untrained_agent_and_two_combinations() -> (CoinModel, Vec<Combination>) {
+    let (obs, act) = all_spaces();
+    let model = CoinModel::build(&tiny_config(), &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+    (model, ["grid:cardinals:go_to", "text:rotations:pickup_color"].iter().map(|c| c.parse().unwrap()).collect())
+}
+
 #[test]
 fn every_failure_of_an_untrained_greedy_agent_is_counted_as_a_loop() {
     // An untrained agent's action is some fixed function of the state, so within 100 steps it
     // comes back to a state it was in (all but surely: the world has a few hundred states per
     // episode) and then goes round to the step limit. Its successes, if any, are not loops.
-    let cfg = tiny_config();
-    let (obs, act) = all_spaces();
-    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
-    let combos: Vec<Combination> = ["grid:cardinals:go_to", "text:rotations:pickup_color"].iter().map(|c| c.parse().unwrap()).collect();
+    let (model, combos) = untrained_agent_and_two_combinations();
     let stop = std::sync::atomic::AtomicBool::new(false);
     let (report, records) = crate::eval::evaluate(&model, &encoder(), &combos, 6, &BTreeSet::new(), 4, crate::eval::Policy::Greedy, &mut |_, _| {}, &stop).unwrap();
     let failed = records.iter().filter(|r| !r.success).count();
@@ -367,10 +371,7 @@ fn every_failure_of_an_untrained_greedy_agent_is_counted_as_a_loop() {
 #[test]
 fn a_sampled_policy_plays_the_same_episodes_however_they_are_batched() {
     use crate::eval::{Policy, evaluate};
-    let cfg = tiny_config();
-    let (obs, act) = all_spaces();
-    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
-    let combos: Vec<Combination> = ["grid:cardinals:go_to", "text:rotations:pickup_color"].iter().map(|c| c.parse().unwrap()).collect();
+    let (model, combos) = untrained_agent_and_two_combinations();
     let stop = std::sync::atomic::AtomicBool::new(false);
     let play = |parallel, policy| {
         let (_, mut records) = evaluate(&model, &encoder(), &combos, 5, &BTreeSet::new(), parallel, policy, &mut |_, _| {}, &stop).unwrap();
