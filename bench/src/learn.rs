@@ -351,7 +351,7 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
     Ok(json!({
         "seed": m.config.train.seed,
         "config": m.config,
-        "temperature": match policy { Policy::Greedy => 0.0, Policy::Sampled { temperature } => temperature },
+        "temperature": policy.temperature(),
         "train_seconds": m.history.iter().map(|r| r.seconds).sum::<f64>(),
         "samples_per_second": m.history.iter().map(|r| r.samples_per_second).sum::<f64>() / m.history.len() as f64,
         "steps": steps.len(),

@@ -1,6 +1,6 @@
-//! In-process evaluation: the agent acts (greedily, or sampling its policy) in many environments at once (one batched
-//! forward per step for all of them, whatever their spaces), on evaluation seeds, each
-//! episode to success or the 100-step limit.
+//! In-process evaluation: the agent acts (greedily, or sampling its policy) in many
+//! environments at once (one batched forward per step for all of them, whatever their spaces),
+//! on evaluation seeds, each episode to success or the 100-step limit.
 
 use std::collections::{BTreeSet, HashSet, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -177,6 +177,14 @@ impl Policy {
         }
     }
 
+    /// 0 for greedy.
+    pub fn temperature(self) -> f64 {
+        match self {
+            Policy::Greedy => 0.0,
+            Policy::Sampled { temperature } => temperature,
+        }
+    }
+
     /// The uniform draw of `combo`'s episode with seed `seed` at step `step`.
     pub fn uniform(combo: Combination, seed: u64, step: usize) -> f64 {
         unit_hash(seed ^ (combo.index() as u64).wrapping_mul(0xd6e8_feb8_6659_fd93), step as u64)
@@ -246,8 +254,8 @@ struct Running {
 }
 
 /// Plays `episodes` evaluation episodes of each combination with up to `parallel`
-/// environments at once, acting by `policy`; `progress(done, total)` after each finished episode. Returns the
-/// report and the record of every episode, in the order they finished.
+/// environments at once, acting by `policy`; `progress(done, total)` after each finished
+/// episode. Returns the report and the record of every episode, in the order they finished.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     model: &CoinModel,

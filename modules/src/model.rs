@@ -521,7 +521,6 @@ impl CoinModel {
         Ok(losses)
     }
 
-    /// The greedy action of every row, in row order.
     /// Every row's action logits, in row order (each as long as its action space).
     pub fn row_logits(&self, batch: &Batch) -> Result<Vec<Vec<f32>>> {
         let mut out = vec![Vec::new(); batch.rows()];
@@ -533,6 +532,7 @@ impl CoinModel {
         Ok(out)
     }
 
+    /// The greedy action of every row, in row order.
     pub fn act(&self, batch: &Batch) -> Result<Vec<u8>> {
         let mut actions = vec![0u8; batch.rows()];
         for (_, rows, logits) in self.logits(batch)? {
