@@ -77,7 +77,7 @@ pub struct LearnArgs {
     swap_rows: usize,
     /// The evaluation's policy: 0 plays the most likely action, T > 0 samples from
     /// softmax(logits / T) (as `coin eval --temperature`). A finished run is only evaluated again.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     temperature: f64,
 }
 

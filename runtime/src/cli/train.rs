@@ -92,7 +92,7 @@ pub struct EvalArgs {
     parallel: usize,
     /// With --run: 0 plays the most likely action (as `coin launch` does); T > 0 samples it
     /// from softmax(logits / T), drawn from the episode's seed and step.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     temperature: f64,
     #[arg(long, default_value = "cpu")]
     device: String,
