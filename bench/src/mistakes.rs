@@ -3,7 +3,8 @@
 //! instructions, so a plan that does not shrink means a wasted or wrong step), and what the
 //! expert would have done there instead.
 
-use std::collections::BTreeMap;
+use std::collections::hash_map::Entry;
+use std::collections::{BTreeMap, HashMap};
 
 use coin_env::{Action, Combination, Env, Split, Status, plan};
 use coin_modules::batch::BatchEncoder;
@@ -42,9 +43,16 @@ struct Mistake {
 
 /// The greedy agent's first mistakes in `episodes` evaluation episodes of each combination.
 pub fn of_agent(model: &CoinModel, encoder: &BatchEncoder, combos: &[Combination], episodes: usize) -> anyhow::Result<Value> {
+    // Each episode's instruction is tokenized once, not at every step.
+    let mut tokens: HashMap<(Combination, u64), Vec<u32>> = HashMap::new();
     first_mistakes(combos, episodes, &mut |envs| {
-        let tokens = envs.iter().map(|e| encoder.tokenizer.encode(&e.instruction().text())).collect::<Result<Vec<_>, _>>()?;
-        Ok(actions(model, encoder, envs.iter().copied().zip(tokens.iter().map(|t| &t[..])), Policy::Greedy, &[])?)
+        for e in envs {
+            if let Entry::Vacant(slot) = tokens.entry((e.combo(), e.episode().seed)) {
+                slot.insert(encoder.tokenizer.encode(&e.instruction().text())?);
+            }
+        }
+        let prompts = envs.iter().map(|e| (*e, &tokens[&(e.combo(), e.episode().seed)][..]));
+        Ok(actions(model, encoder, prompts, Policy::Greedy, &[])?)
     })
 }
 

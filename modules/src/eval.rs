@@ -186,7 +186,7 @@ impl Policy {
     }
 
     /// The uniform draw of `combo`'s episode with seed `seed` at step `step`.
-    pub fn uniform(combo: Combination, seed: u64, step: usize) -> f64 {
+    fn uniform(combo: Combination, seed: u64, step: usize) -> f64 {
         unit_hash(seed ^ (combo.index() as u64).wrapping_mul(0xd6e8_feb8_6659_fd93), step as u64)
     }
 }
@@ -244,7 +244,6 @@ pub fn greedy_actions<'a>(model: &CoinModel, encoder: &BatchEncoder, envs: impl 
 struct Running {
     combo: usize,
     episode: u64,
-    seed: u64,
     env: Env,
     instruction: Vec<u32>,
     actions: Vec<u8>,
@@ -280,11 +279,10 @@ pub fn evaluate(
     loop {
         while running.len() < parallel.max(1) {
             let Some((k, i)) = queue.pop_front() else { break };
-            let seed = Split::Eval.seed(i);
-            let env = Env::new(combos[k], seed);
+            let env = Env::new(combos[k], Split::Eval.seed(i));
             let instruction = encoder.tokenizer.encode(&env.instruction().text())?;
             let visited = HashSet::from([*env.state()]);
-            running.push(Running { combo: k, episode: i, seed, env, instruction, actions: Vec::new(), visited, looped: false });
+            running.push(Running { combo: k, episode: i, env, instruction, actions: Vec::new(), visited, looped: false });
         }
         if running.is_empty() {
             break;
@@ -292,7 +290,10 @@ pub fn evaluate(
         if stop.load(Ordering::Relaxed) {
             return Err(ModelError::Interrupted);
         }
-        let uniforms: Vec<f64> = running.iter().map(|r| Policy::uniform(combos[r.combo], r.seed, r.env.steps())).collect();
+        let uniforms: Vec<f64> = match policy {
+            Policy::Greedy => Vec::new(),
+            Policy::Sampled { .. } => running.iter().map(|r| Policy::uniform(combos[r.combo], r.env.episode().seed, r.env.steps())).collect(),
+        };
         let mut chosen = actions(model, encoder, running.iter().map(|r| (&r.env, &r.instruction[..])), policy, &uniforms)?;
         let mut k = 0;
         while k < running.len() {
