@@ -21,7 +21,7 @@ pub mod spaces;
 pub mod state;
 
 pub use episode::{Env, Episode, MAX_STEPS, Split, Status, StepError};
-pub use expert::{expert_action, plan};
+pub use expert::{expert_action, plan, subgoal};
 pub use instruction::{Instruction, Property};
 pub use observation::{Observation, Observer};
 pub use render::{Renderer, View};

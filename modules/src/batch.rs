@@ -27,6 +27,8 @@ pub struct Item<'a> {
     pub obs_tokens: Option<&'a [u32]>,
     /// The expert's action, for training.
     pub target: u8,
+    /// The cell of the expert's next pick, drop or `done`, for the subgoal loss.
+    pub subgoal: Option<u8>,
 }
 
 /// A batch ready for the model.
@@ -44,6 +46,9 @@ pub struct Batch {
     /// The rows not seen through Grid, and their states as Grid sees them, when the encoder
     /// makes them (for the alignment loss).
     pub grid_anchor: Option<(Vec<usize>, ObsInput)>,
+    /// The rows with a subgoal and their cells, when the encoder makes them (for the subgoal
+    /// loss).
+    pub subgoals: Option<(Vec<usize>, Vec<u32>)>,
 }
 
 impl Batch {
@@ -63,6 +68,8 @@ pub struct BatchEncoder {
     pub state_targets: bool,
     /// Whether batches carry every other row's state as Grid sees it.
     pub grid_anchor: bool,
+    /// Whether samples and batches carry the expert's subgoal.
+    pub subgoal_targets: bool,
 }
 
 impl BatchEncoder {
@@ -73,12 +80,13 @@ impl BatchEncoder {
             descriptions.insert(a, tokenizer.encode(&a.description())?);
         }
         let pad = tokenizer.pad_id();
-        Ok(BatchEncoder { tokenizer, observer, descriptions, pad, state_targets: false, grid_anchor: false })
+        Ok(BatchEncoder { tokenizer, observer, descriptions, pad, state_targets: false, grid_anchor: false, subgoal_targets: false })
     }
 
-    /// Batches that carry what the model's auxiliary losses need (state targets, Grid anchors).
+    /// Batches that carry what the model's auxiliary losses need (state targets, Grid anchors,
+    /// subgoals).
     pub fn for_losses_of(mut self, m: &crate::config::ModelConfig) -> BatchEncoder {
-        (self.state_targets, self.grid_anchor) = (m.state_loss > 0.0, m.align_loss > 0.0);
+        (self.state_targets, self.grid_anchor, self.subgoal_targets) = (m.state_loss > 0.0, m.align_loss > 0.0, m.subgoal_loss > 0.0);
         self
     }
 
@@ -125,6 +133,11 @@ impl BatchEncoder {
                 }
                 false => None,
             },
+            subgoals: self.subgoal_targets.then(|| {
+                let rows: Vec<usize> = (0..order.len()).filter(|&r| items[order[r]].subgoal.is_some()).collect();
+                let cells = rows.iter().map(|&r| items[order[r]].subgoal.expect("filtered") as u32).collect();
+                (rows, cells)
+            }),
             order,
         })
     }

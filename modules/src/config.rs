@@ -138,6 +138,11 @@ pub struct ModelConfig {
     /// paper's, adds nothing; above 0 the agent needs a Grid module.
     #[serde(default)]
     pub align_loss: f64,
+    /// Weight of the auxiliary loss of decoding, from the action queries' outputs, the cell
+    /// where the expert next picks, drops or says done ([`crate::subgoal`]): which object the
+    /// instruction names and where it is. 0, the paper's, trains no decoder.
+    #[serde(default)]
+    pub subgoal_loss: f64,
     /// Standard deviation of the controller's initial action queries; `None`, the paper's, is
     /// `initializer_range`. A query's own embedding is the same in every row, so at 0 what
     /// the query positions hold at initialisation comes from attention alone.
@@ -187,6 +192,16 @@ pub struct TrainConfig {
     /// can get most steps right from the state alone and be lost once off the expert's path.
     #[serde(default)]
     pub relabel: f64,
+    /// A staged curriculum: the first `warm_epochs` epochs draw their batches only from the
+    /// training samples of the observation spaces `warm_spaces` (e.g. `["grid", "list"]`, over
+    /// every action and instruction space they are trained with), so the controller and heads
+    /// first learn on the plainest observations, as the paper's §5.3 does for one space; the
+    /// other spaces join after. Each epoch keeps the run's steps, passing over the smaller
+    /// set as often as that takes.
+    #[serde(default)]
+    pub warm_epochs: usize,
+    #[serde(default)]
+    pub warm_spaces: Vec<String>,
 }
 
 impl TrainConfig {
@@ -298,6 +313,7 @@ impl Preset {
             // goes without (docs/results/learning, `state1`).
             state_loss: if self == Preset::Cpu { 1.0 } else { 0.0 },
             align_loss: 0.0,
+            subgoal_loss: 0.0,
             encoder_norm: small,
             action_query_std: None,
         };
@@ -314,6 +330,8 @@ impl Preset {
                 dagger_from: 0,
                 dagger_episodes: 0,
                 relabel: 0.0,
+                warm_epochs: 0,
+                warm_spaces: Vec::new(),
             },
             Preset::Cpu => TrainConfig {
                 learning_rate: 2e-3,
@@ -327,6 +345,8 @@ impl Preset {
                 dagger_from: 0,
                 dagger_episodes: 0,
                 relabel: 0.0,
+                warm_epochs: 0,
+                warm_spaces: Vec::new(),
             },
             // The paper's: AdamW 3e-4 with a linear schedule, batch 8, 80 epochs.
             Preset::Paper => TrainConfig {
@@ -341,6 +361,8 @@ impl Preset {
                 dagger_from: 0,
                 dagger_episodes: 0,
                 relabel: 0.0,
+                warm_epochs: 0,
+                warm_spaces: Vec::new(),
             },
         };
         RunConfig { preset: self, controller, model, train }
@@ -385,6 +407,12 @@ impl RunConfig {
         if !(0.0..=1.0).contains(&t.relabel) {
             return Err(format!("relabel {} must be in [0, 1]", t.relabel));
         }
+        if t.warm_epochs > 0 && t.warm_spaces.is_empty() {
+            return Err(format!("warm_epochs {} needs warm_spaces, the observation spaces they draw from", t.warm_epochs));
+        }
+        if let Some(bad) = t.warm_spaces.iter().find(|s| s.parse::<coin_env::ObservationSpace>().is_err()) {
+            return Err(format!("warm_spaces: '{bad}' is not an observation space"));
+        }
         if t.dagger_from > 0 && t.dagger_episodes == 0 {
             return Err(format!("dagger_from {} plays no episodes with dagger_episodes 0", t.dagger_from));
         }
@@ -392,8 +420,10 @@ impl RunConfig {
         if !m.image_size.is_multiple_of(8) || m.image_size < 32 {
             return Err(format!("image_size {} must be a multiple of 8, at least 32", m.image_size));
         }
-        if !(m.state_loss >= 0.0 && m.state_loss.is_finite() && m.align_loss >= 0.0 && m.align_loss.is_finite()) {
-            return Err(format!("state_loss {} and align_loss {} must be finite, at least 0", m.state_loss, m.align_loss));
+        for (name, weight) in [("state_loss", m.state_loss), ("align_loss", m.align_loss), ("subgoal_loss", m.subgoal_loss)] {
+            if !(weight >= 0.0 && weight.is_finite()) {
+                return Err(format!("{name} {weight} must be finite, at least 0"));
+            }
         }
         if m.obs_tokens == 0 || m.action_tokens == 0 {
             return Err("obs_tokens and action_tokens must be positive".into());

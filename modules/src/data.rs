@@ -6,7 +6,7 @@ use std::collections::BTreeSet;
 
 use coin_env::dataset::{Dataset, EpisodeRecord};
 use coin_env::rng::EpisodeRng;
-use coin_env::{Combination, Instruction, ObservationSpace, State, expert_action, rules::apply};
+use coin_env::{Combination, Instruction, ObservationSpace, State, expert_action, rules::apply, subgoal};
 use rayon::prelude::*;
 
 use crate::batch::{BatchEncoder, Item};
@@ -20,9 +20,15 @@ pub struct Sample {
     pub action: u8,
     /// Index of its episode in the set.
     pub episode: u32,
+    /// The cell of the expert's next pick, drop or `done` from here ([`coin_env::subgoal`]),
+    /// where the encoder makes subgoal targets; else [`NO_SUBGOAL`].
+    pub subgoal: u8,
     /// Its observation's tokens in the set's token store (Text, Symbol).
     tokens: (u32, u16),
 }
+
+/// A sample's subgoal when none was asked for or the expert has no plan.
+pub const NO_SUBGOAL: u8 = u8::MAX;
 
 #[derive(Debug, Clone, Default)]
 pub struct SampleSet {
@@ -106,8 +112,14 @@ impl SampleSet {
         } else {
             (0, 0)
         };
-        self.samples.push(Sample { combo, state, action, episode, tokens });
+        let subgoal = Self::subgoal_of(&state, &self.goals[episode as usize], combo, encoder);
+        self.samples.push(Sample { combo, state, action, episode, subgoal, tokens });
         Ok(self.samples.len() - 1)
+    }
+
+    fn subgoal_of(state: &State, goal: &Instruction, combo: Combination, encoder: &BatchEncoder) -> u8 {
+        let cell = encoder.subgoal_targets.then(|| subgoal(state, goal, combo.action)).flatten();
+        cell.map_or(NO_SUBGOAL, |p| p.cell() as u8)
     }
 
     /// The first step of episode `episode`: its combination and initial state.
@@ -171,7 +183,8 @@ impl SampleSet {
         let mut added = Vec::with_capacity(drawn.len());
         for ((i, goal, label), tokens) in drawn.into_iter().zip(tokens) {
             // The same state: the observation's tokens are the sample's own.
-            let s = Sample { action: label, episode: self.instructions.len() as u32, ..self.samples[i] };
+            let subgoal = Self::subgoal_of(&self.samples[i].state, &goal, self.samples[i].combo, encoder);
+            let s = Sample { action: label, episode: self.instructions.len() as u32, subgoal, ..self.samples[i] };
             self.instructions.push(tokens);
             self.goals.push(goal);
             self.starts.push(self.samples.len());
@@ -191,6 +204,7 @@ impl SampleSet {
             instruction: &self.instructions[s.episode as usize],
             obs_tokens,
             target: s.action,
+            subgoal: (s.subgoal != NO_SUBGOAL).then_some(s.subgoal),
         }
     }
 

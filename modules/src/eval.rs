@@ -216,7 +216,7 @@ pub fn actions<'a>(
     uniforms: &[f64],
 ) -> Result<Vec<u8>> {
     let items: Vec<Item> = envs
-        .map(|(env, instruction)| Item { obs: env.combo().obs, action: env.combo().action, state: env.state(), instruction, obs_tokens: None, target: 0 })
+        .map(|(env, instruction)| Item { obs: env.combo().obs, action: env.combo().action, state: env.state(), instruction, obs_tokens: None, target: 0, subgoal: None })
         .collect();
     let batch = encoder.encode(&items)?;
     let actions = match policy {

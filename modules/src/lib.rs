@@ -22,6 +22,7 @@ pub mod params;
 pub mod perception;
 pub mod plug;
 pub mod state_decoder;
+pub mod subgoal;
 pub mod tokenizer;
 pub mod train;
 

@@ -19,6 +19,7 @@ use crate::error::{ModelError, Result};
 use crate::params::ParamStore;
 use crate::perception::PerceptionModule;
 use crate::state_decoder::StateDecoder;
+use crate::subgoal::SubgoalDecoder;
 
 /// A module of the agent, as named on the command line and in run folders.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -28,6 +29,8 @@ pub enum ModuleId {
     ActionHead(ActionSpace),
     /// The auxiliary state decoder (training only; see [`crate::state_decoder`]).
     StateDecoder,
+    /// The auxiliary subgoal decoder (training only; see [`crate::subgoal`]).
+    SubgoalDecoder,
 }
 
 impl ModuleId {
@@ -37,6 +40,7 @@ impl ModuleId {
             ModuleId::Perception(s) => format!("perception:{s}"),
             ModuleId::ActionHead(s) => format!("action_head:{s}"),
             ModuleId::StateDecoder => "state_decoder".into(),
+            ModuleId::SubgoalDecoder => "subgoal_decoder".into(),
         }
     }
 }
@@ -235,6 +239,8 @@ pub struct CoinModel {
     pub heads: BTreeMap<ActionSpace, ActionHead>,
     /// Present when the configuration weighs a state loss.
     pub state_decoder: Option<StateDecoder>,
+    /// Present when the configuration weighs a subgoal loss.
+    pub subgoal_decoder: Option<SubgoalDecoder>,
     pub stores: BTreeMap<ModuleId, ParamStore>,
     pub device: Device,
 }
@@ -354,22 +360,26 @@ impl CoinModel {
             heads.insert(space, head);
             stores.insert(id, store);
         }
-        let state_decoder = if config.model.state_loss > 0.0 {
-            let id = ModuleId::StateDecoder;
-            let frozen = frozen_all(learning.learns(Part::Controller));
-            let store = match existing("state_decoder", None) {
+        // The auxiliary decoders learn with the controller. A run that had none (or an older
+        // one) starts a fresh decoder.
+        let mut decoder_store = |id: ModuleId| -> Result<ParamStore> {
+            let store = match existing(&id.name(), None) {
                 Some(dir) => ParamStore::from_safetensors(&id.name(), &dir.join("model.safetensors"), &[], device)?,
-                // A run that had none (or an older one) starts a fresh decoder.
                 None => ParamStore::seeded(&id.name(), seed, device),
             }
-            .freezing(&frozen);
-            let decoder = StateDecoder::new(store.var_builder(), config.model.obs_tokens * d, config.model.head_hidden * 4)?;
-            stores.insert(id, store);
-            Some(decoder)
-        } else {
-            None
+            .freezing(&frozen_all(learning.learns(Part::Controller)));
+            stores.insert(id, store.clone());
+            Ok(store)
         };
-        Ok(CoinModel { config: config.clone(), controller, perception, heads, state_decoder, stores, device: device.clone() })
+        let state_decoder = match config.model.state_loss > 0.0 {
+            true => Some(StateDecoder::new(decoder_store(ModuleId::StateDecoder)?.var_builder(), config.model.obs_tokens * d, config.model.head_hidden * 4)?),
+            false => None,
+        };
+        let subgoal_decoder = match config.model.subgoal_loss > 0.0 {
+            true => Some(SubgoalDecoder::new(decoder_store(ModuleId::SubgoalDecoder)?.var_builder(), q * d, config.model.head_hidden * 4)?),
+            false => None,
+        };
+        Ok(CoinModel { config: config.clone(), controller, perception, heads, state_decoder, subgoal_decoder, stores, device: device.clone() })
     }
 
     /// Every parameter that learns, named `module/tensor`.
@@ -407,6 +417,10 @@ impl CoinModel {
                     let c = serde_json::json!({"input": self.config.model.obs_tokens * d, "hidden": self.config.model.head_hidden * 4});
                     (run.module("state_decoder", None), Ok(c))
                 }
+                ModuleId::SubgoalDecoder => {
+                    let c = serde_json::json!({"input": self.config.model.action_tokens * d, "hidden": self.config.model.head_hidden * 4});
+                    (run.module("subgoal_decoder", None), Ok(c))
+                }
                 ModuleId::ActionHead(space) => {
                     let c = ActionHeadConfig {
                         space,
@@ -438,12 +452,12 @@ impl CoinModel {
 
     /// Logits per action space for the batch's rows: `(space, rows, [rows, actions])`.
     pub fn logits(&self, batch: &Batch) -> Result<Vec<(ActionSpace, Vec<usize>, Tensor)>> {
-        self.logits_of(batch, &self.observe(batch)?)
+        self.logits_of(batch, &self.controller.forward(&self.observe(batch)?, &batch.prompts)?)
     }
 
-    fn logits_of(&self, batch: &Batch, obs: &Tensor) -> Result<Vec<(ActionSpace, Vec<usize>, Tensor)>> {
+    /// The heads' logits of the action embeddings `emb` `[rows, action_tokens, d]`.
+    fn logits_of(&self, batch: &Batch, emb: &Tensor) -> Result<Vec<(ActionSpace, Vec<usize>, Tensor)>> {
         let dev = &self.device;
-        let emb = self.controller.forward(obs, &batch.prompts)?;
         let mut out = Vec::new();
         for (space, head) in &self.heads {
             let rows: Vec<usize> = (0..batch.rows()).filter(|&r| batch.action_spaces[r] == *space).collect();
@@ -461,34 +475,42 @@ impl CoinModel {
         Ok(out)
     }
 
-    /// The mean cross-entropy over the batch's rows (plus the weighted state loss, where the
-    /// model has a decoder and the batch its targets), and how many rows the logits get right.
+    /// The mean cross-entropy over the batch's rows (plus the weighted state and subgoal losses,
+    /// where the model has their decoders and the batch their targets), and how many rows the
+    /// logits get right.
     pub fn loss(&self, batch: &Batch) -> Result<(Tensor, usize)> {
-        let mut total: Option<Tensor> = None;
+        // Summed in this order, so a run without a term adds up as it did before the term existed.
+        let mut terms: Vec<Tensor> = Vec::new();
         let mut correct = 0;
         let obs = self.observe(batch)?;
         if let (Some(decoder), Some(t)) = (&self.state_decoder, &batch.state_targets) {
             let t = Tensor::from_slice(t, (batch.rows(), crate::state_decoder::TARGETS), &self.device)?;
-            total = Some((decoder.loss(&obs, &t)? * self.config.model.state_loss)?);
+            terms.push((decoder.loss(&obs, &t)? * self.config.model.state_loss)?);
         }
-        if let Some(align) = self.align_loss(batch, &obs)? {
-            total = Some(match total {
-                Some(x) => (x + align)?,
-                None => align,
-            });
+        terms.extend(self.align_loss(batch, &obs)?);
+        let emb = self.controller.forward(&obs, &batch.prompts)?;
+        if let (Some(decoder), Some((rows, cells))) = (&self.subgoal_decoder, &batch.subgoals) {
+            if !rows.is_empty() {
+                let idx = Tensor::from_vec(rows.iter().map(|&r| r as u32).collect::<Vec<_>>(), rows.len(), &self.device)?;
+                let t = Tensor::from_slice(cells, cells.len(), &self.device)?;
+                // Weighted by the share of rows that have one, as each head's loss is.
+                let share = rows.len() as f64 / batch.rows() as f64;
+                terms.push((decoder.loss(&emb.index_select(&idx, 0)?, &t)? * (self.config.model.subgoal_loss * share))?);
+            }
         }
-        for (_, rows, logits) in self.logits_of(batch, &obs)? {
+        for (_, rows, logits) in self.logits_of(batch, &emb)? {
             let targets: Vec<u32> = rows.iter().map(|&r| batch.targets[r]).collect();
             let t = Tensor::from_vec(targets.clone(), targets.len(), &self.device)?;
-            let ce = (candle_nn::loss::cross_entropy(&logits, &t)? * (rows.len() as f64 / batch.rows() as f64))?;
+            terms.push((candle_nn::loss::cross_entropy(&logits, &t)? * (rows.len() as f64 / batch.rows() as f64))?);
             let pred = logits.argmax(1)?.to_vec1::<u32>()?;
             correct += pred.iter().zip(&targets).filter(|(p, t)| p == t).count();
-            total = Some(match total {
-                Some(x) => (x + ce)?,
-                None => ce,
-            });
         }
-        let loss = total.unwrap_or(Tensor::zeros((), DType::F32, &self.device)?);
+        let mut terms = terms.into_iter();
+        let first = match terms.next() {
+            Some(t) => t,
+            None => Tensor::zeros((), DType::F32, &self.device)?,
+        };
+        let loss = terms.try_fold(first, |sum, t| sum + t)?;
         Ok((loss, correct))
     }
 

@@ -191,6 +191,20 @@ pub fn epoch_batches(indices: &[usize], batch_size: usize, seed: u64, epoch: usi
     order.chunks(batch_size).map(|c| c.to_vec()).collect()
 }
 
+/// `steps` batches drawn from `pool` alone: seeded passes over it, as many as that takes (a
+/// warm epoch of the staged curriculum keeps the run's steps on a smaller set).
+fn batches_from(pool: &[usize], batch_size: usize, seed: u64, epoch: usize, steps: usize) -> Vec<Vec<usize>> {
+    let mut out = Vec::with_capacity(steps);
+    for pass in 0u64.. {
+        if out.len() >= steps || pool.is_empty() {
+            break;
+        }
+        out.extend(epoch_batches(pool, batch_size, seed ^ (pass << 40), epoch));
+    }
+    out.truncate(steps);
+    out
+}
+
 fn parts_of(l: &Learning) -> (Option<Vec<String>>, Vec<String>) {
     let name = |p: &Part| match p {
         Part::Controller => "controller".to_string(),
@@ -311,8 +325,18 @@ pub(crate) fn fit(
             train_idx.extend(added);
         }
         let started = Instant::now();
-        let mut batches = epoch_batches(train_idx, bs, cfg.train.seed, epoch);
-        batches.truncate(steps_per_epoch);
+        let batches = if epoch <= cfg.train.warm_epochs {
+            let warm: BTreeSet<ObservationSpace> = cfg.train.warm_spaces.iter().filter_map(|s| s.parse().ok()).collect();
+            let pool: Vec<usize> = train_idx.iter().copied().filter(|&i| warm.contains(&set.samples[i].combo.obs)).collect();
+            if pool.is_empty() {
+                return Err(ModelError::Invalid(format!("warm_spaces {:?}: no training sample is seen through them", cfg.train.warm_spaces)));
+            }
+            batches_from(&pool, bs, cfg.train.seed, epoch, steps_per_epoch)
+        } else {
+            let mut all = epoch_batches(train_idx, bs, cfg.train.seed, epoch);
+            all.truncate(steps_per_epoch);
+            all
+        };
         let set: &SampleSet = set;
         let (mut loss_sum, mut correct, mut rows) = (0f64, 0usize, 0usize);
         let mut norm_sums: BTreeMap<String, f64> = BTreeMap::new();
@@ -591,4 +615,32 @@ pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBoo
     fit(&mut model, &mut opt, &mut manifest, &run, &encoder, &mut set, (&mut train_idx, &val_idx), on_event, stop)?;
     let _ = std::fs::remove_dir_all(run.0.join("checkpoints").join("initial"));
     Ok(manifest)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_warm_epoch_takes_the_runs_steps_from_its_smaller_set_alone() {
+        let pool: Vec<usize> = (100..110).collect();
+        let batches = batches_from(&pool, 4, 7, 1, 9);
+        assert_eq!(batches.len(), 9, "the run's steps, though one pass is 3 batches");
+        assert!(batches.iter().flatten().all(|i| pool.contains(i)));
+        // Every pass covers the pool once, each in its own order.
+        let first: Vec<usize> = batches[..3].concat();
+        let second: Vec<usize> = batches[3..6].concat();
+        assert_eq!(first.iter().copied().collect::<BTreeSet<_>>(), pool.iter().copied().collect::<BTreeSet<_>>());
+        assert_ne!(first, second);
+        assert_eq!(batches, batches_from(&pool, 4, 7, 1, 9), "drawn from the seed and epoch alone");
+    }
+
+    #[test]
+    fn warm_epochs_need_observation_spaces_by_their_names() {
+        let base = crate::config::Preset::Tiny.config(50);
+        let patch = |p: serde_json::Value| base.clone().patched(&p);
+        assert!(patch(serde_json::json!({"train": {"warm_epochs": 2, "warm_spaces": ["grid", "list"]}})).is_ok());
+        assert!(patch(serde_json::json!({"train": {"warm_epochs": 2}})).unwrap_err().contains("warm_spaces"));
+        assert!(patch(serde_json::json!({"train": {"warm_epochs": 1, "warm_spaces": ["grid", "lists"]}})).unwrap_err().contains("'lists'"));
+    }
 }

@@ -124,7 +124,8 @@ fn with_dagger_rounds_and_other_instructions_an_interrupted_run_resumed_ends_whe
 fn the_expert_labels_the_states_of_its_own_episodes_with_its_own_actions() {
     let dir = tempfile::tempdir().unwrap();
     let combos = dataset(dir.path(), "grid:rotations:pickup_color,text:move_nw:bring_object,symbol:cardinals:pickup_in_order", 20);
-    let encoder = BatchEncoder::new(CoinTokenizer::train_world().unwrap(), 64).unwrap();
+    let mut encoder = BatchEncoder::new(CoinTokenizer::train_world().unwrap(), 64).unwrap();
+    encoder.subgoal_targets = true;
     let set = SampleSet::load(&coin_env::dataset::Dataset::open(dir.path()).unwrap(), &combos, &encoder).unwrap();
     let mut grown = set.clone();
     for e in 0..set.instructions.len() as u32 {
@@ -136,6 +137,7 @@ fn the_expert_labels_the_states_of_its_own_episodes_with_its_own_actions() {
         for (&new, &old) in added.iter().zip(&steps) {
             let (a, b) = (grown.item(new), set.item(old));
             assert!(a.state == b.state && a.target == b.target && a.obs_tokens == b.obs_tokens && a.instruction == b.instruction, "episode {e}");
+            assert!(a.subgoal.is_some() && a.subgoal == b.subgoal, "episode {e}");
         }
     }
 }
@@ -168,7 +170,8 @@ fn frozen_modules_are_bit_identical_after_training_and_new_spaces_get_fresh_modu
 fn other_instructions_label_the_experts_states_with_the_experts_action_for_them() {
     let dir = tempfile::tempdir().unwrap();
     let combos = dataset(dir.path(), "grid:rotations:pickup_color,text:move_nw:bring_object,symbol:cardinals:pickup_in_order,list:cardinals:go_to", 20);
-    let encoder = BatchEncoder::new(CoinTokenizer::train_world().unwrap(), 64).unwrap();
+    let mut encoder = BatchEncoder::new(CoinTokenizer::train_world().unwrap(), 64).unwrap();
+    encoder.subgoal_targets = true;
     let set = SampleSet::load(&coin_env::dataset::Dataset::open(dir.path()).unwrap(), &combos, &encoder).unwrap();
     let all: Vec<usize> = (0..set.samples.len()).collect();
     let mut grown = set.clone();
@@ -186,6 +189,8 @@ fn other_instructions_label_the_experts_states_with_the_experts_action_for_them(
         assert_ne!(goal, &set.goals[set.samples[old].episode as usize], "another instruction");
         assert!(!goal.is_satisfied(&s.state), "{goal:?} already holds");
         assert_eq!(Some(s.action), expert_action(&s.state, goal, s.combo.action), "the expert's action for the new instruction");
+        let subgoal = coin_env::subgoal(&s.state, goal, s.combo.action).expect("a plan");
+        assert_eq!(s.subgoal, subgoal.cell() as u8, "the subgoal of the new instruction");
         let (a, b) = (grown.item(new), set.item(old));
         assert_eq!(a.obs_tokens, b.obs_tokens, "the same observation");
         assert_eq!(a.instruction, &encoder.tokenizer.encode(&goal.text()).unwrap()[..]);

@@ -83,6 +83,23 @@ pub fn expert_action(state: &State, instruction: &Instruction, space: ActionSpac
     plan(state, instruction, space).map(|p| p.actions[0])
 }
 
+/// Where the expert's plan from `state` next acts on the world: the agent's cell at its first
+/// `pick`, `drop` or `done`. For GoTo that is the target; for the object tasks, the cell of the
+/// object the instruction names, then where it goes. What an agent must read from the
+/// instruction and find in the observation before its first move makes sense (the auxiliary
+/// target of `coin_modules`' subgoal loss). `None` where the expert has no plan.
+pub fn subgoal(state: &State, instruction: &Instruction, space: ActionSpace) -> Option<crate::state::Pos> {
+    let mut s = *state;
+    for id in plan(state, instruction, space)?.actions {
+        let action = space.action(id).expect("the expert picks valid ids");
+        if matches!(action, Action::Pick | Action::Drop | Action::Done) {
+            return Some(s.agent);
+        }
+        apply(&mut s, action);
+    }
+    None
+}
+
 /// The expert's episode from `state`: one [`expert_action`] per step until `done` succeeds, or
 /// `None` if that takes more than `max_steps`.
 pub fn rollout(

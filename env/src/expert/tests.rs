@@ -251,3 +251,51 @@ fn the_expert_is_a_function_of_the_state() {
         }
     }
 }
+
+#[test]
+fn the_subgoal_is_the_goto_target_and_the_named_objects_cell() {
+    for &space in ActionSpace::ALL {
+        for e in episodes(space, InstructionSpace::GoTo, 10) {
+            let Instruction::GoTo { target } = e.instruction else { unreachable!() };
+            assert_eq!(subgoal(&e.initial, &e.instruction, space), Some(target));
+        }
+        for e in episodes(space, InstructionSpace::PickupColor, 10) {
+            let Instruction::PickupColor { color } = e.instruction else { unreachable!() };
+            let cell = subgoal(&e.initial, &e.instruction, space).expect("a plan");
+            let object = e.initial.floor_object_at(cell).expect("the subgoal holds an object");
+            assert_eq!(object.color, color, "{space} seed {}", e.seed);
+        }
+        for e in episodes(space, InstructionSpace::PickupInOrder, 10) {
+            let Instruction::PickupInOrder { order } = &e.instruction else { unreachable!() };
+            let cell = subgoal(&e.initial, &e.instruction, space).expect("a plan");
+            assert_eq!(e.initial.floor_object_at(cell), Some(order[0]), "{space} seed {}", e.seed);
+        }
+    }
+}
+
+#[test]
+fn the_expert_does_not_depend_on_the_order_the_items_were_sampled_in() {
+    // No observation shows that order, so an expert that followed it would give an imitator
+    // labels it cannot learn. The searches never do; the sort planner (a short plan, not an
+    // optimal one) breaks a rare tie by it.
+    for &space in ActionSpace::ALL {
+        for &ins in InstructionSpace::ALL {
+            let (mut compared, mut differ) = (0, 0);
+            for e in episodes(space, ins, 20) {
+                let mut s = e.initial;
+                for a in e.expert_actions() {
+                    let mut reversed = s.items().to_vec();
+                    reversed.reverse();
+                    if let Ok(r) = State::new(s.agent, s.dir, &reversed) {
+                        compared += 1;
+                        differ += usize::from(expert_action(&r, &e.instruction, space) != Some(a));
+                    }
+                    apply(&mut s, space.action(a).expect("valid id"));
+                }
+            }
+            assert!(compared > 0, "{space} {ins}");
+            let allowed = if ins == InstructionSpace::SortByProperty { compared / 100 } else { 0 };
+            assert!(differ <= allowed, "{space} {ins}: {differ} of {compared} actions change with the items' order");
+        }
+    }
+}

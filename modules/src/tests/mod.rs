@@ -27,15 +27,16 @@ pub fn all_spaces() -> (BTreeSet<ObservationSpace>, BTreeSet<ActionSpace>) {
     (ObservationSpace::ALL.iter().copied().collect(), ActionSpace::ALL.iter().copied().collect())
 }
 
-/// States from episodes of every combination, some with objects held, with the expert's actions.
+/// States from episodes of every combination, some with objects held, with the expert's actions
+/// and subgoals.
 pub struct Rows {
-    pub states: Vec<(Combination, State, Vec<u32>, u8)>,
+    pub states: Vec<(Combination, State, Vec<u32>, u8, Option<u8>)>,
 }
 
 impl Rows {
     pub fn new(per_combo: usize) -> Rows {
         let t = tokenizer();
-        let mut states: Vec<(Combination, State, Vec<u32>, u8)> = Vec::new();
+        let mut states: Vec<(Combination, State, Vec<u32>, u8, Option<u8>)> = Vec::new();
         for (k, combo) in Combination::all().enumerate() {
             let e = Episode::sample(combo, Split::Train.seed(k as u64));
             let actions = e.expert_actions();
@@ -43,7 +44,8 @@ impl Rows {
             let instr = t.encode(&e.instruction.text()).unwrap();
             for (step, &a) in actions.iter().enumerate() {
                 if step % (actions.len() / per_combo.max(1)).max(1) == 0 && states.iter().filter(|(c, ..)| *c == combo).count() < per_combo {
-                    states.push((combo, s, instr.clone(), a));
+                    let subgoal = coin_env::subgoal(&s, &e.instruction, combo.action).map(|p| p.cell() as u8);
+                    states.push((combo, s, instr.clone(), a, subgoal));
                 }
                 coin_env::rules::apply(&mut s, combo.action.action(a).unwrap());
             }
@@ -54,7 +56,7 @@ impl Rows {
     pub fn items(&self) -> Vec<Item<'_>> {
         self.states
             .iter()
-            .map(|(c, s, instr, a)| Item { obs: c.obs, action: c.action, state: s, instruction: instr, obs_tokens: None, target: *a })
+            .map(|(c, s, instr, a, subgoal)| Item { obs: c.obs, action: c.action, state: s, instruction: instr, obs_tokens: None, target: *a, subgoal: *subgoal })
             .collect()
     }
 }
@@ -73,7 +75,7 @@ fn every_variant() -> Vec<RunConfig> {
     let mut all_on = tiny_config();
     let m = &mut all_on.model;
     m.token_order = crate::controller::TokenOrder::PromptFirst;
-    (m.zero_encoder_biases, m.encoder_norm, m.token_embedding_scale, m.state_loss, m.align_loss) = (true, true, 50.0, 1.0, 1.0);
+    (m.zero_encoder_biases, m.encoder_norm, m.token_embedding_scale, m.state_loss, m.align_loss, m.subgoal_loss) = (true, true, 50.0, 1.0, 1.0, 1.0);
     m.action_query_std = Some(0.0);
     let mut cnn = tiny_config();
     (cnn.model.image_encoder, cnn.model.image_subtract_background) = (crate::perception::image::ImageBackbone::Cnn, false);
