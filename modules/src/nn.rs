@@ -43,6 +43,25 @@ impl Dense {
     }
 }
 
+/// The auxiliary decoders' shape: each row's input flattened, one hidden ReLU layer, a linear
+/// output (weights `fc1`, `out`).
+#[derive(Debug, Clone)]
+pub struct Probe {
+    hidden: Dense,
+    out: Dense,
+}
+
+impl Probe {
+    pub fn new(vb: VarBuilder, input: usize, hidden: usize, output: usize) -> Result<Probe> {
+        Ok(Probe { hidden: Dense::kaiming(vb.pp("fc1"), input, hidden)?, out: Dense::kaiming(vb.pp("out"), hidden, output)? })
+    }
+
+    /// `[n, ...]` to `[n, output]`.
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.out.forward(&self.hidden.forward_relu(&x.flatten_from(1)?)?)
+    }
+}
+
 /// Layer normalisation over the last dimension (the fused operation; [`LayerNorm::composed`]
 /// is the same from candle's operations, for checking it).
 #[derive(Debug, Clone)]

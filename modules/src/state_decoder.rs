@@ -12,7 +12,7 @@ use coin_env::State;
 use coin_env::observation::{INVENTORY_LEN, INVENTORY_ROWS, LIST_LEN, LIST_ROWS, write_inventory, write_list};
 
 use crate::error::Result;
-use crate::nn::Dense;
+use crate::nn::Probe;
 
 /// Values decoded per state.
 pub const TARGETS: usize = LIST_LEN + INVENTORY_LEN;
@@ -25,20 +25,17 @@ pub fn write_target(s: &State, out: &mut [f32]) {
 }
 
 #[derive(Debug, Clone)]
-pub struct StateDecoder {
-    hidden: Dense,
-    out: Dense,
-}
+pub struct StateDecoder(Probe);
 
 impl StateDecoder {
     pub fn new(vb: VarBuilder, input: usize, hidden: usize) -> Result<StateDecoder> {
-        Ok(StateDecoder { hidden: Dense::kaiming(vb.pp("fc1"), input, hidden)?, out: Dense::kaiming(vb.pp("out"), hidden, TARGETS)? })
+        Ok(StateDecoder(Probe::new(vb, input, hidden, TARGETS)?))
     }
 
     /// The mean binary cross-entropy of the decoded `obs` `[n, L, d]` against `targets`
     /// `[n, TARGETS]`.
     pub fn loss(&self, obs: &Tensor, targets: &Tensor) -> Result<Tensor> {
-        let z = candle_core::Module::forward(&self.out, &self.hidden.forward_relu(&obs.flatten_from(1)?)?)?;
+        let z = self.0.forward(obs)?;
         // log(1 + e^z) - t z, written so that no exponential overflows.
         let softplus = (z.relu()? + (z.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
         Ok((softplus - (z * targets)?)?.mean_all()?)

@@ -12,26 +12,22 @@ use candle_nn::VarBuilder;
 use coin_env::state::GRID_SIZE;
 
 use crate::error::Result;
-use crate::nn::Dense;
+use crate::nn::Probe;
 
 /// Cells a subgoal can name.
 pub const CELLS: usize = (GRID_SIZE * GRID_SIZE) as usize;
 
 #[derive(Debug, Clone)]
-pub struct SubgoalDecoder {
-    hidden: Dense,
-    out: Dense,
-}
+pub struct SubgoalDecoder(Probe);
 
 impl SubgoalDecoder {
     pub fn new(vb: VarBuilder, input: usize, hidden: usize) -> Result<SubgoalDecoder> {
-        Ok(SubgoalDecoder { hidden: Dense::kaiming(vb.pp("fc1"), input, hidden)?, out: Dense::kaiming(vb.pp("out"), hidden, CELLS)? })
+        Ok(SubgoalDecoder(Probe::new(vb, input, hidden, CELLS)?))
     }
 
     /// The mean cross-entropy of the cells decoded from `emb` `[n, action_tokens, d]` against
     /// `cells` `[n]`.
     pub fn loss(&self, emb: &Tensor, cells: &Tensor) -> Result<Tensor> {
-        let logits = candle_core::Module::forward(&self.out, &self.hidden.forward_relu(&emb.flatten_from(1)?)?)?;
-        Ok(candle_nn::loss::cross_entropy(&logits, cells)?)
+        Ok(candle_nn::loss::cross_entropy(&self.0.forward(emb)?, cells)?)
     }
 }
