@@ -339,6 +339,8 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
     let seen: BTreeSet<Combination> = probe.train.iter().copied().collect();
     let (report, _) = evaluate(&model, &encoder, &probe.combos, probe.eval_episodes, &seen, 256, policy, &mut |_, _| {}, &AtomicBool::new(false))?;
     let dataset = Dataset::open(data)?;
+    // With the auxiliary losses' targets (the subgoals, for `subgoal_accuracy`).
+    let encoder = encoder.for_losses_of(&m.config.model);
     let set = SampleSet::load_first(&dataset, &probe.train, &encoder, m.dataset.episodes_per_combo)?;
     let (_, val_idx) = set.split(m.config.train.validation, m.config.train.seed);
     let swaps = input_dependence(&model, &encoder, &set, &val_idx, swap_rows)?;
@@ -347,6 +349,7 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
     let acts: BTreeSet<_> = m.action_spaces.iter().copied().collect();
     let fresh = CoinModel::build(&m.config, &obs, &acts, Source::Fresh, &Learning::none(), &Device::Cpu)?;
     let signal = json!({"initial": signal(&fresh, &encoder, &set, &val_idx)?, "trained": signal(&model, &encoder, &set, &val_idx)?});
+    let subgoals = subgoal_accuracy(&model, &encoder, &set, &val_idx)?;
     let last = m.history.last().context("a finished run has epochs")?;
     Ok(json!({
         "seed": m.config.train.seed,
@@ -369,6 +372,7 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
         // The greedy agent's first step off the expert's plan, per evaluation episode.
         "first_mistakes": mistakes,
         "signal": signal,
+        "subgoal_accuracy": subgoals,
         "history": m.history,
         // Thinned to 500 points (a run from before `steps.json` has only its later steps).
         "step_curve": thin(&steps, 500),
@@ -538,6 +542,32 @@ fn signal(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, val: &[usi
     Ok(Value::Object(out))
 }
 
+/// Per instruction space, the share of validation rows (up to 256 per observation space)
+/// whose subgoal cell (`coin_env::subgoal`: where the expert next picks, drops or says done)
+/// the subgoal decoder names from the controller's output: whether the controller has found
+/// the object the instruction names. Empty where the model has no subgoal decoder.
+fn subgoal_accuracy(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, val: &[usize]) -> anyhow::Result<BTreeMap<&'static str, f64>> {
+    let mut counts = BTreeMap::<&str, (usize, usize)>::new();
+    let Some(decoder) = &model.subgoal_decoder else { return Ok(BTreeMap::new()) };
+    for (space, module) in &model.perception {
+        let rows: Vec<usize> = val.iter().copied().filter(|&i| set.samples[i].combo.obs == *space).take(256).collect();
+        if rows.is_empty() {
+            continue;
+        }
+        let items: Vec<Item> = rows.iter().map(|&i| set.item(i)).collect();
+        let batch = encoder.encode(&items)?;
+        let Some((with, cells)) = &batch.subgoals else { continue };
+        let h = module.forward(&batch.groups[0].1, &Device::Cpu)?;
+        let named = decoder.logits(&model.controller.forward(&h, &batch.prompts)?)?.argmax(1)?.to_vec1::<u32>()?;
+        for (&r, &cell) in with.iter().zip(cells) {
+            let e = counts.entry(set.samples[rows[r]].combo.instruction.name()).or_default();
+            e.0 += (named[r] == cell) as usize;
+            e.1 += 1;
+        }
+    }
+    Ok(counts.into_iter().map(|(k, (right, n))| (k, right as f64 / n as f64)).collect())
+}
+
 /// Of `x` `[n, t, d]`, the variance across the `n` rows over the mean square, summed over
 /// positions and features; positions where `keep` `[n, t]` is 0 are left out.
 fn between_fraction(x: &candle_core::Tensor, keep: Option<&candle_core::Tensor>) -> anyhow::Result<f64> {
@@ -569,10 +599,23 @@ fn looped_share(r: &Value) -> Option<f64> {
     (failed > 0.0).then(|| f["looped"].as_f64().unwrap_or(0.0) / failed)
 }
 
+/// Of the failed episodes, the share whose first wrong step heads for or picks an object other
+/// than the one the expert goes for (`mistakes::heading`).
+fn wrong_object_share(r: &Value) -> Option<f64> {
+    let by_instruction = r["first_mistakes"]["failed"]["heading_by_instruction"].as_object()?;
+    let (mut wrong, mut all) = (0u64, 0u64);
+    for (heading, n) in by_instruction.values().filter_map(Value::as_object).flatten() {
+        let n = n.as_u64().unwrap_or(0);
+        all += n;
+        wrong += if heading == "toward another object" || heading == "picks another object" { n } else { 0 };
+    }
+    (all > 0).then(|| wrong as f64 / all as f64)
+}
+
 fn summary_line(r: &Value) -> String {
     let f = |v: &Value| v.as_f64().map_or("-".into(), |x| format!("{x:.3}"));
     format!(
-        "validation loss {} acc {}, completion seen {} unseen {} (at the unseen's instructions {} / {}), {} of the failed episodes looped, instruction swap model {} / expert {}, {:.0} s ({:.0} samples/s)",
+        "validation loss {} acc {}, completion seen {} unseen {} (at the unseen's instructions {} / {}), {} of the failed episodes looped, {} first went for another object, instruction swap model {} / expert {}, {:.0} s ({:.0} samples/s)",
         f(&r["validation_loss"]),
         f(&r["validation_accuracy"]),
         f(&r["completion"]["seen"]),
@@ -580,6 +623,7 @@ fn summary_line(r: &Value) -> String {
         f(&r["completion"]["at_unseen_instructions"]["seen"]),
         f(&r["completion"]["at_unseen_instructions"]["unseen"]),
         f(&looped_share(r).into()),
+        f(&wrong_object_share(r).into()),
         f(&r["input_dependence"]["instruction_swap"]["model_changed"]),
         f(&r["input_dependence"]["instruction_swap"]["expert_changed"]),
         r["train_seconds"].as_f64().unwrap_or(0.0),
@@ -616,6 +660,7 @@ fn aggregate(runs: &[Value]) -> Value {
         "completion_unseen_at_unseen_instructions": stat(&at(&["completion", "at_unseen_instructions", "unseen"])),
         "completion_by_combo": by_combo,
         "failures_looped": stat(&looped_share),
+        "failures_for_another_object": stat(&wrong_object_share),
         "instruction_swap_changed": stat(&at(&["input_dependence", "instruction_swap", "model_changed"])),
         "instruction_swap_expert_changed": stat(&at(&["input_dependence", "instruction_swap", "expert_changed"])),
         "observation_swap_changed": stat(&at(&["input_dependence", "observation_swap", "model_changed"])),

@@ -6,7 +6,7 @@
 use std::collections::hash_map::Entry;
 use std::collections::{BTreeMap, HashMap};
 
-use coin_env::{Action, Combination, Env, Split, Status, plan};
+use coin_env::{Action, Combination, Env, Instruction, Pos, Split, State, Status, plan, subgoal};
 use coin_modules::batch::BatchEncoder;
 use coin_modules::eval::{Policy, actions};
 use coin_modules::model::CoinModel;
@@ -39,6 +39,37 @@ struct Mistake {
     /// Share of the plan from the start done before the mistake.
     progress: f64,
     holding: bool,
+    /// Where the wrong step heads (see [`heading`]).
+    heading: &'static str,
+}
+
+/// Steps from `state` to standing on `cell` (the expert's GoTo plan, less its `done`).
+fn steps_to(state: &State, cell: Pos, space: coin_env::ActionSpace) -> Option<usize> {
+    plan(state, &Instruction::GoTo { target: cell }, space).map(|p| p.actions.len() - 1)
+}
+
+/// Where a wrong step from `before` to `after` heads, against the cell where the expert next
+/// picks, drops or says done (`coin_env::subgoal`): whether it reads the instruction's object
+/// off the observation. A move is `toward the target` (closer to it, by another route than
+/// the expert's, or a detour that still nears it), `toward another object` (a floor object
+/// other than the target comes closer and the target does not) or `toward no object`; a pick
+/// is `picks another object` or `picks on an empty cell`.
+fn heading(before: &State, after: &State, instruction: &Instruction, space: coin_env::ActionSpace, agent: Action) -> &'static str {
+    if agent == Action::Pick {
+        return if before.floor_object_at(before.agent).is_some() { "picks another object" } else { "picks on an empty cell" };
+    }
+    if kind(agent) != "move" {
+        return kind(agent);
+    }
+    let Some(target) = subgoal(before, instruction, space) else { return "no plan" };
+    let nearer = |cell: Pos| matches!((steps_to(after, cell, space), steps_to(before, cell, space)), (Some(a), Some(b)) if a < b);
+    if nearer(target) {
+        "toward the target"
+    } else if before.floor_objects().any(|(_, cell)| cell != target && nearer(cell)) {
+        "toward another object"
+    } else {
+        "toward no object"
+    }
 }
 
 /// The greedy agent's first mistakes in `episodes` evaluation episodes of each combination.
@@ -81,18 +112,21 @@ fn first_mistakes(combos: &[Combination], episodes: usize, act: &mut dyn FnMut(&
             .zip(chosen)
             .map(|(p, a)| {
                 let before = p.plan.take();
+                let state = *p.env.state();
                 let status = p.env.step(a).expect("the policy's actions are the space's");
                 if let Some(before) = before {
                     let after = plan_of(&p.env);
                     let shrank = after.as_ref().is_some_and(|l| l.len() + 1 == before.len()) || status == Status::Succeeded;
                     if a != before[0] && !shrank {
                         let space = p.combo.action;
+                        let agent = space.action(a).expect("checked by the step");
                         p.mistake = Some(Mistake {
                             step: p.env.steps() - 1,
                             expert: kind(space.action(before[0]).expect("a plan's ids are the space's")),
-                            agent: kind(space.action(a).expect("checked by the step")),
+                            agent: kind(agent),
                             progress: (p.first - before.len()) as f64 / p.first.max(1) as f64,
                             holding: p.env.state().inventory_len() > 0,
+                            heading: heading(&state, p.env.state(), p.env.instruction(), space, agent),
                         });
                     } else {
                         p.plan = after;
@@ -114,11 +148,14 @@ fn first_mistakes(combos: &[Combination], episodes: usize, act: &mut dyn FnMut(&
         let mistaken: Vec<&Mistake> = plays.iter().filter_map(|p| p.mistake.as_ref()).collect();
         let mut by_kind: BTreeMap<String, usize> = BTreeMap::new();
         let mut by_instruction: BTreeMap<String, BTreeMap<String, usize>> = BTreeMap::new();
+        let mut heading: BTreeMap<String, BTreeMap<&str, usize>> = BTreeMap::new();
         for p in &plays {
             let Some(m) = &p.mistake else { continue };
             let key = format!("expert {} / agent {}", m.expert, m.agent);
             *by_kind.entry(key.clone()).or_default() += 1;
-            *by_instruction.entry(p.combo.instruction.name().to_string()).or_default().entry(key).or_default() += 1;
+            let instruction = p.combo.instruction.name().to_string();
+            *by_instruction.entry(instruction.clone()).or_default().entry(key).or_default() += 1;
+            *heading.entry(instruction).or_default().entry(m.heading).or_default() += 1;
         }
         let mean = |f: &dyn Fn(&Mistake) -> f64| (!mistaken.is_empty()).then(|| mistaken.iter().map(|m| f(m)).sum::<f64>() / mistaken.len() as f64);
         json!({
@@ -126,6 +163,7 @@ fn first_mistakes(combos: &[Combination], episodes: usize, act: &mut dyn FnMut(&
             "with_a_mistake": mistaken.len(),
             "by_kind": by_kind,
             "by_instruction": by_instruction,
+            "heading_by_instruction": heading,
             "mean_step": mean(&|m| m.step as f64),
             "mean_progress": mean(&|m| m.progress),
             "holding_after": mean(&|m| m.holding as u8 as f64),
@@ -160,5 +198,25 @@ mod tests {
         let kinds = r["failed"]["by_kind"].as_object().unwrap();
         assert!(kinds.keys().all(|k| k.ends_with("/ agent done") && !k.starts_with("expert done")), "{r}");
         assert_eq!(kinds.values().map(|v| v.as_u64().unwrap()).sum::<u64>(), 10, "{r}");
+    }
+
+    #[test]
+    fn a_wrong_step_is_told_apart_by_the_object_it_heads_for() {
+        use coin_env::{ActionSpace, Color, Direction, Item, Object, Place, Shape};
+        let at = |x, y| Pos { x, y };
+        let red_ball = Object { shape: Shape::Ball, color: Color::Red };
+        let blue_key = Object { shape: Shape::Key, color: Color::Blue };
+        // The red ball two cells east of the agent, the blue key two cells west.
+        let items = [Item { object: red_ball, place: Place::Floor(at(5, 3)) }, Item { object: blue_key, place: Place::Floor(at(1, 3)) }];
+        let state = State::new(at(3, 3), Direction::N, &items).unwrap();
+        let moved = |x, y| State::new(at(x, y), Direction::N, &items).unwrap();
+        let pick_red = Instruction::PickupColor { color: Color::Red };
+        let c = ActionSpace::Cardinals;
+        assert_eq!(heading(&state, &moved(2, 3), &pick_red, c, Action::Move(Direction::W)), "toward another object");
+        assert_eq!(heading(&state, &moved(3, 2), &pick_red, c, Action::Move(Direction::N)), "toward no object");
+        assert_eq!(heading(&state, &moved(4, 3), &pick_red, c, Action::Move(Direction::E)), "toward the target");
+        assert_eq!(heading(&state, &state, &pick_red, c, Action::Pick), "picks on an empty cell");
+        let on_key = State::new(at(1, 3), Direction::N, &items).unwrap();
+        assert_eq!(heading(&on_key, &on_key, &pick_red, c, Action::Pick), "picks another object");
     }
 }

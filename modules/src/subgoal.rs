@@ -25,9 +25,14 @@ impl SubgoalDecoder {
         Ok(SubgoalDecoder(Probe::new(vb, input, hidden, CELLS)?))
     }
 
+    /// The cells' logits `[n, CELLS]` decoded from `emb` `[n, action_tokens, d]`.
+    pub fn logits(&self, emb: &Tensor) -> Result<Tensor> {
+        Ok(self.0.forward(emb)?)
+    }
+
     /// The mean cross-entropy of the cells decoded from `emb` `[n, action_tokens, d]` against
     /// `cells` `[n]`.
     pub fn loss(&self, emb: &Tensor, cells: &Tensor) -> Result<Tensor> {
-        Ok(candle_nn::loss::cross_entropy(&self.0.forward(emb)?, cells)?)
+        Ok(candle_nn::loss::cross_entropy(&self.logits(emb)?, cells)?)
     }
 }
