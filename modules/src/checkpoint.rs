@@ -22,9 +22,7 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(|e| ModelError::io("create", dir, e))?;
     }
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
+    let tmp = coin_env::dataset::temp_beside(path);
     let result = (|| {
         let mut f = std::fs::File::create(&tmp).map_err(|e| ModelError::io("create", &tmp, e))?;
         f.write_all(bytes).map_err(|e| ModelError::io("write", &tmp, e))?;

@@ -151,11 +151,21 @@ fn sha256_hex(bytes: &[u8]) -> String {
         .collect()
 }
 
+/// Where a file is written before it is renamed to `path` (`NAME.PID-N.tmp`): named by the
+/// process and the write, so two writers of the same file (two runs opening one finished
+/// dataset both rewrite its manifest) each rename their own complete copy into place, instead
+/// of one renaming the other's away and failing.
+pub fn temp_beside(path: &Path) -> PathBuf {
+    static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(format!(".{}-{n}.tmp", std::process::id()));
+    PathBuf::from(tmp)
+}
+
 /// Writes `bytes` to `path` so that `path` is either absent or complete.
 fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
+    let tmp = temp_beside(path);
     let written = (|| {
         let mut f = fs::File::create(&tmp).map_err(io("create", &tmp))?;
         f.write_all(bytes).map_err(io("write", &tmp))?;

@@ -216,3 +216,25 @@ fn the_json_matches_the_spec_example_shape() {
     assert!(v["initial_state"]["agent"]["dir"].as_str().unwrap().len() == 1);
     assert_eq!(v["initial_state"]["inventory"], serde_json::json!([]));
 }
+
+#[test]
+fn writers_of_one_file_at_once_each_leave_it_complete() {
+    // Two runs opening one finished dataset both rewrite its manifest.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("manifest.json");
+    std::thread::scope(|s| {
+        for i in 0..8u8 {
+            let path = &path;
+            s.spawn(move || {
+                for _ in 0..50 {
+                    write_atomically(path, &[i; 4096]).unwrap();
+                }
+            });
+        }
+    });
+    let bytes = fs::read(&path).unwrap();
+    assert_eq!(bytes.len(), 4096);
+    assert!(bytes.iter().all(|&b| b == bytes[0]), "one writer's whole copy");
+    let left: Vec<_> = fs::read_dir(dir.path()).unwrap().flatten().map(|e| e.file_name()).collect();
+    assert_eq!(left.len(), 1, "no temporary file is left: {left:?}");
+}
