@@ -607,7 +607,7 @@ fn wrong_object_share(r: &Value) -> Option<f64> {
     for (heading, n) in by_instruction.values().filter_map(Value::as_object).flatten() {
         let n = n.as_u64().unwrap_or(0);
         all += n;
-        wrong += if heading == "toward another object" || heading == "picks another object" { n } else { 0 };
+        wrong += if crate::mistakes::FOR_ANOTHER_OBJECT.contains(&heading.as_str()) { n } else { 0 };
     }
     (all > 0).then(|| wrong as f64 / all as f64)
 }

@@ -43,6 +43,9 @@ struct Mistake {
     heading: &'static str,
 }
 
+/// The headings of a wrong step that goes for an object other than the expert's (see [`heading`]).
+pub const FOR_ANOTHER_OBJECT: [&str; 2] = ["toward another object", "picks another object"];
+
 /// Steps from `state` to standing on `cell` (the expert's GoTo plan, less its `done`).
 fn steps_to(state: &State, cell: Pos, space: coin_env::ActionSpace) -> Option<usize> {
     plan(state, &Instruction::GoTo { target: cell }, space).map(|p| p.actions.len() - 1)
@@ -56,7 +59,7 @@ fn steps_to(state: &State, cell: Pos, space: coin_env::ActionSpace) -> Option<us
 /// is `picks another object` or `picks on an empty cell`.
 fn heading(before: &State, after: &State, instruction: &Instruction, space: coin_env::ActionSpace, agent: Action) -> &'static str {
     if agent == Action::Pick {
-        return if before.floor_object_at(before.agent).is_some() { "picks another object" } else { "picks on an empty cell" };
+        return if before.floor_object_at(before.agent).is_some() { FOR_ANOTHER_OBJECT[1] } else { "picks on an empty cell" };
     }
     if kind(agent) != "move" {
         return kind(agent);
@@ -66,7 +69,7 @@ fn heading(before: &State, after: &State, instruction: &Instruction, space: coin
     if nearer(target) {
         "toward the target"
     } else if before.floor_objects().any(|(_, cell)| cell != target && nearer(cell)) {
-        "toward another object"
+        FOR_ANOTHER_OBJECT[0]
     } else {
         "toward no object"
     }

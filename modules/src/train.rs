@@ -325,18 +325,20 @@ pub(crate) fn fit(
             train_idx.extend(added);
         }
         let started = Instant::now();
-        let batches = if epoch <= cfg.train.warm_epochs {
+        // A warm epoch draws from the warm spaces' samples alone; every other epoch from all
+        // of them (one pass over those holds the run's steps, so that is its first pass).
+        let warm_pool: Vec<usize>;
+        let pool: &[usize] = if epoch <= cfg.train.warm_epochs {
             let warm: BTreeSet<ObservationSpace> = cfg.train.warm_spaces.iter().filter_map(|s| s.parse().ok()).collect();
-            let pool: Vec<usize> = train_idx.iter().copied().filter(|&i| warm.contains(&set.samples[i].combo.obs)).collect();
-            if pool.is_empty() {
+            warm_pool = train_idx.iter().copied().filter(|&i| warm.contains(&set.samples[i].combo.obs)).collect();
+            if warm_pool.is_empty() {
                 return Err(ModelError::Invalid(format!("warm_spaces {:?}: no training sample is seen through them", cfg.train.warm_spaces)));
             }
-            batches_from(&pool, bs, cfg.train.seed, epoch, steps_per_epoch)
+            &warm_pool
         } else {
-            let mut all = epoch_batches(train_idx, bs, cfg.train.seed, epoch);
-            all.truncate(steps_per_epoch);
-            all
+            train_idx
         };
+        let batches = batches_from(pool, bs, cfg.train.seed, epoch, steps_per_epoch);
         let set: &SampleSet = set;
         let (mut loss_sum, mut correct, mut rows) = (0f64, 0usize, 0usize);
         let mut norm_sums: BTreeMap<String, f64> = BTreeMap::new();
