@@ -94,9 +94,7 @@ pub struct TableArgs {
 pub fn table(a: TableArgs) -> anyhow::Result<()> {
     println!("| probe | variant | seeds | validation loss | step accuracy | completion seen (min) | unseen | seen / unseen at the unseen's instructions | per combination | train s | samples/s |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
-    for f in &a.files {
-        let r: Value = serde_json::from_str(&std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?)
-            .with_context(|| format!("{} is not JSON", f.display()))?;
+    for r in &merged_by_variant(&a.files)? {
         let s = &r["summary"];
         let ms = |v: &Value, digits: usize| match (v["mean"].as_f64(), v["std"].as_f64()) {
             (Some(m), Some(sd)) => format!("{m:.digits$} ± {sd:.digits$}"),
@@ -129,6 +127,28 @@ pub fn table(a: TableArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// The results in `files`, those of one probe and variant (seeds run apart, `--first-seed`)
+/// merged into one with every seed's runs and their summary, in the order first met.
+fn merged_by_variant(files: &[PathBuf]) -> anyhow::Result<Vec<Value>> {
+    let mut out: Vec<Value> = Vec::new();
+    for f in files {
+        let r: Value = serde_json::from_str(&std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?)
+            .with_context(|| format!("{} is not JSON", f.display()))?;
+        let key = |v: &Value| (v["probe"].clone(), v["variant"].clone());
+        match out.iter_mut().find(|o| key(o) == key(&r)) {
+            Some(o) => {
+                let mut runs = o["runs"].as_array().cloned().unwrap_or_default();
+                let seeds: BTreeSet<String> = runs.iter().map(|x| x["seed"].to_string()).collect();
+                runs.extend(r["runs"].as_array().into_iter().flatten().filter(|x| !seeds.contains(&x["seed"].to_string())).cloned());
+                o["summary"] = aggregate(&runs);
+                o["runs"] = Value::Array(runs);
+            }
+            None => out.push(r),
+        }
+    }
+    Ok(out)
 }
 
 /// [`EvalReport::at_unseen_instructions`] of the seeds' mean completion per combination (the
@@ -350,6 +370,7 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
     let fresh = CoinModel::build(&m.config, &obs, &acts, Source::Fresh, &Learning::none(), &Device::Cpu)?;
     let signal = json!({"initial": signal(&fresh, &encoder, &set, &val_idx)?, "trained": signal(&model, &encoder, &set, &val_idx)?});
     let subgoals = subgoal_accuracy(&model, &encoder, &set, &val_idx)?;
+    let inside = inspection(&model, &encoder, &set, &val_idx, swap_rows)?;
     let last = m.history.last().context("a finished run has epochs")?;
     Ok(json!({
         "seed": m.config.train.seed,
@@ -373,6 +394,8 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
         "first_mistakes": mistakes,
         "signal": signal,
         "subgoal_accuracy": subgoals,
+        // Attention entropy and targets, dead MLP units, the adapters' pooling entropy.
+        "inspection": inside,
         "history": m.history,
         // Thinned to 500 points (a run from before `steps.json` has only its later steps).
         "step_curve": thin(&steps, 500),
@@ -417,6 +440,21 @@ fn pick(i: usize, t: usize, n: usize) -> usize {
     let mut x = (i as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (t as u64).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     x ^= x >> 29;
     (x.wrapping_mul(0x94d0_49bb_1331_11eb) >> 11) as usize % n.max(1)
+}
+
+/// [`CoinModel::inspect`] on up to `rows` validation rows, spread over the set, in one batch.
+fn inspection(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, val: &[usize], rows: usize) -> anyhow::Result<Value> {
+    let stride = val.len().div_ceil(rows.max(1)).max(1);
+    let items: Vec<Item> = val.iter().step_by(stride).map(|&i| set.item(i)).collect();
+    let report = model.inspect(&encoder.encode(&items)?)?;
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let layers: Vec<String> = report
+        .controller
+        .iter()
+        .map(|l| format!("entropy {:.2}, on obs {:.2}, dead {:.2}", mean(&l.query_entropy), mean(&l.to_observation), l.dead_units))
+        .collect();
+    println!("  inside: queries by layer [{}]; adapter entropy {:?}", layers.join("; "), report.adapter_entropy.values().map(|e| (e * 100.0).round() / 100.0).collect::<Vec<_>>());
+    Ok(serde_json::to_value(report)?)
 }
 
 /// How often the greedy action changes when the instruction, or the state, of a validation
@@ -667,7 +705,21 @@ fn aggregate(runs: &[Value]) -> Value {
         "observation_swap_expert_changed": stat(&at(&["input_dependence", "observation_swap", "expert_changed"])),
         "train_seconds": stat(&at(&["train_seconds"])),
         "samples_per_second": stat(&at(&["samples_per_second"])),
+        // The last layer's action queries, means over heads; the most dead units of any layer.
+        "last_layer_query_entropy": stat(&|r: &Value| last_layer_mean(r, "query_entropy")),
+        "last_layer_attention_on_observation": stat(&|r: &Value| last_layer_mean(r, "to_observation")),
+        "dead_units": stat(&|r: &Value| r["inspection"]["controller"].as_array()?.iter().filter_map(|l| l["dead_units"].as_f64()).reduce(f64::max)),
+        "adapter_entropy": stat(&|r: &Value| {
+            let e: Vec<f64> = r["inspection"]["adapter_entropy"].as_object()?.values().filter_map(|v| v.as_f64()).collect();
+            (!e.is_empty()).then(|| e.iter().sum::<f64>() / e.len() as f64)
+        }),
     })
+}
+
+/// The mean over heads of a per-head figure of the controller's last layer ([`inspection`]).
+fn last_layer_mean(r: &Value, key: &str) -> Option<f64> {
+    let heads: Vec<f64> = r["inspection"]["controller"].as_array()?.last()?[key].as_array()?.iter().filter_map(|v| v.as_f64()).collect();
+    (!heads.is_empty()).then(|| heads.iter().sum::<f64>() / heads.len() as f64)
 }
 
 static FONT: &[u8] = include_bytes!("../../runtime/assets/DejaVuSans.ttf");
@@ -764,6 +816,24 @@ fn plot(result: &Value, path: &Path) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn seeds_of_one_variant_run_apart_are_tabled_as_one() {
+        let tmp = tempfile::tempdir().unwrap();
+        let write = |name: &str, variant: &str, seeds: &[(u64, f64)]| {
+            let runs: Vec<Value> = seeds.iter().map(|&(seed, loss)| json!({"seed": seed, "validation_loss": loss})).collect();
+            let path = tmp.path().join(name);
+            std::fs::write(&path, json!({"probe": "cpu", "variant": variant, "runs": runs, "summary": aggregate(&runs)}).to_string()).unwrap();
+            path
+        };
+        let files = [write("a.json", "v", &[(0, 0.1), (1, 0.3)]), write("b.json", "w", &[(0, 0.9)]), write("c.json", "v", &[(2, 0.2), (1, 0.3)])];
+        let merged = merged_by_variant(&files).unwrap();
+        assert_eq!(merged.len(), 2);
+        let v = &merged[0]["summary"];
+        assert_eq!(v["seeds"], json!([0, 1, 2]), "seed 1 once");
+        assert!((v["validation_loss"]["mean"].as_f64().unwrap() - 0.2).abs() < 1e-12);
+        assert_eq!(merged[1]["summary"]["seeds"], json!([0]));
+    }
 
     /// `goto3` with the `tiny` preset's defaults, one seed, as `coin-bench learn --probe goto3
     /// --seeds 1` runs it: each combination completes at least what every one of seeds 0..4

@@ -38,6 +38,19 @@ impl Adapter {
 
     /// `v` `[n, Lo, d]` with `mask` `[n, Lo]` (1 where a position holds something) to `[n, L, d]`.
     pub fn forward(&self, v: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        let (values, alpha) = self.pool(v, mask)?;
+        let h = alpha.transpose(1, 2)?.contiguous()?.matmul(&values)?;
+        Ok(candle_core::Module::forward(&self.ln, &h)?)
+    }
+
+    /// The pooling weights `α` `[n, Lo, L]` (each column sums to 1 over the positions that hold
+    /// something), for looking into a trained adapter.
+    pub fn weights(&self, v: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        Ok(self.pool(v, mask)?.1)
+    }
+
+    /// `v_i + b_i` `[n, Lo, d]` and `α` `[n, Lo, L]`.
+    fn pool(&self, v: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
         let (n, lo, d) = v.dims3()?;
         // [n, Lo, d] × [d, L] → [n, Lo, L]
         let values = v.broadcast_add(&self.bias.narrow(0, 0, lo)?)?;
@@ -46,7 +59,6 @@ impl Adapter {
         // Empty positions get -1e9: exp underflows to exactly 0, and no NaN arises.
         let hole = ((mask.ones_like()? - mask)? * -1e9)?.unsqueeze(2)?;
         let alpha = softmax(&scores.broadcast_add(&hole)?, 1)?;
-        let h = alpha.transpose(1, 2)?.contiguous()?.matmul(&values)?;
-        Ok(candle_core::Module::forward(&self.ln, &h)?)
+        Ok((values, alpha))
     }
 }

@@ -148,6 +148,16 @@ pub struct ModelConfig {
     /// the query positions hold at initialisation comes from attention alone.
     #[serde(default)]
     pub action_query_std: Option<f64>,
+    /// Start the controller's residual projections (`attn.c_proj`, `mlp.c_proj`) at zero, so
+    /// every block starts as the identity and the embeddings reach `ln_f` unchanged. `false`,
+    /// GPT-2's, draws them with std `initializer_range / √(2 · layers)`.
+    #[serde(default)]
+    pub zero_residual_branches: bool,
+    /// Start each action head's output bias at the log of its space's action frequencies in
+    /// the training samples, so the first steps start from the prior instead of learning it.
+    /// `false` keeps PyTorch's uniform draw.
+    #[serde(default)]
+    pub head_prior_bias: bool,
 }
 
 fn one() -> f64 {
@@ -202,6 +212,12 @@ pub struct TrainConfig {
     pub warm_epochs: usize,
     #[serde(default)]
     pub warm_spaces: Vec<String>,
+    /// How an epoch shares its draws among the combinations: combination `c`, with `n_c`
+    /// training samples, gets a share in proportion to `n_c ^ exponent`. 1, the default, is
+    /// one pass over the samples (long episodes weigh more); 0 gives every combination the
+    /// same share (temperature `1 / exponent` over the step counts).
+    #[serde(default = "one")]
+    pub combo_sampling_exponent: f64,
 }
 
 impl TrainConfig {
@@ -316,6 +332,8 @@ impl Preset {
             subgoal_loss: 0.0,
             encoder_norm: small,
             action_query_std: None,
+            zero_residual_branches: false,
+            head_prior_bias: false,
         };
         let train = match self {
             Preset::Tiny => TrainConfig {
@@ -332,6 +350,7 @@ impl Preset {
                 relabel: 0.0,
                 warm_epochs: 0,
                 warm_spaces: Vec::new(),
+                combo_sampling_exponent: 1.0,
             },
             Preset::Cpu => TrainConfig {
                 learning_rate: 2e-3,
@@ -347,6 +366,7 @@ impl Preset {
                 relabel: 0.0,
                 warm_epochs: 0,
                 warm_spaces: Vec::new(),
+                combo_sampling_exponent: 1.0,
             },
             // The paper's: AdamW 3e-4 with a linear schedule, batch 8, 80 epochs.
             Preset::Paper => TrainConfig {
@@ -363,6 +383,7 @@ impl Preset {
                 relabel: 0.0,
                 warm_epochs: 0,
                 warm_spaces: Vec::new(),
+                combo_sampling_exponent: 1.0,
             },
         };
         RunConfig { preset: self, controller, model, train }
@@ -403,6 +424,9 @@ impl RunConfig {
         }
         if !(0.0..0.5).contains(&t.validation) || !(0.0..1.0).contains(&t.warmup) {
             return Err(format!("validation {} must be in [0, 0.5) and warmup {} in [0, 1)", t.validation, t.warmup));
+        }
+        if !(t.combo_sampling_exponent >= 0.0 && t.combo_sampling_exponent.is_finite()) {
+            return Err(format!("combo_sampling_exponent {} must be 0 or more", t.combo_sampling_exponent));
         }
         if !(0.0..=1.0).contains(&t.relabel) {
             return Err(format!("relabel {} must be in [0, 1]", t.relabel));

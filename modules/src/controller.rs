@@ -34,11 +34,11 @@ struct Block {
 }
 
 impl Block {
-    fn new(vb: VarBuilder, cfg: &Gpt2Config) -> Result<Block> {
+    fn new(vb: VarBuilder, cfg: &Gpt2Config, zero_residual: bool) -> Result<Block> {
         let d = cfg.n_embd;
         // GPT-2 scales the residual projections by 1/√(2 · layers).
         let std = cfg.initializer_range;
-        let proj_std = std / (2.0 * cfg.n_layer as f64).sqrt();
+        let proj_std = if zero_residual { 0.0 } else { std / (2.0 * cfg.n_layer as f64).sqrt() };
         Ok(Block {
             ln_1: LayerNorm::new(vb.pp("ln_1"), d, cfg.layer_norm_epsilon)?,
             attn: Attention {
@@ -119,6 +119,21 @@ pub enum TokenOrder {
     PromptFirst,
 }
 
+/// How a fresh controller draws what GPT-2's `initializer_range` does not fix.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ControllerInit {
+    /// The action queries' initial standard deviation (`None`: `initializer_range`).
+    pub query_std: Option<f64>,
+    /// Residual projections at zero, so each block starts as the identity.
+    pub zero_residual: bool,
+}
+
+impl ControllerInit {
+    pub fn of(model: &crate::config::ModelConfig) -> ControllerInit {
+        ControllerInit { query_std: model.action_query_std, zero_residual: model.zero_residual_branches }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct Controller {
     pub cfg: Gpt2Config,
@@ -132,11 +147,10 @@ pub struct Controller {
 }
 
 impl Controller {
-    /// `query_std`: the action queries' initial standard deviation (`None`: `initializer_range`).
-    pub fn new(vb: VarBuilder, cfg: &Gpt2Config, obs_tokens: usize, action_tokens: usize, token_order: TokenOrder, query_std: Option<f64>) -> Result<Controller> {
+    pub fn new(vb: VarBuilder, cfg: &Gpt2Config, obs_tokens: usize, action_tokens: usize, token_order: TokenOrder, init: ControllerInit) -> Result<Controller> {
         let d = cfg.n_embd;
         let normal = Init::Randn { mean: 0.0, stdev: cfg.initializer_range };
-        let blocks = (0..cfg.n_layer).map(|i| Block::new(vb.pp("h").pp(i), cfg)).collect::<Result<Vec<_>>>()?;
+        let blocks = (0..cfg.n_layer).map(|i| Block::new(vb.pp("h").pp(i), cfg, init.zero_residual)).collect::<Result<Vec<_>>>()?;
         Ok(Controller {
             cfg: cfg.clone(),
             token_order,
@@ -147,7 +161,7 @@ impl Controller {
             queries: vb.pp("action_queries").get_with_hints(
                 (action_tokens, d),
                 "weight",
-                Init::Randn { mean: 0.0, stdev: query_std.unwrap_or(cfg.initializer_range) },
+                Init::Randn { mean: 0.0, stdev: init.query_std.unwrap_or(cfg.initializer_range) },
             )?,
             obs_tokens,
         })
@@ -183,6 +197,16 @@ impl Controller {
 
     /// The action embeddings `[B, action_tokens, d]` of observation vectors `obs` `[B, L, d]`.
     pub fn forward(&self, obs: &Tensor, prompts: &Prompts) -> Result<Tensor> {
+        let (b, _, d) = obs.dims3()?;
+        let q = self.action_tokens();
+        let (x, gather) = self.inputs(obs, prompts)?;
+        let hidden = self.transform(&x)?.reshape((b * x.dim(1)?, d))?;
+        Ok(hidden.index_select(&Tensor::from_vec(gather, b * q, obs.device())?, 0)?.reshape((b, q, d))?)
+    }
+
+    /// The input sequences `[B, T, d]` of observations and prompts, checked, and the flat
+    /// indices of their query positions in `[B · T]`.
+    fn inputs(&self, obs: &Tensor, prompts: &Prompts) -> Result<(Tensor, Vec<u32>)> {
         let (b, l, d) = obs.dims3()?;
         if l != self.obs_tokens || d != self.cfg.n_embd || prompts.lens.len() != b {
             return Err(ModelError::Invalid(format!(
@@ -225,7 +249,80 @@ impl Controller {
             }
         }
         let x = source.index_select(&Tensor::from_vec(index, b * t, dev)?, 0)?.reshape((b, t, d))?;
-        let hidden = self.transform(&x)?.reshape((b * t, d))?;
-        Ok(hidden.index_select(&Tensor::from_vec(gather, b * q, dev)?, 0)?.reshape((b, q, d))?)
+        Ok((x, gather))
     }
+
+    /// What each layer does with a batch: where the action queries look and how widely, and
+    /// how many MLP units never open (the diagnostics of seeds that land apart).
+    pub fn inspect(&self, obs: &Tensor, prompts: &Prompts) -> Result<Vec<LayerReport>> {
+        let (x, _) = self.inputs(obs, prompts)?;
+        let (b, l, _) = obs.dims3()?;
+        let q = self.action_tokens();
+        let t = x.dim(1)?;
+        let mut h = x.broadcast_add(&self.wpe.narrow(0, 0, t)?)?;
+        let mut layers = Vec::with_capacity(self.blocks.len());
+        for blk in &self.blocks {
+            let qkv = blk.attn.c_attn.forward(&blk.ln_1.forward(&h)?)?;
+            let heads = blk.attn.heads;
+            let p = crate::fused::causal_attention_weights(&qkv, heads)?.flatten_all()?.to_vec1::<f32>()?;
+            let x1 = (&h + blk.attn.c_proj.forward(&crate::fused::causal_attention(&qkv, heads)?)?)?;
+            let u = blk.c_fc.forward(&blk.ln_2.forward(&x1)?)?;
+            h = (&x1 + blk.mlp_proj.forward(&crate::fused::gelu(&u)?)?)?;
+
+            let mut report = LayerReport { query_entropy: vec![0.0; heads], to_observation: vec![0.0; heads], to_prompt: vec![0.0; heads], to_queries: vec![0.0; heads], dead_units: 0.0 };
+            for r in 0..b {
+                let n = prompts.lens[r];
+                let obs_at = match self.token_order {
+                    TokenOrder::ObsFirst => 0,
+                    TokenOrder::PromptFirst => n,
+                };
+                for hd in 0..heads {
+                    for i in l + n..l + n + q {
+                        let row = &p[((r * heads + hd) * t + i) * t..][..i + 1];
+                        let entropy: f64 = row.iter().filter(|&&w| w > 0.0).map(|&w| -(w as f64) * (w as f64).ln()).sum();
+                        report.query_entropy[hd] += entropy / ((i + 1) as f64).ln();
+                        let on_obs: f64 = row[obs_at..obs_at + l].iter().map(|&w| w as f64).sum();
+                        let on_queries: f64 = row[l + n..].iter().map(|&w| w as f64).sum();
+                        report.to_observation[hd] += on_obs;
+                        report.to_queries[hd] += on_queries;
+                        report.to_prompt[hd] += 1.0 - on_obs - on_queries;
+                    }
+                }
+            }
+            let per = (b * q) as f64;
+            for v in [&mut report.query_entropy, &mut report.to_observation, &mut report.to_prompt, &mut report.to_queries] {
+                v.iter_mut().for_each(|x| *x /= per);
+            }
+            // A unit is dead when its input is ≤ 0 at every real position of every row.
+            let inner = u.dim(2)?;
+            let u = u.flatten_all()?.to_vec1::<f32>()?;
+            let mut open = vec![false; inner];
+            for r in 0..b {
+                for i in 0..l + prompts.lens[r] + q {
+                    for (o, &v) in open.iter_mut().zip(&u[(r * t + i) * inner..][..inner]) {
+                        *o |= v > 0.0;
+                    }
+                }
+            }
+            report.dead_units = open.iter().filter(|&&o| !o).count() as f64 / inner as f64;
+            layers.push(report);
+        }
+        Ok(layers)
+    }
+}
+
+/// One layer of [`Controller::inspect`]; per-head figures are means over the rows' action
+/// queries.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LayerReport {
+    /// The entropy of a query's attention over the keys it sees, as a share of the most it
+    /// could be (ln of their count): 1 spreads evenly, 0 looks at one key.
+    pub query_entropy: Vec<f64>,
+    /// The share of a query's attention on the observation vectors, the prompt and the queries.
+    pub to_observation: Vec<f64>,
+    pub to_prompt: Vec<f64>,
+    pub to_queries: Vec<f64>,
+    /// The share of MLP units whose input is ≤ 0 at every position of every row: GELU passes
+    /// almost nothing there and almost no gradient.
+    pub dead_units: f64,
 }

@@ -14,7 +14,7 @@ use crate::action_head::ActionHead;
 use crate::batch::Batch;
 use crate::checkpoint::{ModuleDir, read_json, write_json};
 use crate::config::{Gpt2Config, ModelConfig, RunConfig};
-use crate::controller::{Controller, TokenOrder};
+use crate::controller::{Controller, ControllerInit, TokenOrder};
 use crate::error::{ModelError, Result};
 use crate::params::ParamStore;
 use crate::perception::PerceptionModule;
@@ -182,7 +182,7 @@ pub fn load_controller(dir: &Path, device: &Device, frozen: bool, defaults: &Mod
     let store = ParamStore::from_safetensors("controller", &dir.join("model.safetensors"), &["transformer."], device)?
         .drawing_missing(seed, &["action_queries"]);
     let store = if frozen { store.freezing(&[""]) } else { store };
-    let c = Controller::new(store.var_builder(), &gpt2, obs, act, order, defaults.action_query_std).map_err(|e| at(dir, e))?;
+    let c = Controller::new(store.var_builder(), &gpt2, obs, act, order, ControllerInit::of(defaults)).map_err(|e| at(dir, e))?;
     // Only whole layers past n_layer: a Hugging Face checkpoint also holds its tied head and,
     // in each layer, the attention's mask buffers.
     let past_the_last = |n: &str| n.strip_prefix("h.").and_then(|r| r.split('.').next()).and_then(|i| i.parse::<usize>().ok()).is_some_and(|i| i >= gpt2.n_layer);
@@ -230,6 +230,13 @@ pub enum Source<'a> {
     Fresh,
     /// From a module folder; modules it lacks are drawn fresh if `fill` is set, else an error.
     Run { dir: &'a ModuleDir, fill: bool },
+}
+
+/// [`CoinModel::inspect`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Inspection {
+    pub controller: Vec<crate::controller::LayerReport>,
+    pub adapter_entropy: BTreeMap<String, f64>,
 }
 
 pub struct CoinModel {
@@ -281,7 +288,7 @@ impl CoinModel {
             None => {
                 missing("controller".into())?;
                 let store = ParamStore::seeded("controller", seed, device).freezing(&frozen_all(learning.learns(Part::Controller)));
-                (Controller::new(store.var_builder(), &config.controller, config.model.obs_tokens, q, config.model.token_order, config.model.action_query_std)?, store)
+                (Controller::new(store.var_builder(), &config.controller, config.model.obs_tokens, q, config.model.token_order, ControllerInit::of(&config.model))?, store)
             }
         };
         stores.insert(ModuleId::Controller, cstore);
@@ -382,6 +389,17 @@ impl CoinModel {
         Ok(CoinModel { config: config.clone(), controller, perception, heads, state_decoder, subgoal_decoder, stores, device: device.clone() })
     }
 
+    /// Sets each learning action head's output bias to `log_priors` of its space, where given.
+    pub fn start_heads_at(&self, log_priors: &BTreeMap<ActionSpace, Vec<f32>>) -> Result<()> {
+        for (space, prior) in log_priors {
+            let Some(store) = self.stores.get(&ModuleId::ActionHead(*space)) else { continue };
+            if let Some((_, bias)) = store.trainable().into_iter().find(|(n, _)| n == "out.bias") {
+                bias.set(&Tensor::from_slice(prior, prior.len(), &self.device)?)?;
+            }
+        }
+        Ok(())
+    }
+
     /// Every parameter that learns, named `module/tensor`.
     pub fn trainable(&self) -> Vec<(String, Var)> {
         self.stores
@@ -448,6 +466,36 @@ impl CoinModel {
             parts.push(m.forward(input, &self.device)?);
         }
         Ok(Tensor::cat(&parts, 0)?)
+    }
+
+    /// Inside the agent on a batch: each controller layer's [`LayerReport`], and per observation
+    /// space the entropy of its adapter's pooling over the positions that hold something, as a
+    /// share of the most it could be (1: every pooled vector an even mean, 0: each one
+    /// position), averaged over rows and pooled vectors.
+    pub fn inspect(&self, batch: &Batch) -> Result<Inspection> {
+        let mut adapter_entropy = BTreeMap::new();
+        for (space, input) in &batch.groups {
+            let Some(m) = self.perception.get(space) else { continue };
+            let (alpha, mask) = m.adapter_weights(input, &self.device)?;
+            let (n, lo, outputs) = alpha.dims3()?;
+            let (alpha, mask) = (alpha.flatten_all()?.to_vec1::<f32>()?, mask.flatten_all()?.to_vec1::<f32>()?);
+            let (mut sum, mut count) = (0f64, 0usize);
+            for r in 0..n {
+                let held = mask[r * lo..(r + 1) * lo].iter().filter(|&&m| m > 0.0).count();
+                if held < 2 {
+                    continue;
+                }
+                for j in 0..outputs {
+                    let h: f64 = (0..lo).map(|i| alpha[(r * lo + i) * outputs + j] as f64).filter(|&w| w > 0.0).map(|w| -w * w.ln()).sum();
+                    sum += h / (held as f64).ln();
+                    count += 1;
+                }
+            }
+            if count > 0 {
+                adapter_entropy.insert(space.to_string(), sum / count as f64);
+            }
+        }
+        Ok(Inspection { controller: self.controller.inspect(&self.observe(batch)?, &batch.prompts)?, adapter_entropy })
     }
 
     /// Logits per action space for the batch's rows: `(space, rows, [rows, actions])`.

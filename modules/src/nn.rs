@@ -14,9 +14,10 @@ pub struct Dense {
 }
 
 impl Dense {
-    /// GPT-2's initialisation: weights N(0, `std`), biases 0.
+    /// GPT-2's initialisation: weights N(0, `std`) (zeros at `std` 0), biases 0.
     pub fn new(vb: VarBuilder, input: usize, output: usize, std: f64) -> Result<Dense> {
-        let weight = vb.get_with_hints((input, output), "weight", Init::Randn { mean: 0.0, stdev: std })?;
+        let init = if std == 0.0 { Init::Const(0.0) } else { Init::Randn { mean: 0.0, stdev: std } };
+        let weight = vb.get_with_hints((input, output), "weight", init)?;
         let bias = vb.get_with_hints(output, "bias", Init::Const(0.0))?;
         Ok(Dense { weight, bias })
     }

@@ -205,6 +205,42 @@ fn batches_from(pool: &[usize], batch_size: usize, seed: u64, epoch: usize, step
     out
 }
 
+/// An epoch's draws from `pool` shared among its combinations: combination `c`, with `n_c` of
+/// the pool's samples, gets `|pool| · n_c^exponent / Σ n^exponent` of them, from seeded passes
+/// over its own samples (several where its share is larger than they are, a fresh subset
+/// each epoch where it is smaller). Exponent 1 is the pool itself.
+fn shared_among_combos(pool: &[usize], combo_of: impl Fn(usize) -> Combination, exponent: f64, seed: u64, epoch: usize) -> Vec<usize> {
+    let mut by_combo: BTreeMap<Combination, Vec<usize>> = BTreeMap::new();
+    for &i in pool {
+        by_combo.entry(combo_of(i)).or_default().push(i);
+    }
+    let total: f64 = by_combo.values().map(|v| (v.len() as f64).powf(exponent)).sum();
+    let mut out = Vec::with_capacity(pool.len());
+    for (k, own) in by_combo.values().enumerate() {
+        let share = (pool.len() as f64 * (own.len() as f64).powf(exponent) / total).round() as usize;
+        let key = seed ^ ((k as u64 + 1) << 48);
+        let drawn: Vec<usize> = (0u64..).map(|pass| epoch_batches(own, own.len(), key ^ (pass << 40), epoch).concat()).take(share.div_ceil(own.len())).flatten().take(share).collect();
+        out.extend(drawn);
+    }
+    out
+}
+
+/// Each action space's log action frequencies over `(space, action)` labels (add-one
+/// smoothed), for [`crate::config::ModelConfig::head_prior_bias`].
+fn log_action_priors(labels: impl Iterator<Item = (ActionSpace, u8)>) -> BTreeMap<ActionSpace, Vec<f32>> {
+    let mut counts: BTreeMap<ActionSpace, Vec<f64>> = BTreeMap::new();
+    for (space, action) in labels {
+        counts.entry(space).or_insert_with(|| vec![0.0; space.num_actions()])[action as usize] += 1.0;
+    }
+    counts
+        .into_iter()
+        .map(|(space, c)| {
+            let total: f64 = c.iter().sum::<f64>() + c.len() as f64;
+            (space, c.iter().map(|n| ((n + 1.0) / total).ln() as f32).collect())
+        })
+        .collect()
+}
+
 fn parts_of(l: &Learning) -> (Option<Vec<String>>, Vec<String>) {
     let name = |p: &Part| match p {
         Part::Controller => "controller".to_string(),
@@ -337,6 +373,13 @@ pub(crate) fn fit(
             &warm_pool
         } else {
             train_idx
+        };
+        let shared: Vec<usize>;
+        let pool = if cfg.train.combo_sampling_exponent == 1.0 {
+            pool
+        } else {
+            shared = shared_among_combos(pool, |i| set.samples[i].combo, cfg.train.combo_sampling_exponent, cfg.train.seed, epoch);
+            &shared
         };
         let batches = batches_from(pool, bs, cfg.train.seed, epoch, steps_per_epoch);
         let set: &SampleSet = set;
@@ -592,6 +635,9 @@ pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBoo
     if train_idx.is_empty() {
         return Err(ModelError::Invalid("no training samples: every episode went to validation".into()));
     }
+    if cfg.model.head_prior_bias && source_dir.is_none() {
+        model.start_heads_at(&log_action_priors(train_idx.iter().map(|&i| (set.samples[i].combo.action, set.samples[i].action))))?;
+    }
     let trainable = model.trainable();
     let trainable_count: usize = trainable.iter().map(|(_, v)| v.elem_count()).sum();
     if trainable.is_empty() {
@@ -622,6 +668,37 @@ pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBoo
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn combinations_share_an_epoch_as_the_exponent_says() {
+        let all: Vec<Combination> = Combination::all().take(3).collect();
+        // Combination k holds 10 · 2^k samples: 10, 20, 40.
+        let combo_of = |i: usize| all[if i < 10 { 0 } else if i < 30 { 1 } else { 2 }];
+        let pool: Vec<usize> = (0..70).collect();
+        let count = |drawn: &[usize], c: Combination| drawn.iter().filter(|&&i| combo_of(i) == c).count();
+        let as_it_is = shared_among_combos(&pool, combo_of, 1.0, 3, 1);
+        assert_eq!(as_it_is.iter().copied().collect::<BTreeSet<_>>(), pool.iter().copied().collect::<BTreeSet<_>>());
+        assert_eq!(as_it_is.len(), 70);
+        let even = shared_among_combos(&pool, combo_of, 0.0, 3, 1);
+        assert_eq!(all.iter().map(|&c| count(&even, c)).collect::<Vec<_>>(), [23, 23, 23]);
+        // The small combination passes over its samples twice and more; the large one draws a
+        // subset, another each epoch.
+        assert_eq!(even.iter().filter(|&&i| i < 10).collect::<BTreeSet<_>>().len(), 10);
+        assert_ne!(shared_among_combos(&pool, combo_of, 0.0, 3, 2), even);
+        assert_eq!(shared_among_combos(&pool, combo_of, 0.0, 3, 1), even, "drawn from the seed and epoch alone");
+    }
+
+    #[test]
+    fn the_prior_of_a_head_is_its_spaces_action_frequencies() {
+        let labels = [(ActionSpace::Cardinals, 0u8), (ActionSpace::Cardinals, 0), (ActionSpace::Cardinals, 2)];
+        let priors = log_action_priors(labels.into_iter());
+        let p: Vec<f32> = priors[&ActionSpace::Cardinals].iter().map(|l| l.exp()).collect();
+        let n = ActionSpace::Cardinals.num_actions() as f32;
+        assert_eq!(p.len(), ActionSpace::Cardinals.num_actions());
+        assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        assert!((p[0] - 3.0 / (3.0 + n)).abs() < 1e-6 && (p[2] - 2.0 / (3.0 + n)).abs() < 1e-6 && (p[1] - 1.0 / (3.0 + n)).abs() < 1e-6);
+        assert_eq!(priors.len(), 1, "only the spaces that have labels");
+    }
 
     #[test]
     fn a_warm_epoch_takes_the_runs_steps_from_its_smaller_set_alone() {

@@ -724,13 +724,21 @@ pub fn causal_attention(qkv: &Tensor, heads: usize) -> Result<Tensor> {
 /// The same from candle's (differentiable) operations.
 pub fn causal_attention_composed(qkv: &Tensor, heads: usize) -> Result<Tensor> {
     let (b, t, three_d) = qkv.dims3()?;
+    let d = three_d / 3;
+    let v = qkv.narrow(candle_core::D::Minus1, 2 * d, d)?.reshape((b, t, heads, d / heads))?.transpose(1, 2)?.contiguous()?;
+    causal_attention_weights(qkv, heads)?.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))
+}
+
+/// The attention weights of [`causal_attention`], `[B, heads, T, T]` (query, key), for
+/// looking into a trained controller.
+pub fn causal_attention_weights(qkv: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, t, three_d) = qkv.dims3()?;
     let (d, dh) = (three_d / 3, three_d / 3 / heads);
     let split = |k: usize| qkv.narrow(candle_core::D::Minus1, k * d, d)?.reshape((b, t, heads, dh))?.transpose(1, 2)?.contiguous();
-    let (q, k, v) = (split(0)?, split(1)?, split(2)?);
+    let (q, k) = (split(0)?, split(1)?);
     let mask: Vec<f32> = (0..t * t).map(|k| if k % t > k / t { f32::NEG_INFINITY } else { 0.0 }).collect();
     let scores = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?.broadcast_add(&Tensor::from_vec(mask, (t, t), qkv.device())?)?;
-    let p = crate::nn::softmax(&scores, 3)?;
-    p.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))
+    crate::nn::softmax(&scores, 3)
 }
 
 #[cfg(test)]

@@ -172,6 +172,12 @@ impl PerceptionModule {
         }
     }
 
+    /// The adapter's pooling weights `[n, Lo, L]` and the mask `[n, Lo]` of what they pool.
+    pub fn adapter_weights(&self, input: &ObsInput, device: &Device) -> Result<(Tensor, Tensor)> {
+        let (v, mask) = self.encode(input, device)?;
+        Ok((self.adapter.weights(&v, &mask)?, mask))
+    }
+
     /// `[n, L, d]`: the observation embedding the controller reads.
     pub fn forward(&self, input: &ObsInput, device: &Device) -> Result<Tensor> {
         let (v, mask) = self.encode(input, device)?;

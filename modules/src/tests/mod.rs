@@ -398,3 +398,79 @@ fn a_temperature_must_be_zero_or_a_positive_number() {
         assert!(err.contains(&format!("temperature {bad}")), "{err}");
     }
 }
+
+#[test]
+fn zero_residual_branches_start_every_block_as_the_identity() {
+    // Then a query position sees only itself: the two states of one episode (same prompt, same
+    // positions) give the same logits, where GPT-2's draw tells them apart.
+    let (obs, act) = all_spaces();
+    let rows = Rows::new(2);
+    let b = batch(&rows);
+    let pairs_equal = |zero: bool| {
+        let mut cfg = tiny_config();
+        cfg.model.zero_residual_branches = zero;
+        let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+        let rows_logits = model.row_logits(&b).unwrap();
+        let logits: Vec<&Vec<f32>> = (0..rows.states.len()).map(|k| &rows_logits[b.order.iter().position(|&i| i == k).unwrap()]).collect();
+        let pairs: Vec<bool> = logits.chunks(2).map(|p| p[0] == p[1]).collect();
+        assert_eq!(pairs.len(), Combination::all().count());
+        pairs.iter().filter(|&&same| same).count()
+    };
+    assert_eq!(pairs_equal(true), Combination::all().count());
+    assert_eq!(pairs_equal(false), 0);
+}
+
+#[test]
+fn a_head_started_at_the_prior_shifts_its_logits_by_the_change_of_its_bias() {
+    let (obs, act) = all_spaces();
+    let model = CoinModel::build(&tiny_config(), &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+    let rows = Rows::new(1);
+    let b = batch(&rows);
+    let in_item_order = |l: Vec<Vec<f32>>| -> Vec<Vec<f32>> { (0..rows.states.len()).map(|k| l[b.order.iter().position(|&i| i == k).unwrap()].clone()).collect() };
+    let before = in_item_order(model.row_logits(&b).unwrap());
+    let space = ActionSpace::Cardinals;
+    let bias_of = |m: &CoinModel| {
+        let store = &m.stores[&crate::model::ModuleId::ActionHead(space)];
+        store.vars()["out.bias"].as_tensor().to_vec1::<f32>().unwrap()
+    };
+    let old = bias_of(&model);
+    let prior: Vec<f32> = (0..space.num_actions()).map(|a| -(a as f32 + 1.0)).collect();
+    model.start_heads_at(&[(space, prior.clone())].into_iter().collect()).unwrap();
+    assert_eq!(bias_of(&model), prior);
+    let after = in_item_order(model.row_logits(&b).unwrap());
+    for (k, (c, ..)) in rows.states.iter().enumerate() {
+        let shift: Vec<f32> = after[k].iter().zip(&before[k]).map(|(a, b)| a - b).collect();
+        if c.action == space {
+            for (s, (p, o)) in shift.iter().zip(prior.iter().zip(&old)) {
+                assert!((s - (p - o)).abs() < 1e-5, "{c}: {shift:?}");
+            }
+        } else {
+            assert!(shift.iter().all(|&s| s == 0.0), "{c}: another space's head moved");
+        }
+    }
+}
+
+#[test]
+fn the_inspection_reports_attention_shares_that_sum_to_one_and_bounded_entropies() {
+    let (obs, act) = all_spaces();
+    let rows = Rows::new(2);
+    let b = batch(&rows);
+    for cfg in every_variant() {
+        let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::none(), &Device::Cpu).unwrap();
+        let inside = model.inspect(&b).unwrap();
+        assert_eq!(inside.controller.len(), cfg.controller.n_layer);
+        for layer in &inside.controller {
+            assert_eq!(layer.query_entropy.len(), cfg.controller.n_head);
+            for h in 0..cfg.controller.n_head {
+                let total = layer.to_observation[h] + layer.to_prompt[h] + layer.to_queries[h];
+                assert!((total - 1.0).abs() < 1e-4, "shares sum to {total}");
+                assert!(layer.to_observation[h] > 0.0 && layer.to_prompt[h] > 0.0 && layer.to_queries[h] > 0.0);
+                assert!(layer.query_entropy[h] > 0.0 && layer.query_entropy[h] <= 1.0 + 1e-6);
+            }
+            assert!((0.0..=1.0).contains(&layer.dead_units));
+        }
+        // Every space pools several positions in some row.
+        assert_eq!(inside.adapter_entropy.len(), ObservationSpace::ALL.len(), "{:?}", inside.adapter_entropy);
+        assert!(inside.adapter_entropy.values().all(|e| *e > 0.0 && *e <= 1.0 + 1e-6), "{:?}", inside.adapter_entropy);
+    }
+}
