@@ -153,6 +153,11 @@ pub struct ModelConfig {
     /// GPT-2's, draws them with std `initializer_range / √(2 · layers)`.
     #[serde(default)]
     pub zero_residual_branches: bool,
+    /// The observation vectors and the prompt attend to each other in full (a prefix LM's
+    /// mask) instead of causally, so the observation sees the whole prompt in the paper's
+    /// order too; the action queries still see only what comes before them.
+    #[serde(default)]
+    pub prefix_attention: bool,
     /// Start each action head's output bias at the log of its space's action frequencies in
     /// the training samples, so the first steps start from the prior instead of learning it.
     /// `false` keeps PyTorch's uniform draw.
@@ -333,6 +338,7 @@ impl Preset {
             encoder_norm: small,
             action_query_std: None,
             zero_residual_branches: false,
+            prefix_attention: false,
             head_prior_bias: false,
         };
         let train = match self {

@@ -52,7 +52,8 @@ impl Block {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+    /// `prefix`: per row, the positions that attend to each other in full (empty: causal).
+    fn forward(&self, x: &Tensor, prefix: &[usize]) -> candle_core::Result<Tensor> {
         if x.device().is_cpu() {
             let params = [
                 &self.ln_1.weight,
@@ -69,21 +70,21 @@ impl Block {
                 &self.mlp_proj.bias,
             ];
             let shape = Gpt2Block { d: self.ln_1.weight.dim(0)?, inner: self.c_fc.weight.dim(1)?, heads: self.attn.heads, eps: self.ln_1.eps as f32 };
-            return crate::fused::gpt2_block(x, &params, shape);
+            return crate::fused::gpt2_block(x, &params, shape, prefix);
         }
-        self.forward_composed(x)
+        self.forward_composed(x, prefix)
     }
 
     /// The same block from the single operations (other devices, and the check of the fused one).
-    fn forward_composed(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let a = self.attention(&self.ln_1.forward(x)?)?;
+    fn forward_composed(&self, x: &Tensor, prefix: &[usize]) -> candle_core::Result<Tensor> {
+        let a = self.attention(&self.ln_1.forward(x)?, prefix)?;
         let x = (x + a)?;
         let m = self.mlp_proj.forward(&crate::fused::gelu(&self.c_fc.forward(&self.ln_2.forward(&x)?)?)?)?;
         x + m
     }
 
-    fn attention(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let y = crate::fused::causal_attention(&self.attn.c_attn.forward(x)?, self.attn.heads)?;
+    fn attention(&self, x: &Tensor, prefix: &[usize]) -> candle_core::Result<Tensor> {
+        let y = crate::fused::prefix_attention(&self.attn.c_attn.forward(x)?, self.attn.heads, prefix)?;
         self.attn.c_proj.forward(&y)
     }
 }
@@ -138,6 +139,9 @@ impl ControllerInit {
 pub struct Controller {
     pub cfg: Gpt2Config,
     pub token_order: TokenOrder,
+    /// The observation vectors and the prompt attend to each other in full (a prefix LM's
+    /// mask), so the observation sees the whole prompt in either order; the queries stay causal.
+    pub prefix_attention: bool,
     wte: Tensor,
     wpe: Tensor,
     blocks: Vec<Block>,
@@ -154,6 +158,7 @@ impl Controller {
         Ok(Controller {
             cfg: cfg.clone(),
             token_order,
+            prefix_attention: false,
             wte: vb.pp("wte").get_with_hints((cfg.vocab_size, d), "weight", normal)?,
             wpe: vb.pp("wpe").get_with_hints((cfg.n_positions, d), "weight", Init::Randn { mean: 0.0, stdev: cfg.initializer_range / 2.0 })?,
             blocks,
@@ -177,12 +182,13 @@ impl Controller {
     }
 
     /// Runs the transformer on input embeddings `[B, T, d]` (positions added here) and returns
-    /// the final hidden states after `ln_f`.
-    pub fn transform(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+    /// the final hidden states after `ln_f`; each row's first `prefix[r]` positions attend to
+    /// each other in full (empty: GPT-2's causal mask).
+    pub fn transform(&self, x: &Tensor, prefix: &[usize]) -> candle_core::Result<Tensor> {
         let (_, t, _) = x.dims3()?;
         let mut h = x.broadcast_add(&self.wpe.narrow(0, 0, t)?)?;
         for b in &self.blocks {
-            h = b.forward(&h)?;
+            h = b.forward(&h, prefix)?;
         }
         self.ln_f.forward(&h)
     }
@@ -192,7 +198,7 @@ impl Controller {
     pub fn forward_ids(&self, ids: &Tensor) -> candle_core::Result<Tensor> {
         let (b, t) = ids.dims2()?;
         let x = self.wte.index_select(&ids.flatten_all()?, 0)?.reshape((b, t, self.cfg.n_embd))?;
-        self.transform(&x)
+        self.transform(&x, &[])
     }
 
     /// The action embeddings `[B, action_tokens, d]` of observation vectors `obs` `[B, L, d]`.
@@ -200,8 +206,17 @@ impl Controller {
         let (b, _, d) = obs.dims3()?;
         let q = self.action_tokens();
         let (x, gather) = self.inputs(obs, prompts)?;
-        let hidden = self.transform(&x)?.reshape((b * x.dim(1)?, d))?;
+        let hidden = self.transform(&x, &self.prefix(prompts))?.reshape((b * x.dim(1)?, d))?;
         Ok(hidden.index_select(&Tensor::from_vec(gather, b * q, obs.device())?, 0)?.reshape((b, q, d))?)
+    }
+
+    /// Each row's positions that attend to each other in full: its observation and prompt, or
+    /// none (causal).
+    fn prefix(&self, prompts: &Prompts) -> Vec<usize> {
+        match self.prefix_attention {
+            true => prompts.lens.iter().map(|n| self.obs_tokens + n).collect(),
+            false => Vec::new(),
+        }
     }
 
     /// The input sequences `[B, T, d]` of observations and prompts, checked, and the flat
@@ -256,6 +271,7 @@ impl Controller {
     /// how many MLP units never open (the diagnostics of seeds that land apart).
     pub fn inspect(&self, obs: &Tensor, prompts: &Prompts) -> Result<Vec<LayerReport>> {
         let (x, _) = self.inputs(obs, prompts)?;
+        let prefix = self.prefix(prompts);
         let (b, l, _) = obs.dims3()?;
         let q = self.action_tokens();
         let t = x.dim(1)?;
@@ -264,8 +280,8 @@ impl Controller {
         for blk in &self.blocks {
             let qkv = blk.attn.c_attn.forward(&blk.ln_1.forward(&h)?)?;
             let heads = blk.attn.heads;
-            let p = crate::fused::causal_attention_weights(&qkv, heads)?.flatten_all()?.to_vec1::<f32>()?;
-            let x1 = (&h + blk.attn.c_proj.forward(&crate::fused::causal_attention(&qkv, heads)?)?)?;
+            let p = crate::fused::attention_weights(&qkv, heads, &prefix)?.flatten_all()?.to_vec1::<f32>()?;
+            let x1 = (&h + blk.attn.c_proj.forward(&crate::fused::prefix_attention(&qkv, heads, &prefix)?)?)?;
             let u = blk.c_fc.forward(&blk.ln_2.forward(&x1)?)?;
             h = (&x1 + blk.mlp_proj.forward(&crate::fused::gelu(&u)?)?)?;
 

@@ -140,6 +140,8 @@ pub struct ControllerConfig {
     pub coin_action_tokens: usize,
     #[serde(default)]
     pub coin_token_order: TokenOrder,
+    #[serde(default)]
+    pub coin_prefix_attention: bool,
 }
 
 /// Loads the perception module of `space` alone from its folder.
@@ -182,7 +184,11 @@ pub fn load_controller(dir: &Path, device: &Device, frozen: bool, defaults: &Mod
     let store = ParamStore::from_safetensors("controller", &dir.join("model.safetensors"), &["transformer."], device)?
         .drawing_missing(seed, &["action_queries"]);
     let store = if frozen { store.freezing(&[""]) } else { store };
-    let c = Controller::new(store.var_builder(), &gpt2, obs, act, order, ControllerInit::of(defaults)).map_err(|e| at(dir, e))?;
+    let mut c = Controller::new(store.var_builder(), &gpt2, obs, act, order, ControllerInit::of(defaults)).map_err(|e| at(dir, e))?;
+    c.prefix_attention = match value.get("coin_prefix_attention") {
+        Some(v) => v.as_bool().ok_or_else(|| ModelError::Config { path: dir.join("config.json"), what: "controller config", reason: format!("coin_prefix_attention: {v} is not true or false") })?,
+        None => defaults.prefix_attention,
+    };
     // Only whole layers past n_layer: a Hugging Face checkpoint also holds its tied head and,
     // in each layer, the attention's mask buffers.
     let past_the_last = |n: &str| n.strip_prefix("h.").and_then(|r| r.split('.').next()).and_then(|i| i.parse::<usize>().ok()).is_some_and(|i| i >= gpt2.n_layer);
@@ -288,7 +294,9 @@ impl CoinModel {
             None => {
                 missing("controller".into())?;
                 let store = ParamStore::seeded("controller", seed, device).freezing(&frozen_all(learning.learns(Part::Controller)));
-                (Controller::new(store.var_builder(), &config.controller, config.model.obs_tokens, q, config.model.token_order, ControllerInit::of(&config.model))?, store)
+                let mut c = Controller::new(store.var_builder(), &config.controller, config.model.obs_tokens, q, config.model.token_order, ControllerInit::of(&config.model))?;
+                c.prefix_attention = config.model.prefix_attention;
+                (c, store)
             }
         };
         stores.insert(ModuleId::Controller, cstore);
@@ -424,6 +432,7 @@ impl CoinModel {
                         coin_obs_tokens: self.config.model.obs_tokens,
                         coin_action_tokens: self.config.model.action_tokens,
                         coin_token_order: self.controller.token_order,
+                        coin_prefix_attention: self.controller.prefix_attention,
                     };
                     (run.module("controller", None), serde_json::to_value(c))
                 }

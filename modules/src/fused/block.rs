@@ -71,10 +71,10 @@ impl Gpt2Block {
     }
 
     /// The forward on `x` `[B, T, d]` (flat), returning the output and what the backward needs.
-    fn run(&self, x: &[f32], p: &[&[f32]; 12], (b, t): (usize, usize)) -> (Vec<f32>, Saved) {
+    fn run(&self, x: &[f32], p: &[&[f32]; 12], (b, t): (usize, usize), prefix: &[usize]) -> (Vec<f32>, Saved) {
         let ln1 = layer_norm_fwd(x, p[0], p[1], self.eps);
         let qkv = linear_fwd(&ln1, p[2], p[3]);
-        let y = attention_fwd(&qkv, (b, t, self.d), self.heads);
+        let y = attention_fwd(&qkv, (b, t, self.d), self.heads, prefix);
         let mut x1 = linear_fwd(&y, p[4], p[5]);
         x1.iter_mut().zip(x).for_each(|(a, b)| *a += b);
         let ln2 = layer_norm_fwd(&x1, p[6], p[7], self.eps);
@@ -89,6 +89,8 @@ impl Gpt2Block {
 /// The operation: a block and, once the forward has run, what it saved.
 struct BlockOp {
     block: Gpt2Block,
+    /// Per batch row, the positions that attend to each other in full (empty: causal).
+    prefix: Vec<usize>,
     saved: Mutex<Option<Saved>>,
     keep: bool,
 }
@@ -114,7 +116,7 @@ impl CustomOp2 for BlockOp {
         let x = slice(s1, l1, self.name())?;
         let p = self.block.split(slice(s2, l2, self.name())?)?;
         let (b, t) = dims_of(l1, self.block.d)?;
-        let (z, saved) = self.block.run(x, &p, (b, t));
+        let (z, saved) = self.block.run(x, &p, (b, t), &self.prefix);
         if self.keep {
             *self.saved.lock().expect("not poisoned") = Some(saved);
         }
@@ -142,7 +144,7 @@ impl candle_core::CustomOp3 for BlockGrad<'_> {
         // The forward's buffers, or the forward again when it did not keep them.
         let s = match self.op.saved.lock().expect("not poisoned").take() {
             Some(s) => s,
-            None => blk.run(x, &p, (b, t)).1,
+            None => blk.run(x, &p, (b, t), &self.op.prefix).1,
         };
         let sizes = blk.sizes();
         let mut out = vec![0f32; x.len() + sizes.iter().sum::<usize>()];
@@ -171,7 +173,7 @@ impl candle_core::CustomOp3 for BlockGrad<'_> {
         // x₁ = x + y W₄ + b₅, y = attention(qkv), qkv = ln₁(x) W₂ + b₃.
         let mut dy = vec![0f32; rows * blk.d];
         linear_bwd(&s.y, p[4], &dx1, &mut dy, g4, g5);
-        let dqkv = attention_bwd(&s.qkv, &dy, (b, t, blk.d), blk.heads);
+        let dqkv = attention_bwd(&s.qkv, &dy, (b, t, blk.d), blk.heads, &self.op.prefix);
         let mut dln1 = vec![0f32; rows * blk.d];
         linear_bwd(&s.ln1, p[2], &dqkv, &mut dln1, g2, g3);
         layer_norm_bwd(x, p[0], &dln1, blk.eps, dx, &mut sums);
@@ -183,14 +185,16 @@ impl candle_core::CustomOp3 for BlockGrad<'_> {
     }
 }
 
-/// The block on `x` `[B, T, d]` with `params` in [`Gpt2Block::PARAMS`] order. CPU only: the
+/// The block on `x` `[B, T, d]` with `params` in [`Gpt2Block::PARAMS`] order, each row's first
+/// `prefix[r]` positions attending to each other in full (empty: causal). CPU only: the
 /// controller composes candle's operations on other devices.
-pub fn gpt2_block(x: &Tensor, params: &[&Tensor; 12], block: Gpt2Block) -> Result<Tensor> {
+pub fn gpt2_block(x: &Tensor, params: &[&Tensor; 12], block: Gpt2Block, prefix: &[usize]) -> Result<Tensor> {
+    super::check_prefix(x, prefix)?;
     let flat = params.iter().map(|p| p.flatten_all()).collect::<Result<Vec<_>>>()?;
     let packed = Tensor::cat(&flat, 0)?;
     // Keep the activations only when a backward may follow.
     let keep = x.track_op() || packed.track_op();
-    x.contiguous()?.apply_op2(&packed, BlockOp { block, saved: Mutex::new(None), keep })
+    x.contiguous()?.apply_op2(&packed, BlockOp { block, prefix: prefix.to_vec(), saved: Mutex::new(None), keep })
 }
 
 #[cfg(test)]
@@ -198,7 +202,7 @@ mod tests {
     use candle_core::{Device, Tensor, Var};
 
     use super::*;
-    use crate::fused::{causal_attention, gelu, layer_norm, linear};
+    use crate::fused::{gelu, layer_norm, linear, prefix_attention};
 
     fn var(shape: &[usize], scale: f32, seed: usize) -> Var {
         let n: usize = shape.iter().product();
@@ -221,9 +225,10 @@ mod tests {
         let params: Vec<Var> = shapes.iter().enumerate().map(|(k, s)| var(s, if s.len() == 1 && k % 2 == 0 && k != 4 { 1.0 } else { 0.3 }, k + 1)).collect();
         let p: Vec<&Tensor> = params.iter().map(|v| v.as_tensor()).collect();
         let x = var(&[2, 7, d], 1.0, 20);
-        let z = gpt2_block(x.as_tensor(), &p.clone().try_into().unwrap(), block).unwrap();
+        let prefix = [5, 0];
+        let z = gpt2_block(x.as_tensor(), &p.clone().try_into().unwrap(), block, &prefix).unwrap();
         let xt = x.as_tensor();
-        let a = linear(&causal_attention(&linear(&layer_norm(xt, p[0], p[1], 1e-5).unwrap(), p[2], p[3]).unwrap(), 3).unwrap(), p[4], p[5]).unwrap();
+        let a = linear(&prefix_attention(&linear(&layer_norm(xt, p[0], p[1], 1e-5).unwrap(), p[2], p[3]).unwrap(), 3, &prefix).unwrap(), p[4], p[5]).unwrap();
         let x1 = (xt + a).unwrap();
         let m = linear(&gelu(&linear(&layer_norm(&x1, p[6], p[7], 1e-5).unwrap(), p[8], p[9]).unwrap()).unwrap(), p[10], p[11]).unwrap();
         let reference = (x1 + m).unwrap();

@@ -452,12 +452,16 @@ fn column_sums_into(g: &[f32], out: &mut [f32]) {
     }
 }
 
+/// `prefix`: per batch row, the positions that attend to each other in full (a prefix LM's
+/// mask); empty, or 0 for a row, is the causal mask alone.
 struct CausalAttention {
     heads: usize,
+    prefix: Vec<usize>,
 }
 
 struct CausalAttentionGrad {
     heads: usize,
+    prefix: Vec<usize>,
 }
 
 /// Shapes of packed `qkv` `[B, T, 3d]` for `heads` heads: (B, T, d, head width).
@@ -609,11 +613,11 @@ fn head_views(qkv: *const f32, r: usize, h: usize, (t, d, dh): (usize, usize, us
 }
 
 /// `S ← softmax(scale · S)` row by row over the keys `0..=i` of `S [T, T]`, zero above the
-/// diagonal (the causal mask).
+/// diagonal (the causal mask), or over the first `prefix` keys where `i` is inside them.
 #[inline(always)]
-fn causal_softmax(s: &mut [f32], t: usize, scale: f32) {
+fn causal_softmax(s: &mut [f32], t: usize, scale: f32, prefix: usize) {
     for (i, row) in s.chunks_exact_mut(t).enumerate() {
-        let (seen, masked) = row.split_at_mut(i + 1);
+        let (seen, masked) = row.split_at_mut((i + 1).max(prefix).min(t));
         for v in seen.iter_mut() {
             *v *= scale;
         }
@@ -625,7 +629,7 @@ fn causal_softmax(s: &mut [f32], t: usize, scale: f32) {
 /// Batch row `item / heads`, head `item % heads` of [`CausalAttention`]: `P = softmax(Q Kᵀ/√dh)`,
 /// `Y = P V`, written into `y` `[B, T, d]`.
 #[inline(always)]
-fn attention_item(qkv: &[f32], y: Shared, item: usize, heads: usize, (t, d, dh): (usize, usize, usize)) {
+fn attention_item(qkv: &[f32], y: Shared, item: usize, heads: usize, prefix: &[usize], (t, d, dh): (usize, usize, usize)) {
     let (r, h) = (item / heads, item % heads);
     let [q, k, v] = head_views(qkv.as_ptr(), r, h, (t, d, dh));
     let mut p = vec![0f32; t * t];
@@ -633,7 +637,7 @@ fn attention_item(qkv: &[f32], y: Shared, item: usize, heads: usize, (t, d, dh):
     // SAFETY: the views lie inside qkv; item (r, h) alone writes head h's columns of row r of y.
     unsafe {
         gemm_raw(p.as_mut_ptr(), t, (t, t, dh), q, k.t(), false);
-        causal_softmax(&mut p, t, 1.0 / (dh as f32).sqrt());
+        causal_softmax(&mut p, t, 1.0 / (dh as f32).sqrt(), prefix.get(r).copied().unwrap_or(0));
         gemm_raw(out.0.add(r * t * d + h * dh), d, (t, dh, t), Mat(p.as_ptr(), t, 1), v, false);
     }
 }
@@ -642,7 +646,7 @@ fn attention_item(qkv: &[f32], y: Shared, item: usize, heads: usize, (t, d, dh):
 /// recomputed, `dP = dY Vᵀ`, `dS = P ∘ (dP − rowsum(P ∘ dP)) / √dh`, then `dQ = dS K`,
 /// `dK = dSᵀ Q`, `dV = Pᵀ dY`, written into `dqkv` `[B, T, 3d]`.
 #[inline(always)]
-fn attention_grad_item(qkv: &[f32], dy: &[f32], dqkv: Shared, item: usize, heads: usize, (t, d, dh): (usize, usize, usize)) {
+fn attention_grad_item(qkv: &[f32], dy: &[f32], dqkv: Shared, item: usize, heads: usize, prefix: &[usize], (t, d, dh): (usize, usize, usize)) {
     let (r, h) = (item / heads, item % heads);
     let scale = 1.0 / (dh as f32).sqrt();
     let [q, k, v] = head_views(qkv.as_ptr(), r, h, (t, d, dh));
@@ -653,7 +657,7 @@ fn attention_grad_item(qkv: &[f32], dy: &[f32], dqkv: Shared, item: usize, heads
     // row r of dqkv.
     unsafe {
         gemm_raw(p.as_mut_ptr(), t, (t, t, dh), q, k.t(), false);
-        causal_softmax(&mut p, t, scale);
+        causal_softmax(&mut p, t, scale, prefix.get(r).copied().unwrap_or(0));
         gemm_raw(ds.as_mut_ptr(), t, (t, t, dh), dyh, v.t(), false);
         for (g, pr) in ds.chunks_exact_mut(t).zip(p.chunks_exact(t)) {
             let row = dot(pr, g);
@@ -668,19 +672,20 @@ fn attention_grad_item(qkv: &[f32], dy: &[f32], dqkv: Shared, item: usize, heads
     }
 }
 
-/// Causal attention of packed `qkv [B, T, 3d]` to `[B, T, d]`, one (row, head) per item.
-fn attention_fwd(qkv: &[f32], (b, t, d): (usize, usize, usize), heads: usize) -> Vec<f32> {
+/// Causal attention of packed `qkv [B, T, 3d]` to `[B, T, d]`, one (row, head) per item; each
+/// row's first `prefix[r]` positions attend to each other in full.
+fn attention_fwd(qkv: &[f32], (b, t, d): (usize, usize, usize), heads: usize, prefix: &[usize]) -> Vec<f32> {
     let mut y = vec![0f32; b * t * d];
     let out = Shared(y.as_mut_ptr());
-    par_items(b * heads, |item| wide(#[inline(always)] || attention_item(qkv, out, item, heads, (t, d, d / heads))));
+    par_items(b * heads, |item| wide(#[inline(always)] || attention_item(qkv, out, item, heads, prefix, (t, d, d / heads))));
     y
 }
 
 /// The gradient at `qkv` of [`attention_fwd`], given `dy` at its output.
-fn attention_bwd(qkv: &[f32], dy: &[f32], (b, t, d): (usize, usize, usize), heads: usize) -> Vec<f32> {
+fn attention_bwd(qkv: &[f32], dy: &[f32], (b, t, d): (usize, usize, usize), heads: usize, prefix: &[usize]) -> Vec<f32> {
     let mut dqkv = vec![0f32; qkv.len()];
     let out = Shared(dqkv.as_mut_ptr());
-    par_items(b * heads, |item| wide(#[inline(always)] || attention_grad_item(qkv, dy, out, item, heads, (t, d, d / heads))));
+    par_items(b * heads, |item| wide(#[inline(always)] || attention_grad_item(qkv, dy, out, item, heads, prefix, (t, d, d / heads))));
     dqkv
 }
 
@@ -691,11 +696,11 @@ impl CustomOp1 for CausalAttention {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, t, d, _) = attention_dims(l, self.heads)?;
-        Ok((CpuStorage::F32(attention_fwd(slice(s, l, self.name())?, (b, t, d), self.heads)), Shape::from((b, t, d))))
+        Ok((CpuStorage::F32(attention_fwd(slice(s, l, self.name())?, (b, t, d), self.heads, &self.prefix)), Shape::from((b, t, d))))
     }
 
     fn bwd(&self, qkv: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(qkv.apply_op2_no_bwd(&grad.contiguous()?, &CausalAttentionGrad { heads: self.heads })?))
+        Ok(Some(qkv.apply_op2_no_bwd(&grad.contiguous()?, &CausalAttentionGrad { heads: self.heads, prefix: self.prefix.clone() })?))
     }
 }
 
@@ -706,7 +711,7 @@ impl CustomOp2 for CausalAttentionGrad {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, t, d, _) = attention_dims(l1, self.heads)?;
-        Ok((CpuStorage::F32(attention_bwd(slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, (b, t, d), self.heads)), l1.shape().clone()))
+        Ok((CpuStorage::F32(attention_bwd(slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, (b, t, d), self.heads, &self.prefix)), l1.shape().clone()))
     }
 }
 
@@ -715,29 +720,50 @@ impl CustomOp2 for CausalAttentionGrad {
 /// heads merged back, `[B, T, d]`. One pass each way, with no transposed copies, per-head
 /// matrix products or score tensors kept for the backward (the probabilities are recomputed).
 pub fn causal_attention(qkv: &Tensor, heads: usize) -> Result<Tensor> {
+    prefix_attention(qkv, heads, &[])
+}
+
+/// [`causal_attention`] where each batch row's first `prefix[r]` positions attend to each other
+/// in full (a prefix LM's mask; empty: causal).
+pub fn prefix_attention(qkv: &Tensor, heads: usize, prefix: &[usize]) -> Result<Tensor> {
+    check_prefix(qkv, prefix)?;
     if !qkv.device().is_cpu() {
-        return causal_attention_composed(qkv, heads);
+        return prefix_attention_composed(qkv, heads, prefix);
     }
-    qkv.contiguous()?.apply_op1(CausalAttention { heads })
+    qkv.contiguous()?.apply_op1(CausalAttention { heads, prefix: prefix.to_vec() })
+}
+
+/// Refuses prefix lengths that are not one per row of `x` `[B, T, _]`, each at most `T`.
+fn check_prefix(x: &Tensor, prefix: &[usize]) -> Result<()> {
+    let (b, t, _) = x.dims3()?;
+    if !prefix.is_empty() && (prefix.len() != b || prefix.iter().any(|&p| p > t)) {
+        return Err(candle_core::Error::Msg(format!("prefix lengths {prefix:?} for {b} rows of {t} positions")));
+    }
+    Ok(())
 }
 
 /// The same from candle's (differentiable) operations.
-pub fn causal_attention_composed(qkv: &Tensor, heads: usize) -> Result<Tensor> {
+pub fn prefix_attention_composed(qkv: &Tensor, heads: usize, prefix: &[usize]) -> Result<Tensor> {
     let (b, t, three_d) = qkv.dims3()?;
     let d = three_d / 3;
     let v = qkv.narrow(candle_core::D::Minus1, 2 * d, d)?.reshape((b, t, heads, d / heads))?.transpose(1, 2)?.contiguous()?;
-    causal_attention_weights(qkv, heads)?.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))
+    attention_weights(qkv, heads, prefix)?.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))
 }
 
-/// The attention weights of [`causal_attention`], `[B, heads, T, T]` (query, key), for
+/// The attention weights of [`prefix_attention`], `[B, heads, T, T]` (query, key), for
 /// looking into a trained controller.
-pub fn causal_attention_weights(qkv: &Tensor, heads: usize) -> Result<Tensor> {
+pub fn attention_weights(qkv: &Tensor, heads: usize, prefix: &[usize]) -> Result<Tensor> {
+    check_prefix(qkv, prefix)?;
     let (b, t, three_d) = qkv.dims3()?;
     let (d, dh) = (three_d / 3, three_d / 3 / heads);
     let split = |k: usize| qkv.narrow(candle_core::D::Minus1, k * d, d)?.reshape((b, t, heads, dh))?.transpose(1, 2)?.contiguous();
     let (q, k) = (split(0)?, split(1)?);
-    let mask: Vec<f32> = (0..t * t).map(|k| if k % t > k / t { f32::NEG_INFINITY } else { 0.0 }).collect();
-    let scores = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?.broadcast_add(&Tensor::from_vec(mask, (t, t), qkv.device())?)?;
+    let rows = if prefix.is_empty() { vec![0; b] } else { prefix.to_vec() };
+    let mask: Vec<f32> = rows
+        .iter()
+        .flat_map(|&p| (0..t * t).map(move |k| if k % t >= (k / t + 1).max(p) { f32::NEG_INFINITY } else { 0.0 }))
+        .collect();
+    let scores = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?.broadcast_add(&Tensor::from_vec(mask, (b, 1, t, t), qkv.device())?)?;
     crate::nn::softmax(&scores, 3)
 }
 
@@ -849,7 +875,7 @@ mod tests {
         for (heads, d) in [(4, 64), (3, 15)] {
             let qkv = var(&[3, 11, 3 * d], 1.5, heads as u64);
             let y = causal_attention(qkv.as_tensor(), heads).unwrap();
-            let reference = causal_attention_composed(qkv.as_tensor(), heads).unwrap();
+            let reference = prefix_attention_composed(qkv.as_tensor(), heads, &[]).unwrap();
             assert_eq!(y.dims(), reference.dims());
             assert!(rel(&y, &reference) < 1e-6, "{heads} heads: {}", rel(&y, &reference));
             let g = upstream(&y);
@@ -858,6 +884,30 @@ mod tests {
             let e = rel(a.get(qkv.as_tensor()).unwrap(), r.get(qkv.as_tensor()).unwrap());
             assert!(e < 1e-5, "{heads} heads: gradient {e}");
         }
+    }
+
+    #[test]
+    fn prefix_attention_matches_the_composed_op_and_its_gradient() {
+        let (heads, d) = (3, 15);
+        let prefix = [0, 4, 11];
+        let qkv = var(&[3, 11, 3 * d], 1.5, 9);
+        let y = prefix_attention(qkv.as_tensor(), heads, &prefix).unwrap();
+        let reference = prefix_attention_composed(qkv.as_tensor(), heads, &prefix).unwrap();
+        assert!(rel(&y, &reference) < 1e-6, "{}", rel(&y, &reference));
+        let g = upstream(&y);
+        let a = (y.clone() * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        let r = (reference * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        let e = rel(a.get(qkv.as_tensor()).unwrap(), r.get(qkv.as_tensor()).unwrap());
+        assert!(e < 1e-5, "gradient {e}");
+        // Row 0 (prefix 0) is causal; row 1's first 4 positions see each other, the rest do not
+        // look ahead.
+        let causal = causal_attention(qkv.as_tensor(), heads).unwrap();
+        let rows = |t: &Tensor, r: usize, from: usize| t.get(r).unwrap().narrow(0, from, 11 - from).unwrap();
+        assert!(rel(&rows(&y, 0, 0), &rows(&causal, 0, 0)) < 1e-6);
+        assert!(rel(&rows(&y, 1, 4), &rows(&causal, 1, 4)) < 1e-6);
+        assert!(rel(&rows(&y, 1, 0).narrow(0, 0, 3).unwrap(), &rows(&causal, 1, 0).narrow(0, 0, 3).unwrap()) > 1e-3);
+        let bad = prefix_attention(qkv.as_tensor(), heads, &[0, 12, 1]).unwrap_err().to_string();
+        assert!(bad.contains("[0, 12, 1]"), "{bad}");
     }
 }
 

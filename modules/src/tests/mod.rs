@@ -77,6 +77,7 @@ fn every_variant() -> Vec<RunConfig> {
     m.token_order = crate::controller::TokenOrder::PromptFirst;
     (m.zero_encoder_biases, m.encoder_norm, m.token_embedding_scale, m.state_loss, m.align_loss, m.subgoal_loss) = (true, true, 50.0, 1.0, 1.0, 1.0);
     m.action_query_std = Some(0.0);
+    m.prefix_attention = true;
     let mut cnn = tiny_config();
     (cnn.model.image_encoder, cnn.model.image_subtract_background) = (crate::perception::image::ImageBackbone::Cnn, false);
     vec![tiny_config(), all_on, cnn]
@@ -209,9 +210,10 @@ fn save_then_load(cfg: &RunConfig) {
     assert_eq!(head.space, ActionSpace::Rotations);
     let (p, _) = crate::model::load_perception(&run.module("perception", Some("top_view")), &Device::Cpu, true).unwrap();
     assert_eq!(p.space, ObservationSpace::TopView);
-    // The controller alone keeps its token order.
+    // The controller alone keeps its token order and mask.
     let (c, _) = crate::model::load_controller(&run.module("controller", None), &Device::Cpu, true, &Preset::Tiny.config(0).model, 0).unwrap();
     assert_eq!(c.token_order, cfg.model.token_order);
+    assert_eq!(c.prefix_attention, cfg.model.prefix_attention);
 }
 
 #[test]
