@@ -218,9 +218,7 @@ fn shared_among_combos(pool: &[usize], combo_of: impl Fn(usize) -> Combination, 
     let mut out = Vec::with_capacity(pool.len());
     for (k, own) in by_combo.values().enumerate() {
         let share = (pool.len() as f64 * (own.len() as f64).powf(exponent) / total).round() as usize;
-        let key = seed ^ ((k as u64 + 1) << 48);
-        let drawn: Vec<usize> = (0u64..).map(|pass| epoch_batches(own, own.len(), key ^ (pass << 40), epoch).concat()).take(share.div_ceil(own.len())).flatten().take(share).collect();
-        out.extend(drawn);
+        out.extend(batches_from(own, 1, seed ^ ((k as u64 + 1) << 48), epoch, share).concat());
     }
     out
 }
