@@ -88,13 +88,29 @@ struct Combos(Vec<Combination>);
 pub struct TableArgs {
     /// Results of `coin-bench learn` (JSON), one row each.
     files: Vec<PathBuf>,
+    /// Add each variant's change of completion against this variant of the same probe, seed by
+    /// seed, over the seeds both have: a seed fixes the data order (and the weights, where the
+    /// shapes agree), so this difference varies less than either mean.
+    #[arg(long, value_name = "VARIANT")]
+    against: Option<String>,
 }
 
 /// A markdown table of learning results: per variant the seeds' mean ± std and minimum.
 pub fn table(a: TableArgs) -> anyhow::Result<()> {
-    println!("| probe | variant | seeds | validation loss | step accuracy | completion seen (min) | unseen | seen / unseen at the unseen's instructions | per combination | train s | samples/s |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
-    for r in &merged_by_variant(&a.files)? {
+    let rows = merged_by_variant(&a.files)?;
+    let base = match &a.against {
+        Some(name) => Some(rows.iter().find(|r| r["variant"] == name.as_str()).with_context(|| {
+            format!("--against {name}: no such variant in the files (they hold {})", rows.iter().map(|r| r["variant"].to_string()).collect::<Vec<_>>().join(", "))
+        })?),
+        None => None,
+    };
+    let (extra_head, extra_rule) = match &a.against {
+        Some(name) => (format!(" Δ seen, unseen against {name} (seeds) |"), "---|"),
+        None => (String::new(), ""),
+    };
+    println!("| probe | variant | seeds | validation loss | step accuracy | completion seen (min) | unseen | seen / unseen at the unseen's instructions | per combination | train s | samples/s |{extra_head}");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|{extra_rule}");
+    for r in &rows {
         let s = &r["summary"];
         let ms = |v: &Value, digits: usize| match (v["mean"].as_f64(), v["std"].as_f64()) {
             (Some(m), Some(sd)) => format!("{m:.digits$} ± {sd:.digits$}"),
@@ -111,8 +127,15 @@ pub fn table(a: TableArgs) -> anyhow::Result<()> {
             .map(|(c, v)| format!("{c} {:.2}/{:.2}", v["mean"].as_f64().unwrap_or(f64::NAN), v["min"].as_f64().unwrap_or(f64::NAN)))
             .collect();
         let per_combo = if per_combo.len() <= 4 { per_combo.join("; ") } else { format!("{} combinations", per_combo.len()) };
+        let against = match base {
+            Some(b) => match paired_change(r, b) {
+                Some((seen, unseen, n)) => format!(" {seen:+.3}, {unseen:+.3} ({n}) |"),
+                None => " – |".into(),
+            },
+            None => String::new(),
+        };
         println!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} | {:.0} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} | {:.0} |{against}",
             r["probe"].as_str().unwrap_or("?"),
             r["variant"].as_str().unwrap_or("?"),
             s["seeds"].as_array().map_or(0, |v| v.len()),
@@ -127,6 +150,28 @@ pub fn table(a: TableArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// The mean change of seen and unseen completion from `base` to `r`, seed by seed, over the
+/// seeds both have, and how many those are; `None` for the base itself, another probe, or no
+/// shared seed.
+fn paired_change(r: &Value, base: &Value) -> Option<(f64, f64, usize)> {
+    if r["probe"] != base["probe"] || r["variant"] == base["variant"] {
+        return None;
+    }
+    let by_seed = |v: &Value| -> BTreeMap<u64, (f64, f64)> {
+        v["runs"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|x| Some((x["seed"].as_u64()?, (x["completion"]["seen"].as_f64()?, x["completion"]["unseen"].as_f64()?))))
+            .collect()
+    };
+    let base = by_seed(base);
+    let changes: Vec<(f64, f64)> =
+        by_seed(r).into_iter().filter_map(|(seed, (s, u))| base.get(&seed).map(|&(bs, bu)| (s - bs, u - bu))).collect();
+    let n = changes.len();
+    (n > 0).then(|| (changes.iter().map(|c| c.0).sum::<f64>() / n as f64, changes.iter().map(|c| c.1).sum::<f64>() / n as f64, n))
 }
 
 /// The results in `files`, those of one probe and variant (seeds run apart, `--first-seed`)
@@ -833,6 +878,24 @@ mod tests {
         assert_eq!(v["seeds"], json!([0, 1, 2]), "seed 1 once");
         assert!((v["validation_loss"]["mean"].as_f64().unwrap() - 0.2).abs() < 1e-12);
         assert_eq!(merged[1]["summary"]["seeds"], json!([0]));
+    }
+
+    #[test]
+    fn a_variant_is_compared_with_the_base_seed_by_seed_over_the_seeds_both_have() {
+        let result = |probe: &str, variant: &str, runs: &[(u64, f64, f64)]| {
+            let runs: Vec<Value> = runs.iter().map(|&(seed, seen, unseen)| json!({"seed": seed, "completion": {"seen": seen, "unseen": unseen}})).collect();
+            json!({"probe": probe, "variant": variant, "runs": runs})
+        };
+        let base = result("cpu", "defaults", &[(0, 0.60, 0.50), (1, 0.70, 0.40), (2, 0.65, 0.45)]);
+        // Seed 3 has no partner and is left out; the base's seed 2 has none either.
+        let variant = result("cpu", "v", &[(0, 0.62, 0.47), (1, 0.66, 0.44), (3, 0.99, 0.99)]);
+        let (seen, unseen, n) = paired_change(&variant, &base).unwrap();
+        assert_eq!(n, 2);
+        assert!((seen - (0.02 - 0.04) / 2.0).abs() < 1e-12, "{seen}");
+        assert!((unseen - (-0.03 + 0.04) / 2.0).abs() < 1e-12, "{unseen}");
+        assert_eq!(paired_change(&base, &base), None, "the base against itself");
+        assert_eq!(paired_change(&result("goto3", "v", &[(0, 0.5, 0.5)]), &base), None, "another probe");
+        assert_eq!(paired_change(&result("cpu", "w", &[(7, 0.5, 0.5)]), &base), None, "no shared seed");
     }
 
     /// `goto3` with the `tiny` preset's defaults, one seed, as `coin-bench learn --probe goto3
