@@ -900,12 +900,15 @@ mod tests {
 
     /// `goto3` with the `tiny` preset's defaults, one seed, as `coin-bench learn --probe goto3
     /// --seeds 1` runs it: each combination completes at least what every one of seeds 0..4
-    /// completed in `docs/results/learning/goto3-baseline.json`, less a margin for another
-    /// CPU's rounding (the same seed gives other weights where gemm picks other kernels).
+    /// completed in `docs/results/learning/goto3-baseline.json` (two threads) and
+    /// `goto3-defaults.json` (one thread), less a margin for another CPU's rounding (the same
+    /// seed gives other weights where gemm picks other kernels, or blocks for another thread
+    /// count).
     #[test]
     fn goto3_learns_its_three_combinations_with_the_tiny_defaults() {
-        // Seeds 0..4 completed at least 0.825, 0.225 and 0.90 (the paper's recipe: 0.35, 0.00, 0.68).
-        const AT_LEAST: [(&str, f64); 3] = [("grid:cardinals:go_to", 0.7), ("list:rotations:go_to", 0.1), ("symbol:cardinals:go_to", 0.8)];
+        // Those ten runs completed at least 0.775, 0.10 and 0.90 (the paper's recipe: 0.35,
+        // 0.00, 0.68); Rotations GoTo leaves its plateau by chance (docs/results/learning).
+        const AT_LEAST: [(&str, f64); 3] = [("grid:cardinals:go_to", 0.7), ("list:rotations:go_to", 0.05), ("symbol:cardinals:go_to", 0.8)];
         let tmp = tempfile::tempdir().unwrap();
         let json = tmp.path().join("goto3.json");
         let args = LearnArgs {
@@ -927,7 +930,7 @@ mod tests {
         let completion = &result["runs"][0]["completion"]["by_combo"];
         for (combo, floor) in AT_LEAST {
             let got = completion[combo].as_f64().unwrap_or_else(|| panic!("no completion of {combo} in {completion}"));
-            assert!(got >= floor, "{combo} completed {got} of its evaluation episodes, below {floor} (every seed 0..4 did better)");
+            assert!(got >= floor, "{combo} completed {got} of its evaluation episodes, below {floor} (every measured seed did better)");
         }
     }
 }
