@@ -89,8 +89,9 @@ pub struct TableArgs {
     /// Results of `coin-bench learn` (JSON), one row each.
     files: Vec<PathBuf>,
     /// Add each variant's change of completion against this variant of the same probe, seed by
-    /// seed, over the seeds both have: a seed fixes the data order (and the weights, where the
-    /// shapes agree), so this difference varies less than either mean.
+    /// seed, over the seeds both have. On one build and thread count a seed fixes the data
+    /// order and every weight the variant does not reshape, so this varies less than either
+    /// mean; across builds or thread counts one seed's runs differ by about 0.03 on `cpu`.
     #[arg(long, value_name = "VARIANT")]
     against: Option<String>,
 }
