@@ -144,34 +144,7 @@ fn timed(seconds: f64, mut f: impl FnMut(u64)) -> f64 {
 
 fn peer(seconds: f64) -> anyhow::Result<Value> {
     let here = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let venv = here.join(".venv");
-    let python = venv.join("bin/python");
-    if !python.exists() {
-        eprintln!("setting up {} with MiniGrid from PyPI...", venv.display());
-        let ok = Command::new("python3")
-            .arg("-m")
-            .arg("venv")
-            .arg(&venv)
-            .status()
-            .context("running python3 -m venv")?;
-        if !ok.success() {
-            bail!("python3 -m venv {} failed", venv.display());
-        }
-    }
-    let has = Command::new(&python)
-        .args(["-c", "import minigrid"])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    if !has {
-        let ok = Command::new(venv.join("bin/pip"))
-            .args(["install", "-q", "minigrid==3.2.0"])
-            .status()
-            .context("running pip")?;
-        if !ok.success() {
-            bail!("pip install minigrid==3.2.0 into {} failed", venv.display());
-        }
-    }
+    let python = crate::python::venv(&["minigrid==3.2.0"])?.join("python");
     let out = Command::new(&python)
         .arg(here.join("minigrid_peer.py"))
         .arg(seconds.to_string())

@@ -6,6 +6,7 @@ mod graph;
 mod hotplug;
 mod learn;
 mod mistakes;
+mod python;
 mod soak;
 mod train;
 
@@ -36,6 +37,9 @@ enum Command {
     /// Learning: a fixed probe trained with several seeds; validation loss per space over
     /// training, completion, input dependence; JSON and a PNG of the curves.
     Learn(learn::LearnArgs),
+    /// Python: `coin_gym` through Gymnasium beside MiniGrid and `SyncVectorEnv`, and
+    /// `Agent.act` beside `coin eval`.
+    Python(python::PythonArgs),
     /// A markdown table (mean ± std over seeds, minimum) of `learn` results.
     LearnTable(learn::TableArgs),
     /// (Internal) the far end of the per-hop measurement.
@@ -60,6 +64,7 @@ fn main() -> anyhow::Result<()> {
         Command::Graph(a) => graph::run(a),
         Command::Hotplug(a) => hotplug::run(a),
         Command::Soak(a) => soak::run(a),
+        Command::Python(a) => python::run(a),
         Command::Learn(a) => learn::run(a),
         Command::LearnTable(a) => learn::table(a),
         Command::GraphEcho(a) => graph::echo(a),

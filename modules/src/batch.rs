@@ -142,6 +142,24 @@ impl BatchEncoder {
         })
     }
 
+    /// A batch of observations as the world gives them, not of states: one observation space,
+    /// one action space, each row's instruction tokens. For a caller that holds observations
+    /// and no states (Python's `coin_gym.Agent`); rows stay in their order.
+    pub fn encode_observed(&self, obs: ObservationSpace, action: ActionSpace, input: ObsInput, instructions: &[Vec<u32>]) -> Batch {
+        let n = instructions.len();
+        let prompts: Vec<Vec<u32>> = instructions.iter().map(|i| [&i[..], &self.descriptions[&action]].concat()).collect();
+        Batch {
+            groups: vec![(obs, input)],
+            prompts: Prompts::new(&prompts),
+            action_spaces: vec![action; n],
+            targets: vec![0; n],
+            order: (0..n).collect(),
+            state_targets: None,
+            grid_anchor: None,
+            subgoals: None,
+        }
+    }
+
     fn inventory(members: &[&Item]) -> InventoryInput {
         let n = members.len();
         let mut inv = InventoryInput { rows: vec![0.0; n * INVENTORY_LEN], mask: vec![0.0; n * INVENTORY_ROWS] };

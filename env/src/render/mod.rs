@@ -82,12 +82,16 @@ impl Sprite {
         }
     }
 
-    /// Source-over onto a CHW RGB frame.
-    fn composite(&self, frame: &mut [u8], size: usize) {
+    /// Source-over onto an RGB frame of `size`² pixels, laid out as `layout` says.
+    fn composite(&self, frame: &mut [u8], size: usize, layout: Layout) {
         if self.w == 0 {
             return;
         }
-        let plane = size * size;
+        // Where channel c of pixel i is: CHW planes, or HWC triples.
+        let (channel_stride, pixel_stride) = match layout {
+            Layout::Chw => (size * size, 1),
+            Layout::Hwc => (1, 3),
+        };
         for (row, line) in self.rgba.chunks_exact(self.w).enumerate() {
             let base = (self.y0 + row) * size + self.x0;
             for (k, &[r, g, b, a]) in line.iter().enumerate() {
@@ -97,7 +101,7 @@ impl Sprite {
                 let i = base + k;
                 let keep = 255 - a as u32;
                 for (c, src) in [r, g, b].into_iter().enumerate() {
-                    let dst = &mut frame[c * plane + i];
+                    let dst = &mut frame[c * channel_stride + i * pixel_stride];
                     *dst = (src as u32 + (*dst as u32 * keep + 127) / 255).min(255) as u8;
                 }
             }
@@ -105,9 +109,19 @@ impl Sprite {
     }
 }
 
+/// How a frame's bytes are laid out: channels first (`[3, size, size]`, what the models
+/// read) or last (`[size, size, 3]`, Gymnasium's and most image libraries').
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    Chw,
+    Hwc,
+}
+
 /// All sprites of one view at one size.
 struct Sheet {
+    /// The empty world's frame, CHW and HWC.
     background: Vec<u8>,
+    background_hwc: Vec<u8>,
     /// By `cell * 16 + shape * 4 + color`.
     objects: Vec<Sprite>,
     /// By `cell * 4 + dir`.
@@ -119,10 +133,12 @@ impl Sheet {
         let mut pm = Pixmap::new(size as u32, size as u32).expect("size checked");
         painter.background(&mut pm);
         let mut background = vec![0u8; 3 * size * size];
+        let mut background_hwc = vec![0u8; 3 * size * size];
         for (i, p) in pm.pixels().iter().enumerate() {
             background[i] = p.red();
             background[size * size + i] = p.green();
             background[2 * size * size + i] = p.blue();
+            background_hwc[3 * i..3 * i + 3].copy_from_slice(&[p.red(), p.green(), p.blue()]);
         }
         let mut draw = |f: &dyn Fn(&mut Pixmap)| {
             pm.fill(tiny_skia::Color::TRANSPARENT);
@@ -145,6 +161,7 @@ impl Sheet {
         }
         Sheet {
             background,
+            background_hwc,
             objects,
             agents,
         }
@@ -165,6 +182,13 @@ impl Sheet {
                 })
             })
             .collect()
+    }
+
+    fn background(&self, layout: Layout) -> &[u8] {
+        match layout {
+            Layout::Chw => &self.background,
+            Layout::Hwc => &self.background_hwc,
+        }
     }
 
     fn object(&self, at: Pos, o: Object) -> &Sprite {
@@ -202,6 +226,12 @@ impl Renderer {
 
     /// Writes the frame as RGB u8 `[3, size, size]` (channels, rows, columns).
     pub fn render(&self, view: View, s: &State, out: &mut [u8]) {
+        self.render_as(view, s, out, Layout::Chw)
+    }
+
+    /// Writes the frame in `layout`: the same pixels as [`Renderer::render`], channels first or
+    /// last.
+    pub fn render_as(&self, view: View, s: &State, out: &mut [u8], layout: Layout) {
         let size = self.size;
         assert_eq!(
             out.len(),
@@ -210,26 +240,26 @@ impl Renderer {
         );
         match view {
             View::Top => {
-                out.copy_from_slice(&self.top.background);
+                out.copy_from_slice(self.top.background(layout));
                 // The agent first: an object on its cell is drawn over it and stays visible.
-                self.top.agent(s.agent, s.dir).composite(out, size);
+                self.top.agent(s.agent, s.dir).composite(out, size, layout);
                 for (o, p) in s.floor_objects() {
-                    self.top.object(p, o).composite(out, size);
+                    self.top.object(p, o).composite(out, size, layout);
                 }
             }
             View::Side => {
-                out.copy_from_slice(&self.side.background);
+                out.copy_from_slice(self.side.background(layout));
                 // Back (north) to front; on a shared cell the agent stands in front of the object.
                 let mut agent_pending = true;
                 for (o, p) in s.floor_objects_row_major() {
                     if agent_pending && p.cell() > s.agent.cell() {
-                        self.side.agent(s.agent, s.dir).composite(out, size);
+                        self.side.agent(s.agent, s.dir).composite(out, size, layout);
                         agent_pending = false;
                     }
-                    self.side.object(p, o).composite(out, size);
+                    self.side.object(p, o).composite(out, size, layout);
                 }
                 if agent_pending {
-                    self.side.agent(s.agent, s.dir).composite(out, size);
+                    self.side.agent(s.agent, s.dir).composite(out, size, layout);
                 }
             }
         }
@@ -281,7 +311,7 @@ pub fn chw_to_png(chw: &[u8], width: usize, height: usize) -> Vec<u8> {
 
 #[cfg(test)]
 mod tests {
-    use super::{Renderer, View};
+    use super::{Layout, Renderer, View};
     use crate::state::{Color, Direction, Item, Object, Place, Pos, Shape, State};
 
     /// Every pixel a state changes from the background lies in the region of a cell that holds
@@ -316,6 +346,30 @@ mod tests {
                     for i in (0..size * size).filter(|&i| (0..3).any(|c| frame[c * size * size + i] != background[c * size * size + i])) {
                         let (x, y) = (i % size, i / size);
                         assert!(inside(agent.cell(), x, y) || inside(object.cell(), x, y), "{view:?} {size}: pixel ({x}, {y}) of state {k}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// Channels last is the same frame as channels first, pixel for pixel.
+    #[test]
+    fn a_channels_last_frame_is_the_channels_first_frame_transposed() {
+        for size in [28, 64] {
+            let r = Renderer::new(size).unwrap();
+            let plane = size * size;
+            for view in [View::Top, View::Side] {
+                for k in 0..49usize {
+                    let items = [
+                        Item { object: Object::new(Shape::ALL[k % 4], Color::ALL[k / 4 % 4]), place: Place::Floor(Pos::new(((k + 2) % 7) as u8, (k / 7) as u8)) },
+                        Item { object: Object::new(Shape::ALL[(k + 1) % 4], Color::ALL[k % 4]), place: Place::Floor(Pos::new((k % 7) as u8, ((k + 3) % 7) as u8)) },
+                    ];
+                    let Ok(s) = State::new(Pos::new((k * 3 % 7) as u8, (k % 7) as u8), Direction::ALL[k % 4], &items) else { continue };
+                    let (mut chw, mut hwc) = (vec![0u8; 3 * plane], vec![0u8; 3 * plane]);
+                    r.render(view, &s, &mut chw);
+                    r.render_as(view, &s, &mut hwc, Layout::Hwc);
+                    for i in 0..plane {
+                        assert_eq!([chw[i], chw[plane + i], chw[2 * plane + i]], hwc[3 * i..3 * i + 3], "{view:?} {size}: pixel {i} of state {k}");
                     }
                 }
             }
