@@ -67,6 +67,12 @@ def observation_space(obs: str, strings: str = "text", image_size: int = 64) -> 
     return spaces.Dict({**by_space[obs], "instruction": string(_core.INSTRUCTION_BYTES)})
 
 
+def check_render_mode(render_mode: str | None) -> None:
+    modes = CoinEnv.metadata["render_modes"]
+    if render_mode is not None and render_mode not in modes:
+        raise ValueError(f"unknown render_mode {render_mode!r}; expected one of {modes}")
+
+
 def action_index(action: Any, n: int) -> int:
     """An action as an int, refusing what is not one integer (a float, an array of several)."""
     if isinstance(action, (bool, np.bool_)):
@@ -112,8 +118,7 @@ class CoinEnv(gym.Env):
         render_mode: str | None = None,
     ):
         self.combination = combination_of(combination, obs, action, instruction)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"unknown render_mode {render_mode!r}; expected one of {self.metadata['render_modes']}")
+        check_render_mode(render_mode)
         self._world_args = dict(
             combination=self.combination, split=split, reward=reward, strings=strings, image_size=image_size
         )

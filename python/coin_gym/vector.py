@@ -15,7 +15,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from coin_gym import _core
-from coin_gym.env import CoinEnv, combination_of, observation_space
+from coin_gym.env import CoinEnv, check_render_mode, combination_of, observation_space
 
 
 def _masked(arrays: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarray]:
@@ -69,8 +69,7 @@ class CoinVectorEnv(VectorEnv):
         )
         self.num_envs = int(num_envs)
         self.metadata = {**CoinEnv.metadata, "autoreset_mode": self.autoreset_mode}
-        if render_mode is not None and render_mode not in CoinEnv.metadata["render_modes"]:
-            raise ValueError(f"unknown render_mode {render_mode!r}; expected one of {CoinEnv.metadata['render_modes']}")
+        check_render_mode(render_mode)
         self.render_mode = render_mode
         obs_name, action_name, _ = self.combination.split(":")
         self.single_observation_space = observation_space(obs_name, strings, image_size)
@@ -120,7 +119,7 @@ class CoinVectorEnv(VectorEnv):
         obs, rewards, terminated, truncated, infos, final = self._world.step(actions.astype(np.int64, copy=False))
         everyone = np.ones(self.num_envs, dtype=bool)
         info = _masked(infos, everyone)
-        if final is not None and final[0]:
+        if final is not None:
             indices, final_obs, final_infos = final
             ended = np.zeros(self.num_envs, dtype=bool)
             ended[indices] = True

@@ -588,8 +588,8 @@ impl VectorWorld {
     }
 
     /// Steps every world. Returns (observations, rewards, terminated, truncated, info arrays,
-    /// final) where `final`, in SameStep mode, is `(indices, observations, info arrays)` of
-    /// the worlds whose episode ended on this step, before their reset.
+    /// final) where `final`, in SameStep mode when a world's episode ended on this step, is
+    /// `(indices, observations, info arrays)` of those worlds before their reset; else `None`.
     fn step<'py>(&mut self, py: Python<'py>, actions: PyReadonlyArray1<'py, i64>) -> PyResult<Bound<'py, pyo3::types::PyTuple>> {
         let n = self.slots.len();
         let actions = actions.as_slice()?.to_vec();
@@ -616,7 +616,8 @@ impl VectorWorld {
         let mut outcomes = vec![Outcome::default(); n];
         // For SameStep: the ended worlds' last observation and info, before their reset.
         let mut finals: Vec<(usize, Info)> = Vec::new();
-        let mut final_obs = Observations::new(setup, 1);
+        // Made when the first world ends, not on every step.
+        let mut final_obs: Option<Observations> = None;
         let mut final_dicts = Vec::new();
         let result: Result<(), String> = py.detach(|| {
             for i in 0..n {
@@ -634,8 +635,9 @@ impl VectorWorld {
             let over = o.terminated || o.truncated;
             if mode == Autoreset::SameStep && over {
                 finals.push((i, slots[i].info(expert)));
-                final_obs.write(setup, 0, &slots[i].env);
-                final_dicts.push(final_obs.to_dict(py, false, setup.bytes_strings)?);
+                let o = final_obs.get_or_insert_with(|| Observations::new(setup, 1));
+                o.write(setup, 0, &slots[i].env);
+                final_dicts.push(o.to_dict(py, false, setup.bytes_strings)?);
                 slots[i].reset(setup.split, None);
             }
             ended[i] = over;
@@ -645,7 +647,7 @@ impl VectorWorld {
         let rewards: Vec<f64> = outcomes.iter().map(|o| o.reward).collect();
         let terminated: Vec<bool> = outcomes.iter().map(|o| o.terminated).collect();
         let truncated: Vec<bool> = outcomes.iter().map(|o| o.truncated).collect();
-        let finals_py = if mode == Autoreset::SameStep {
+        let finals_py = if !finals.is_empty() {
             let mut all = vec![Info { success: false, steps: 0, episode: 0, seed: 0, expert_action: expert.then_some(0) }; n];
             for &(i, info) in &finals {
                 all[i] = info;
