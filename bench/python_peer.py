@@ -8,9 +8,13 @@ Prints one JSON object:
   {1, 16, 64, 256}, for Grid and TopView;
 - agent: steps/s of ``Agent.act`` + the native vector env at N = 64 (when a run is given).
 
-Usage: python_peer.py SECONDS [RUN_DIR]
+Random actions are drawn before the clock starts, so the figures are the envs' and not
+NumPy's generator's (about 1.7 us a draw, as much as a COIN step itself).
+
+Usage: python_peer.py SECONDS [RUN_DIR [--agent-only]]
 """
 
+import itertools
 import json
 import sys
 import time
@@ -26,6 +30,7 @@ from coin_gym import Agent, CoinEnv, CoinVectorEnv, env_id
 
 SECONDS = float(sys.argv[1]) if len(sys.argv) > 1 else 2.0
 RUN = sys.argv[2] if len(sys.argv) > 2 else None
+AGENT_ONLY = "--agent-only" in sys.argv[3:]
 
 
 def timed(step, seconds=SECONDS):
@@ -39,11 +44,10 @@ def timed(step, seconds=SECONDS):
 
 def single(env):
     env.reset(seed=0)
-    rng = np.random.default_rng(0)
-    n = int(env.action_space.n)
+    actions = itertools.cycle(np.random.default_rng(0).integers(int(env.action_space.n), size=4096).tolist())
 
     def step():
-        _, _, terminated, truncated, _ = env.step(int(rng.integers(n)))
+        _, _, terminated, truncated, _ = env.step(next(actions))
         if terminated or truncated:
             env.reset()
         return 1
@@ -53,14 +57,32 @@ def single(env):
 
 def vector(envs):
     envs.reset(seed=0)
-    rng = np.random.default_rng(0)
     n, k = envs.num_envs, int(envs.single_action_space.n)
+    actions = itertools.cycle(list(np.random.default_rng(0).integers(k, size=(64, n))))
 
     def step():
-        envs.step(rng.integers(k, size=n))
+        envs.step(next(actions))
         return n
 
     return timed(step)
+
+
+def agent(run):
+    agent = Agent(run)
+    combination = "grid:cardinals:go_to"
+    envs = CoinVectorEnv(64, combination, split="eval")
+    state = {"obs": envs.reset(seed=0)[0]}
+
+    def act_and_step():
+        state["obs"] = envs.step(agent.act(state["obs"], combination))[0]
+        return 64
+
+    return {"combination": combination, "num_envs": 64, "steps_per_s": timed(act_and_step)}
+
+
+if AGENT_ONLY:
+    print(json.dumps({"agent": agent(RUN)}))
+    sys.exit()
 
 
 results = {"seconds": SECONDS, "single": {}, "vector": {}}
@@ -80,15 +102,6 @@ for obs in ("grid", "top_view"):
         results["vector"][f"{obs} N={n}"] = {"native": native, "sync": sync, "native / sync": native / sync}
 
 if RUN:
-    agent = Agent(RUN)
-    combination = "grid:cardinals:go_to"
-    envs = CoinVectorEnv(64, combination, split="eval")
-    state = {"obs": envs.reset(seed=0)[0]}
-
-    def act_and_step():
-        state["obs"] = envs.step(agent.act(state["obs"], combination))[0]
-        return 64
-
-    results["agent"] = {"combination": combination, "num_envs": 64, "steps_per_s": timed(act_and_step)}
+    results["agent"] = agent(RUN)
 
 print(json.dumps(results))

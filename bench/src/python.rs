@@ -83,7 +83,37 @@ fn bench_agent() -> anyhow::Result<PathBuf> {
     Ok(run)
 }
 
-/// Steps/s of the evaluator `coin eval` runs, 64 environments at once, on `combo`.
+/// Rounds of the agent's measurement.
+const AGENT_ROUNDS: usize = 9;
+
+fn median(xs: &[f64]) -> f64 {
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Runs `bench/python_peer.py SECONDS ARGS..` in the venv whose `bin` is given; its JSON.
+fn peer(bin: &Path, seconds: f64, args: &[&std::ffi::OsStr]) -> anyhow::Result<Value> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python_peer.py");
+    let out = Command::new(bin.join("python"))
+        .arg(&script)
+        .arg(seconds.to_string())
+        .args(args)
+        .env("OMP_NUM_THREADS", "1")
+        // MiniGrid imports pygame, which greets on stdout.
+        .env("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+        .output()
+        .context("running bench/python_peer.py")?;
+    if !out.status.success() {
+        bail!("bench/python_peer.py failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let last = stdout.lines().last().unwrap_or_default();
+    serde_json::from_str(last).with_context(|| format!("bench/python_peer.py's JSON, from: {stdout}"))
+}
+
+/// Steps/s of the evaluator `coin eval` runs, 64 environments at once, on `combo`: 1,024
+/// episodes a call, so that the batch's tail, where fewer than 64 are left, is short.
 fn eval_steps_per_second(run_dir: &Path, combo: Combination, seconds: f64) -> anyhow::Result<f64> {
     let run = RunDir(run_dir.to_path_buf());
     let manifest = RunManifest::read(&run)?;
@@ -99,7 +129,7 @@ fn eval_steps_per_second(run_dir: &Path, combo: Combination, seconds: f64) -> an
     let encoder = BatchEncoder::new(CoinTokenizer::from_file(&run.tokenizer())?, manifest.config.model.image_size)?;
     let (mut steps, started) = (0usize, Instant::now());
     while started.elapsed().as_secs_f64() < seconds {
-        let (_, records) = evaluate(&model, &encoder, &[combo], 256, &manifest.seen(), 64, Policy::Greedy, &mut |_, _| {}, &AtomicBool::new(false))?;
+        let (_, records) = evaluate(&model, &encoder, &[combo], 1024, &manifest.seen(), 64, Policy::Greedy, &mut |_, _| {}, &AtomicBool::new(false))?;
         steps += records.iter().map(|r| r.steps).sum::<usize>();
     }
     Ok(steps as f64 / started.elapsed().as_secs_f64())
@@ -123,29 +153,38 @@ pub fn run(args: PythonArgs) -> anyhow::Result<()> {
         Some(r) => r.clone(),
         None => bench_agent()?,
     };
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python_peer.py");
-    let out = Command::new(bin.join("python"))
-        .arg(&script)
-        .arg(args.seconds.to_string())
-        .arg(&run_dir)
-        .env("OMP_NUM_THREADS", "1")
-        // MiniGrid imports pygame, which greets on stdout.
-        .env("PYGAME_HIDE_SUPPORT_PROMPT", "1")
-        .output()
-        .context("running bench/python_peer.py")?;
-    if !out.status.success() {
-        bail!("bench/python_peer.py failed: {}", String::from_utf8_lossy(&out.stderr));
-    }
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let last = stdout.lines().last().unwrap_or_default();
-    let mut results: Value = serde_json::from_str(last).with_context(|| format!("bench/python_peer.py's JSON, from: {stdout}"))?;
+    let mut results = peer(&bin, args.seconds, &[])?;
+    // The agent beside the evaluator in rounds, each a pair of measurements taken one after the
+    // other (in turn first), and the median of the rounds' ratios: either figure alone moves
+    // by a third within a minute on a shared machine, and the pairs move together.
     let combo: Combination = "grid:cardinals:go_to".parse()?;
-    let eval = eval_steps_per_second(&run_dir, combo, args.seconds)?;
-    let agent = &mut results["agent"];
-    let python = agent["steps_per_s"].as_f64().context("the agent's steps/s")?;
-    agent["coin_eval_steps_per_s"] = json!(eval);
-    agent["agent / coin eval"] = json!(python / eval);
-    agent["run"] = json!(run_dir);
+    let (mut python, mut eval) = (Vec::new(), Vec::new());
+    let agent_args = [run_dir.as_os_str(), "--agent-only".as_ref()];
+    let agent = |seconds| -> anyhow::Result<f64> {
+        peer(&bin, seconds, &agent_args)?["agent"]["steps_per_s"].as_f64().context("the agent's steps/s")
+    };
+    for round in 0..AGENT_ROUNDS {
+        eprintln!("agent round {}/{AGENT_ROUNDS}", round + 1);
+        if round % 2 == 0 {
+            python.push(agent(args.seconds)?);
+            eval.push(eval_steps_per_second(&run_dir, combo, args.seconds)?);
+        } else {
+            eval.push(eval_steps_per_second(&run_dir, combo, args.seconds)?);
+            python.push(agent(args.seconds)?);
+        }
+    }
+    let ratios: Vec<f64> = python.iter().zip(&eval).map(|(p, e)| p / e).collect();
+    results["agent"] = json!({
+        "combination": combo.to_string(),
+        "num_envs": 64,
+        "run": run_dir,
+        "steps_per_s": median(&python),
+        "steps_per_s_rounds": python,
+        "coin_eval_steps_per_s": median(&eval),
+        "coin_eval_steps_per_s_rounds": eval,
+        "agent / coin eval": median(&ratios),
+        "agent / coin eval rounds": ratios,
+    });
     let text = serde_json::to_string_pretty(&results)?;
     println!("{text}");
     if let Some(path) = &args.json {

@@ -75,6 +75,8 @@ def check_render_mode(render_mode: str | None) -> None:
 
 def action_index(action: Any, n: int) -> int:
     """An action as an int, refusing what is not one integer (a float, an array of several)."""
+    if type(action) is int:  # the common case, first: a step's own cost is about a microsecond
+        return action
     if isinstance(action, (bool, np.bool_)):
         raise TypeError(f"action {action!r} is a bool; expected an integer in 0..{n - 1}")
     if isinstance(action, (int, np.integer)):

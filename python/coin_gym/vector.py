@@ -18,17 +18,6 @@ from coin_gym import _core
 from coin_gym.env import CoinEnv, check_render_mode, combination_of, observation_space
 
 
-def _masked(arrays: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarray]:
-    """Info arrays as Gymnasium batches them: values where ``mask`` holds, zeros elsewhere,
-    and a ``_key`` mask beside each."""
-    out: dict[str, np.ndarray] = {}
-    for key, values in arrays.items():
-        kept = np.zeros_like(values)
-        kept[mask] = values[mask]
-        out[key], out[f"_{key}"] = kept, mask.copy()
-    return out
-
-
 class CoinVectorEnv(VectorEnv):
     """``num_envs`` worlds of one combination; the arguments are :class:`~coin_gym.CoinEnv`'s,
     plus ``autoreset_mode`` (Gymnasium's ``AutoresetMode`` or its value) and
@@ -107,33 +96,24 @@ class CoinVectorEnv(VectorEnv):
             if mask[i] and seeds[i] is None and not self._seeded[i]:
                 seeds[i] = int(self.np_random.integers(2**32))
         self._seeded |= mask
-        obs, infos = self._world.reset(seeds, mask=[bool(m) for m in mask])
-        return obs, _masked(infos, mask)
+        return self._world.reset(seeds, mask=[bool(m) for m in mask])
 
     def step(self, actions):
         actions = np.asarray(actions)
-        if actions.shape != (self.num_envs,) or not np.issubdtype(actions.dtype, np.integer):
+        if actions.shape != (self.num_envs,) or actions.dtype.kind not in "iu":
             raise ValueError(
                 f"actions must be {self.num_envs} integers, one per env; got shape {actions.shape} dtype {actions.dtype}"
             )
-        obs, rewards, terminated, truncated, infos, final = self._world.step(actions.astype(np.int64, copy=False))
-        everyone = np.ones(self.num_envs, dtype=bool)
-        info = _masked(infos, everyone)
-        if final is not None:
-            indices, final_obs, final_infos = final
-            ended = np.zeros(self.num_envs, dtype=bool)
-            ended[indices] = True
-            objects = np.full(self.num_envs, None, dtype=object)
-            for i, o in zip(indices, final_obs):
-                objects[i] = o
-            info = {
-                "final_obs": objects,
-                "_final_obs": ended,
-                "final_info": _masked(final_infos, ended),
-                "_final_info": ended.copy(),
-                **info,
-            }
-        return obs, rewards, terminated, truncated, info
+        return self._world.step(actions.astype(np.int64, copy=False))
+
+    def render(self):
+        """Every world's frame (``rgb_array``) or picture (``ansi``), a tuple of ``num_envs`` as
+        ``SyncVectorEnv`` gives; ``None`` without a render mode."""
+        if self.render_mode == "rgb_array":
+            return tuple(self._world.render_rgb())
+        if self.render_mode == "ansi":
+            return tuple(self._world.render_ansi())
+        return None
 
     def expert_actions(self) -> np.ndarray:
         """Every world's expert action, -1 where its episode is over."""

@@ -1,8 +1,9 @@
 //! `Agent`: a trained run's modules acting on observations from Python, through the model
 //! and batch code `coin eval` uses.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeSet, HashMap};
 use std::path::PathBuf;
+use std::sync::Mutex;
 
 use candle_core::Device;
 use coin_env::observation::{INVENTORY_LEN, INVENTORY_ROWS, LIST_LEN, LIST_ROWS};
@@ -28,7 +29,13 @@ pub struct Agent {
     image_size: usize,
     observation_spaces: Vec<ObservationSpace>,
     seen: BTreeSet<Combination>,
+    /// Instructions seen so far and their tokens: an episode's instruction comes with every
+    /// step, and the world has a few thousand (`coin eval` tokenizes one per episode).
+    instructions: Mutex<HashMap<String, Vec<u32>>>,
 }
+
+/// More distinct instructions than the world has: past it the cache starts over.
+const INSTRUCTION_CACHE: usize = 1 << 16;
 
 #[pymethods]
 impl Agent {
@@ -56,6 +63,7 @@ impl Agent {
                 image_size: config.model.image_size,
                 observation_spaces: manifest.observation_spaces.clone(),
                 seen: manifest.seen(),
+                instructions: Mutex::default(),
             })
         };
         load().map_err(|e| PyValueError::new_err(format!("cannot load the agent in {}: {e}", run_dir.display())))
@@ -90,7 +98,7 @@ impl Agent {
         let tokens = |texts: &[String]| -> PyResult<Vec<Vec<u32>>> {
             texts.iter().map(|t| self.encoder.tokenizer.encode(t).map_err(value_error)).collect()
         };
-        let instruction_tokens = tokens(&instructions)?;
+        let instruction_tokens = self.instruction_tokens(&instructions)?;
         let input = match combo.obs {
             ObservationSpace::Text | ObservationSpace::Symbol => {
                 let texts = strings(observations, "observation")?;
@@ -121,6 +129,26 @@ impl Agent {
         let batch = self.encoder.encode_observed(combo.obs, combo.action, input, &instruction_tokens);
         let actions = py.detach(|| self.model.act(&batch)).map_err(value_error)?;
         Ok(actions.into_iter().map(i64::from).collect::<Vec<_>>().into_pyarray(py))
+    }
+}
+
+impl Agent {
+    fn instruction_tokens(&self, instructions: &[String]) -> PyResult<Vec<Vec<u32>>> {
+        let mut cache = self.instructions.lock().expect("the instruction cache");
+        if cache.len() > INSTRUCTION_CACHE {
+            cache.clear();
+        }
+        instructions
+            .iter()
+            .map(|t| match cache.get(t) {
+                Some(tokens) => Ok(tokens.clone()),
+                None => {
+                    let tokens = self.encoder.tokenizer.encode(t).map_err(value_error)?;
+                    cache.insert(t.clone(), tokens.clone());
+                    Ok(tokens)
+                }
+            })
+            .collect()
     }
 }
 

@@ -13,7 +13,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
 
 use coin_env::observation::{
-    GRID_LEN, INVENTORY_LEN, INVENTORY_ROWS, LIST_LEN, LIST_ROWS, symbol, text, write_grid,
+    GRID_CHANNELS, GRID_LEN, INVENTORY_LEN, INVENTORY_ROWS, INVENTORY_WIDTH, LIST_LEN, LIST_ROWS, LIST_WIDTH, symbol, text, write_grid,
     write_inventory, write_list,
 };
 use coin_env::render::{Layout, MAX_SIZE, MIN_SIZE};
@@ -21,11 +21,11 @@ use coin_env::{
     ActionSpace, Combination, Env, MAX_STEPS, ObservationSpace, Observer, Split, Status,
     expert_action,
 };
-use numpy::ndarray::{Array, IxDyn};
-use numpy::{IntoPyArray, PyReadonlyArray1};
+use numpy::{PyArray1, PyArray3, PyArrayDyn, PyArrayMethods, PyReadonlyArray1};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::{PyDict, PyList};
+use pyo3::intern;
+use pyo3::types::{PyDict, PyString, PyTuple};
 
 /// Seeds a reset takes: each split has 2^32 episodes.
 const SEEDS: u64 = 1 << 32;
@@ -139,27 +139,29 @@ struct Slot {
     /// Resets since `reset(seed=seed)`.
     k: u64,
     index: u64,
+    /// The episode's instruction, made once: every observation carries it.
+    instruction: String,
 }
 
 impl Slot {
     fn new(combo: Combination, split: Split, seed: u64) -> Slot {
-        let index = continuation(seed, 0);
-        Slot {
-            env: Env::new(combo, split.seed(index)),
-            seed,
-            k: 0,
-            index,
-        }
+        Slot::start(combo, split, seed, 0)
+    }
+
+    /// Episode `continuation(seed, k)` of `split`, at its start.
+    fn start(combo: Combination, split: Split, seed: u64, k: u64) -> Slot {
+        let index = continuation(seed, k);
+        let env = Env::new(combo, split.seed(index));
+        Slot { instruction: env.instruction().text(), env, seed, k, index }
     }
 
     /// `reset(seed=Some(s))` starts stream `s`; `reset()` plays the stream's next episode.
     fn reset(&mut self, split: Split, seed: Option<u64>) {
-        match seed {
-            Some(s) => (self.seed, self.k) = (s, 0),
-            None => self.k += 1,
-        }
-        self.index = continuation(self.seed, self.k);
-        self.env = Env::new(self.env.combo(), split.seed(self.index));
+        let (seed, k) = match seed {
+            Some(s) => (s, 0),
+            None => (self.seed, self.k + 1),
+        };
+        *self = Slot::start(self.env.combo(), split, seed, k);
     }
 
     fn info(&self, expert: bool) -> Info {
@@ -216,124 +218,126 @@ fn step_slot(slot: &mut Slot, setup: &Setup, action: i64) -> Result<Outcome, Str
     Ok(Outcome { reward, terminated: succeeded, truncated: slot.env.steps() >= setup.limit })
 }
 
-/// The observations of N worlds, as the contiguous arrays Python gets. Which fields are used
-/// depends on the observation space; the others stay empty.
-struct Observations {
-    n: usize,
-    space: ObservationSpace,
-    image_size: usize,
+/// Where one call's observations are written: slices of NumPy arrays made for the call
+/// (empty where the space has no such field), and the strings of `strings="text"`.
+#[derive(Default)]
+struct Targets<'a> {
     /// List: `[n, 5, 28]` and `[n, 5]`.
-    rows: Vec<f32>,
-    mask: Vec<f32>,
+    rows: &'a mut [f32],
+    mask: &'a mut [f32],
     /// Grid: `[n, 13, 7, 7]`.
-    cells: Vec<f32>,
+    cells: &'a mut [f32],
     /// TopView and SideView: `[n, size, size, 3]`, channels last as Gymnasium's images.
-    image: Vec<u8>,
+    image: &'a mut [u8],
     /// Every tensor and image space: `[n, 4, 8]` and `[n, 4]`.
-    inventory: Vec<f32>,
-    inventory_mask: Vec<f32>,
-    /// Text and Symbol.
+    inventory: &'a mut [f32],
+    inventory_mask: &'a mut [f32],
+    /// `strings="bytes"`: zero-padded, `[n, 256]` (Text and Symbol) and `[n, 128]`.
+    observation_bytes: &'a mut [u8],
+    instruction_bytes: &'a mut [u8],
+    /// Text and Symbol with `strings="text"`.
     observation: Vec<String>,
-    instruction: Vec<String>,
 }
 
-impl Observations {
-    fn new(setup: &Setup, n: usize) -> Observations {
-        use ObservationSpace as O;
-        let space = setup.combo.obs;
-        let size = setup.image_size();
-        let tensor = !space.is_text();
-        let zeros = |used: bool, len: usize| if used { vec![0.0; n * len] } else { Vec::new() };
-        Observations {
-            n,
-            space,
-            image_size: size,
-            rows: zeros(space == O::List, LIST_LEN),
-            mask: zeros(space == O::List, LIST_ROWS),
-            cells: zeros(space == O::Grid, GRID_LEN),
-            image: if space.is_image() { vec![0; n * 3 * size * size] } else { Vec::new() },
-            inventory: zeros(tensor, INVENTORY_LEN),
-            inventory_mask: zeros(tensor, INVENTORY_ROWS),
-            observation: vec![String::new(); if space.is_text() { n } else { 0 }],
-            instruction: vec![String::new(); n],
-        }
-    }
-
+impl Targets<'_> {
     /// Writes world `i`'s observation.
-    fn write(&mut self, setup: &Setup, i: usize, env: &Env) {
+    fn write(&mut self, setup: &Setup, i: usize, slot: &Slot) {
         use ObservationSpace as O;
-        let s = env.state();
+        let s = slot.env.state();
         let at = |len: usize| i * len..(i + 1) * len;
-        match self.space {
-            O::Text => self.observation[i] = text(s),
-            O::Symbol => self.observation[i] = symbol(s),
+        let padded = |out: &mut [u8], s: &str| {
+            assert!(s.len() <= out.len(), "{} bytes do not fit in {}: {s}", s.len(), out.len());
+            out[..s.len()].copy_from_slice(s.as_bytes());
+        };
+        let space = setup.combo.obs;
+        match space {
+            O::Text | O::Symbol => {
+                let o = if space == O::Text { text(s) } else { symbol(s) };
+                if setup.bytes_strings {
+                    padded(&mut self.observation_bytes[at(OBSERVATION_BYTES)], &o);
+                } else {
+                    self.observation.push(o);
+                }
+            }
             O::List => write_list(s, &mut self.rows[at(LIST_LEN)], &mut self.mask[at(LIST_ROWS)]),
             O::Grid => write_grid(s, &mut self.cells[at(GRID_LEN)]),
             O::TopView | O::SideView => {
-                let view = self.space.view().expect("an image space");
-                let frame = 3 * self.image_size * self.image_size;
+                let view = space.view().expect("an image space");
+                let frame = 3 * setup.image_size() * setup.image_size();
                 setup.observer.renderer().render_as(view, s, &mut self.image[at(frame)], Layout::Hwc);
             }
         }
-        if !self.space.is_text() {
+        if !space.is_text() {
             write_inventory(s, &mut self.inventory[at(INVENTORY_LEN)], &mut self.inventory_mask[at(INVENTORY_ROWS)]);
         }
-        self.instruction[i] = env.instruction().text();
+        if setup.bytes_strings {
+            padded(&mut self.instruction_bytes[at(INSTRUCTION_BYTES)], &slot.instruction);
+        }
     }
+}
 
-    /// The observation `Dict` as Python values: with `batched`, every array has the leading
-    /// `n` axis and strings are a tuple of `n` (Gymnasium's batching of `Text`); without, the
-    /// one world's values. `bytes` gives strings as zero-padded `uint8` arrays instead.
-    /// The buffers go to Python as they are (no copy); fresh ones take their place.
-    fn to_dict<'py>(&mut self, py: Python<'py>, batched: bool, bytes: bool) -> PyResult<Bound<'py, PyDict>> {
-        use ObservationSpace as O;
-        let d = PyDict::new(py);
-        let lead = |shape: &[usize]| -> Vec<usize> {
-            if batched { [&[self.n], shape].concat() } else { shape.to_vec() }
-        };
-        fn handed_over<T: Clone + Default>(v: &mut Vec<T>) -> Vec<T> {
-            let len = v.len();
-            std::mem::replace(v, vec![T::default(); len])
-        }
-        let floats = |key: &str, shape: &[usize], v: &mut Vec<f32>| -> PyResult<()> {
-            let a = Array::from_shape_vec(IxDyn(&lead(shape)), handed_over(v)).expect("buffer fits its shape");
-            d.set_item(key, a.into_pyarray(py))
-        };
-        let strings = |key: &str, width: usize, v: &[String]| -> PyResult<()> {
-            if bytes {
-                let mut buf = vec![0u8; v.len() * width];
-                for (k, s) in v.iter().enumerate() {
-                    assert!(s.len() <= width, "a {key} of {} bytes is longer than {width}: {s}", s.len());
-                    buf[k * width..k * width + s.len()].copy_from_slice(s.as_bytes());
-                }
-                let a = Array::from_shape_vec(IxDyn(&lead(&[width])), buf).expect("buffer fits its shape");
-                d.set_item(key, a.into_pyarray(py))
-            } else if batched {
-                d.set_item(key, pyo3::types::PyTuple::new(py, v)?)
-            } else {
-                d.set_item(key, &v[0])
-            }
-        };
-        match self.space {
-            O::Text | O::Symbol => strings("observation", OBSERVATION_BYTES, &self.observation)?,
-            O::List => {
-                floats("rows", &[LIST_ROWS, LIST_LEN / LIST_ROWS], &mut self.rows)?;
-                floats("mask", &[LIST_ROWS], &mut self.mask)?;
-            }
-            O::Grid => floats("cells", &[13, 7, 7], &mut self.cells)?,
-            O::TopView | O::SideView => {
-                let s = self.image_size;
-                let a = Array::from_shape_vec(IxDyn(&lead(&[s, s, 3])), handed_over(&mut self.image)).expect("buffer fits its shape");
-                d.set_item("image", a.into_pyarray(py))?;
-            }
-        }
-        if !self.space.is_text() {
-            floats("inventory", &[INVENTORY_ROWS, INVENTORY_LEN / INVENTORY_ROWS], &mut self.inventory)?;
-            floats("inventory_mask", &[INVENTORY_ROWS], &mut self.inventory_mask)?;
-        }
-        strings("instruction", INSTRUCTION_BYTES, &self.instruction)?;
-        Ok(d)
+/// The observation `Dict` of the worlds in `slots` as Python values. With `batched`, every
+/// array has a leading axis of `slots.len()`, a string is a tuple of them (Gymnasium's
+/// batching of `Text`) and the worlds are written with the GIL released; without, the one
+/// world's values. The worlds write straight into the NumPy arrays Python gets.
+fn observe<'py>(py: Python<'py>, setup: &Setup, slots: &[&Slot], batched: bool) -> PyResult<Bound<'py, PyDict>> {
+    use ObservationSpace as O;
+    let space = setup.combo.obs;
+    let shape = |s: &[usize]| if batched { [&[slots.len()], s].concat() } else { s.to_vec() };
+    let f32s = |used: bool, s: &[usize]| used.then(|| PyArrayDyn::<f32>::zeros(py, shape(s), false));
+    let u8s = |used: bool, s: &[usize]| used.then(|| PyArrayDyn::<u8>::zeros(py, shape(s), false));
+    let (tensor, bytes, size) = (!space.is_text(), setup.bytes_strings, setup.image_size());
+    let rows = f32s(space == O::List, &[LIST_ROWS, LIST_WIDTH]);
+    let mask = f32s(space == O::List, &[LIST_ROWS]);
+    let cells = f32s(space == O::Grid, &[GRID_CHANNELS, 7, 7]);
+    let image = u8s(space.is_image(), &[size, size, 3]);
+    let inventory = f32s(tensor, &[INVENTORY_ROWS, INVENTORY_WIDTH]);
+    let inventory_mask = f32s(tensor, &[INVENTORY_ROWS]);
+    let observation_bytes = u8s(bytes && !tensor, &[OBSERVATION_BYTES]);
+    let instruction_bytes = u8s(bytes, &[INSTRUCTION_BYTES]);
+    fn slice<'a, T: numpy::Element>(a: &'a Option<Bound<'_, PyArrayDyn<T>>>) -> &'a mut [T] {
+        // SAFETY: the array was made above and nothing else sees it before the writes end.
+        a.as_ref().map_or(&mut [], |a| unsafe { a.as_slice_mut() }.expect("a new array is contiguous"))
     }
+    let mut targets = Targets {
+        rows: slice(&rows),
+        mask: slice(&mask),
+        cells: slice(&cells),
+        image: slice(&image),
+        inventory: slice(&inventory),
+        inventory_mask: slice(&inventory_mask),
+        observation_bytes: slice(&observation_bytes),
+        instruction_bytes: slice(&instruction_bytes),
+        ..Default::default()
+    };
+    let mut write = || slots.iter().enumerate().for_each(|(i, slot)| targets.write(setup, i, slot));
+    if batched { py.detach(write) } else { write() }
+    let observation = targets.observation;
+    let instruction: Vec<&str> = slots.iter().map(|s| s.instruction.as_str()).collect();
+    let d = PyDict::new(py);
+    let strings = |key: &Bound<'py, PyString>, texts: &[&str], as_bytes: &Option<Bound<'py, PyArrayDyn<u8>>>| match as_bytes {
+        Some(a) => d.set_item(key, a),
+        None if batched => d.set_item(key, PyTuple::new(py, texts)?),
+        None => d.set_item(key, texts[0]),
+    };
+    if !tensor {
+        let observation: Vec<&str> = observation.iter().map(String::as_str).collect();
+        strings(intern!(py, "observation"), &observation, &observation_bytes)?;
+    }
+    for (key, array) in [
+        (intern!(py, "rows"), rows.map(|a| a.into_any())),
+        (intern!(py, "mask"), mask.map(|a| a.into_any())),
+        (intern!(py, "cells"), cells.map(|a| a.into_any())),
+        (intern!(py, "image"), image.map(|a| a.into_any())),
+        (intern!(py, "inventory"), inventory.map(|a| a.into_any())),
+        (intern!(py, "inventory_mask"), inventory_mask.map(|a| a.into_any())),
+    ] {
+        if let Some(a) = array {
+            d.set_item(key, a)?;
+        }
+    }
+    strings(intern!(py, "instruction"), &instruction, &instruction_bytes)?;
+    Ok(d)
 }
 
 /// The world's state as a picture in characters: one cell per pair of characters, the agent as
@@ -365,30 +369,48 @@ fn ansi(env: &Env) -> String {
     out
 }
 
+/// The world as a TopView frame, `[size, size, 3]` uint8 (what `render()` returns).
+fn top_view_frame<'py>(py: Python<'py>, setup: &Setup, env: &Env) -> Bound<'py, PyArray3<u8>> {
+    let size = setup.image_size();
+    let frame = PyArray3::<u8>::zeros(py, [size, size, 3], false);
+    // SAFETY: the array was just made and nothing else sees it yet.
+    let out = unsafe { frame.as_slice_mut() }.expect("a new array is contiguous");
+    setup.observer.renderer().render_as(coin_env::View::Top, env.state(), out, Layout::Hwc);
+    frame
+}
+
 fn info_dict<'py>(py: Python<'py>, info: &Info) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
-    d.set_item("success", info.success)?;
-    d.set_item("steps", info.steps)?;
-    d.set_item("episode", info.episode)?;
-    d.set_item("seed", info.seed)?;
+    d.set_item(intern!(py, "success"), info.success)?;
+    d.set_item(intern!(py, "steps"), info.steps)?;
+    d.set_item(intern!(py, "episode"), info.episode)?;
+    d.set_item(intern!(py, "seed"), info.seed)?;
     if let Some(a) = info.expert_action {
-        d.set_item("expert_action", a)?;
+        d.set_item(intern!(py, "expert_action"), a)?;
     }
     Ok(d)
 }
 
-/// Per-world info values as arrays of `n` (Gymnasium's batching of int and bool values).
-fn info_arrays<'py>(py: Python<'py>, infos: &[Info]) -> PyResult<Bound<'py, PyDict>> {
-    let d = PyDict::new(py);
-    d.set_item("success", infos.iter().map(|i| i.success).collect::<Vec<_>>().into_pyarray(py))?;
-    d.set_item("steps", infos.iter().map(|i| i.steps).collect::<Vec<_>>().into_pyarray(py))?;
-    d.set_item("episode", infos.iter().map(|i| i.episode).collect::<Vec<_>>().into_pyarray(py))?;
-    d.set_item("seed", infos.iter().map(|i| i.seed).collect::<Vec<_>>().into_pyarray(py))?;
+/// Puts the worlds' info in `d` as Gymnasium's vector envs batch it: per key an array of one
+/// value per world, and beside it `_key`, which worlds it holds (`holds`); the others hold
+/// zeros.
+fn add_info_arrays(d: &Bound<'_, PyDict>, infos: &[Info], holds: &[bool]) -> PyResult<()> {
+    let py = d.py();
+    let success: Vec<bool> = infos.iter().zip(holds).map(|(i, &h)| h && i.success).collect();
+    d.set_item(intern!(py, "success"), PyArray1::from_slice(py, &success))?;
+    d.set_item(intern!(py, "_success"), PyArray1::from_slice(py, holds))?;
+    let put = |key: &Bound<'_, PyString>, mask_key: &Bound<'_, PyString>, value: fn(&Info) -> i64| {
+        let values: Vec<i64> = infos.iter().zip(holds).map(|(i, &h)| if h { value(i) } else { 0 }).collect();
+        d.set_item(key, PyArray1::from_slice(py, &values))?;
+        d.set_item(mask_key, PyArray1::from_slice(py, holds))
+    };
+    put(intern!(py, "steps"), intern!(py, "_steps"), |i| i.steps)?;
+    put(intern!(py, "episode"), intern!(py, "_episode"), |i| i.episode)?;
+    put(intern!(py, "seed"), intern!(py, "_seed"), |i| i.seed)?;
     if infos.first().is_some_and(|i| i.expert_action.is_some()) {
-        let a: Vec<i64> = infos.iter().map(|i| i.expert_action.unwrap_or(-1)).collect();
-        d.set_item("expert_action", a.into_pyarray(py))?;
+        put(intern!(py, "expert_action"), intern!(py, "_expert_action"), |i| i.expert_action.unwrap_or(-1))?;
     }
-    Ok(d)
+    Ok(())
 }
 
 /// One world, one episode at a time: what `coin_gym.CoinEnv` steps.
@@ -396,7 +418,6 @@ fn info_arrays<'py>(py: Python<'py>, infos: &[Info]) -> PyResult<Bound<'py, PyDi
 struct World {
     setup: Setup,
     slot: Slot,
-    obs: Observations,
     /// Actions since the last reset, for pickling by replay.
     history: Vec<u8>,
 }
@@ -407,11 +428,9 @@ impl World {
     #[pyo3(signature = (combination, split = "train", reward = "minigrid", strings = "text", image_size = 64))]
     fn new(combination: &str, split: &str, reward: &str, strings: &str, image_size: usize) -> PyResult<World> {
         let setup = Setup::new(combination, split, reward, strings, image_size, MAX_STEPS)?;
-        let obs = Observations::new(&setup, 1);
         Ok(World {
             slot: Slot::new(setup.combo, setup.split, 0),
             setup,
-            obs,
             history: Vec::new(),
         })
     }
@@ -430,7 +449,7 @@ impl World {
     /// Takes `action`; returns Gymnasium's (observation, reward, terminated, truncated, info),
     /// in one call, as a step is most of what an env does.
     #[pyo3(signature = (action, expert = false))]
-    fn step<'py>(&mut self, py: Python<'py>, action: i64, expert: bool) -> PyResult<Bound<'py, pyo3::types::PyTuple>> {
+    fn step<'py>(&mut self, py: Python<'py>, action: i64, expert: bool) -> PyResult<Bound<'py, PyTuple>> {
         let out = step_slot(&mut self.slot, &self.setup, action).map_err(|e| {
             if self.slot.env.status() == Status::Running { PyValueError::new_err(e) } else { PyRuntimeError::new_err(e) }
         })?;
@@ -440,9 +459,8 @@ impl World {
         (obs, out.reward, out.terminated, out.truncated, info).into_pyobject(py)
     }
 
-    fn observation<'py>(&mut self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        self.obs.write(&self.setup, 0, &self.slot.env);
-        self.obs.to_dict(py, false, self.setup.bytes_strings)
+    fn observation<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        observe(py, &self.setup, &[&self.slot], false)
     }
 
     #[pyo3(signature = (expert = false))]
@@ -456,12 +474,8 @@ impl World {
     }
 
     /// The TopView frame, `[size, size, 3]` uint8.
-    fn render_rgb<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let size = self.setup.image_size();
-        let mut hwc = vec![0u8; 3 * size * size];
-        self.setup.observer.renderer().render_as(coin_env::View::Top, self.slot.env.state(), &mut hwc, Layout::Hwc);
-        let a = Array::from_shape_vec(IxDyn(&[size, size, 3]), hwc).expect("buffer fits its shape");
-        Ok(a.into_pyarray(py).into_any())
+    fn render_rgb<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<u8>> {
+        top_view_frame(py, &self.setup, &self.slot.env)
     }
 
     fn render_ansi(&self) -> String {
@@ -482,10 +496,7 @@ impl World {
     /// Rebuilds the world from [`World::state`].
     fn restore(&mut self, seed: u64, k: u64, actions: Vec<u8>) -> PyResult<()> {
         check_seed(seed)?;
-        self.slot.seed = seed;
-        self.slot.k = k;
-        self.slot.index = continuation(seed, k);
-        self.slot.env = Env::new(self.setup.combo, self.setup.split.seed(self.slot.index));
+        self.slot = Slot::start(self.setup.combo, self.setup.split, seed, k);
         self.history.clear();
         for a in actions {
             step_slot(&mut self.slot, &self.setup, a as i64).map_err(PyValueError::new_err)?;
@@ -514,7 +525,6 @@ struct VectorWorld {
     ended: Vec<bool>,
     mode: Autoreset,
     expert: bool,
-    obs: Observations,
 }
 
 #[pymethods]
@@ -543,14 +553,12 @@ impl VectorWorld {
             _ => return Err(PyValueError::new_err(format!("unknown autoreset mode '{autoreset}'; expected NextStep, SameStep or Disabled"))),
         };
         let setup = Setup::new(combination, split, reward, strings, image_size, max_episode_steps)?;
-        let obs = Observations::new(&setup, num_envs);
         Ok(VectorWorld {
             slots: (0..num_envs).map(|_| Slot::new(setup.combo, setup.split, 0)).collect(),
             ended: vec![false; num_envs],
             mode,
             expert,
             setup,
-            obs,
         })
     }
 
@@ -560,8 +568,8 @@ impl VectorWorld {
     }
 
     /// Resets the worlds `mask` picks (all without one), world `i` with `seeds[i]` (`None`:
-    /// its stream's next episode). Returns (observations of all worlds, info arrays, which
-    /// worlds the info holds).
+    /// its stream's next episode). Returns Gymnasium's (observations, info), the info
+    /// holding the worlds reset.
     #[pyo3(signature = (seeds, mask = None))]
     fn reset<'py>(&mut self, py: Python<'py>, seeds: Vec<Option<u64>>, mask: Option<Vec<bool>>) -> PyResult<(Bound<'py, PyDict>, Bound<'py, PyDict>)> {
         let n = self.slots.len();
@@ -582,15 +590,14 @@ impl VectorWorld {
                 ended[i] = false;
             }
         });
-        let infos: Vec<Info> = self.slots.iter().map(|s| s.info(self.expert)).collect();
-        let obs = self.observe(py)?;
-        Ok((obs, info_arrays(py, &infos)?))
+        let info = PyDict::new(py);
+        add_info_arrays(&info, &self.infos(), &mask)?;
+        Ok((self.observe(py)?, info))
     }
 
-    /// Steps every world. Returns (observations, rewards, terminated, truncated, info arrays,
-    /// final) where `final`, in SameStep mode when a world's episode ended on this step, is
-    /// `(indices, observations, info arrays)` of those worlds before their reset; else `None`.
-    fn step<'py>(&mut self, py: Python<'py>, actions: PyReadonlyArray1<'py, i64>) -> PyResult<Bound<'py, pyo3::types::PyTuple>> {
+    /// Steps every world; returns Gymnasium's (observations, rewards, terminated, truncated,
+    /// info), the info with `final_obs` and `final_info` in SameStep mode when a world ended.
+    fn step<'py>(&mut self, py: Python<'py>, actions: PyReadonlyArray1<'py, i64>) -> PyResult<Bound<'py, PyTuple>> {
         let n = self.slots.len();
         let actions = actions.as_slice()?.to_vec();
         if actions.len() != n {
@@ -611,14 +618,9 @@ impl VectorWorld {
                 actions[i], self.setup.combo.action
             )));
         }
-        let (setup, mode, expert) = (&self.setup, self.mode, self.expert);
+        let (setup, mode) = (&self.setup, self.mode);
         let (slots, ended) = (&mut self.slots, &mut self.ended);
         let mut outcomes = vec![Outcome::default(); n];
-        // For SameStep: the ended worlds' last observation and info, before their reset.
-        let mut finals: Vec<(usize, Info)> = Vec::new();
-        // Made when the first world ends, not on every step.
-        let mut final_obs: Option<Observations> = None;
-        let mut final_dicts = Vec::new();
         let result: Result<(), String> = py.detach(|| {
             for i in 0..n {
                 if mode == Autoreset::NextStep && ended[i] {
@@ -630,51 +632,73 @@ impl VectorWorld {
             Ok(())
         });
         result.map_err(PyValueError::new_err)?;
-        for i in 0..n {
-            let o = outcomes[i];
-            let over = o.terminated || o.truncated;
-            if mode == Autoreset::SameStep && over {
-                finals.push((i, slots[i].info(expert)));
-                let o = final_obs.get_or_insert_with(|| Observations::new(setup, 1));
-                o.write(setup, 0, &slots[i].env);
-                final_dicts.push(o.to_dict(py, false, setup.bytes_strings)?);
-                slots[i].reset(setup.split, None);
-            }
-            ended[i] = over;
+        for (e, o) in ended.iter_mut().zip(&outcomes) {
+            *e = o.terminated || o.truncated;
         }
-        let infos: Vec<Info> = self.slots.iter().map(|s| s.info(expert)).collect();
-        let obs = self.observe(py)?;
+        let info = PyDict::new(py);
+        if mode == Autoreset::SameStep && self.ended.contains(&true) {
+            self.add_finals(py, &info)?;
+        }
+        add_info_arrays(&info, &self.infos(), &vec![true; n])?;
         let rewards: Vec<f64> = outcomes.iter().map(|o| o.reward).collect();
         let terminated: Vec<bool> = outcomes.iter().map(|o| o.terminated).collect();
         let truncated: Vec<bool> = outcomes.iter().map(|o| o.truncated).collect();
-        let finals_py = if !finals.is_empty() {
-            let mut all = vec![Info { success: false, steps: 0, episode: 0, seed: 0, expert_action: expert.then_some(0) }; n];
-            for &(i, info) in &finals {
-                all[i] = info;
-            }
-            let indices: Vec<usize> = finals.iter().map(|f| f.0).collect();
-            (indices, PyList::new(py, final_dicts)?, info_arrays(py, &all)?).into_pyobject(py)?.into_any()
-        } else {
-            py.None().into_bound(py)
-        };
-        (obs, rewards.into_pyarray(py), terminated.into_pyarray(py), truncated.into_pyarray(py), info_arrays(py, &infos)?, finals_py).into_pyobject(py)
+        (
+            self.observe(py)?,
+            PyArray1::from_slice(py, &rewards),
+            PyArray1::from_slice(py, &terminated),
+            PyArray1::from_slice(py, &truncated),
+            info,
+        )
+            .into_pyobject(py)
+    }
+
+    /// Every world's TopView frame, `[size, size, 3]` uint8 each.
+    fn render_rgb<'py>(&self, py: Python<'py>) -> Vec<Bound<'py, PyArray3<u8>>> {
+        self.slots.iter().map(|s| top_view_frame(py, &self.setup, &s.env)).collect()
+    }
+
+    fn render_ansi(&self) -> Vec<String> {
+        self.slots.iter().map(|s| ansi(&s.env)).collect()
     }
 
     /// Every world's expert action, -1 where its episode is over.
-    fn expert_actions<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray1<i64>> {
-        self.slots.iter().map(Slot::expert_action).collect::<Vec<_>>().into_pyarray(py)
+    fn expert_actions<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<i64>> {
+        let actions: Vec<i64> = self.slots.iter().map(Slot::expert_action).collect();
+        PyArray1::from_slice(py, &actions)
     }
 }
 
 impl VectorWorld {
-    fn observe<'py>(&mut self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let (setup, slots, obs) = (&self.setup, &self.slots, &mut self.obs);
-        py.detach(|| {
-            for (i, s) in slots.iter().enumerate() {
-                obs.write(setup, i, &s.env);
+    fn observe<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let slots: Vec<&Slot> = self.slots.iter().collect();
+        observe(py, &self.setup, &slots, true)
+    }
+
+    fn infos(&self) -> Vec<Info> {
+        self.slots.iter().map(|s| s.info(self.expert)).collect()
+    }
+
+    /// SameStep: puts the ended worlds' last observations and infos in `info` as
+    /// `SyncVectorEnv` does (`final_obs`, an object array of observation dicts and `None`;
+    /// `final_info`), then starts their next episodes.
+    fn add_finals(&mut self, py: Python<'_>, info: &Bound<'_, PyDict>) -> PyResult<()> {
+        let mut objects = Vec::with_capacity(self.slots.len());
+        for (slot, &over) in self.slots.iter().zip(&self.ended) {
+            objects.push(if over { observe(py, &self.setup, &[slot], false)?.into_any().unbind() } else { py.None() });
+        }
+        let final_info = PyDict::new(py);
+        add_info_arrays(&final_info, &self.infos(), &self.ended)?;
+        info.set_item(intern!(py, "final_obs"), PyArray1::from_owned_object_array(py, numpy::ndarray::Array1::from_vec(objects)))?;
+        info.set_item(intern!(py, "_final_obs"), PyArray1::from_slice(py, &self.ended))?;
+        info.set_item(intern!(py, "final_info"), final_info)?;
+        info.set_item(intern!(py, "_final_info"), PyArray1::from_slice(py, &self.ended))?;
+        for (slot, &over) in self.slots.iter_mut().zip(&self.ended) {
+            if over {
+                slot.reset(self.setup.split, None);
             }
-        });
-        obs.to_dict(py, true, setup.bytes_strings)
+        }
+        Ok(())
     }
 }
 

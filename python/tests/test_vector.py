@@ -84,6 +84,22 @@ def test_native_matches_sync_after_resets_with_seed_lists_and_none():
         assert_same(native.step(actions), sync.step(actions), f"step {t}")
 
 
+@pytest.mark.parametrize("render_mode", ["rgb_array", "ansi"])
+def test_native_renders_what_sync_renders(render_mode):
+    native, sync = pair("side_view:rotations:pickup_n", 3, AutoresetMode.NEXT_STEP, render_mode=render_mode)
+    for t, seed in enumerate([5, None, None]):
+        native.reset(seed=seed)
+        sync.reset(seed=seed)
+        for _ in range(t * 4):
+            actions = native.action_space.sample()
+            native.step(actions)
+            sync.step(actions)
+        frames = native.render()
+        assert len(frames) == 3
+        assert_same(frames, sync.render(), f"render after {t * 4} steps")
+    assert CoinVectorEnv(2, "grid:cardinals:go_to").render() is None
+
+
 def test_the_expert_completes_every_evaluation_episode_of_every_combination_through_the_vector_env():
     # The paper's (and the `paper` scale's) 100 evaluation episodes per combination.
     episodes = 100
