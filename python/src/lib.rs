@@ -168,7 +168,7 @@ impl Slot {
         Info {
             success: self.env.status() == Status::Succeeded,
             steps: self.env.steps() as i64,
-            episode: self.index as i64,
+            episode_index: self.index as i64,
             seed: self.env.episode().seed as i64,
             expert_action: expert.then(|| self.expert_action()),
         }
@@ -189,7 +189,7 @@ impl Slot {
 struct Info {
     success: bool,
     steps: i64,
-    episode: i64,
+    episode_index: i64,
     seed: i64,
     expert_action: Option<i64>,
 }
@@ -383,7 +383,7 @@ fn info_dict<'py>(py: Python<'py>, info: &Info) -> PyResult<Bound<'py, PyDict>> 
     let d = PyDict::new(py);
     d.set_item(intern!(py, "success"), info.success)?;
     d.set_item(intern!(py, "steps"), info.steps)?;
-    d.set_item(intern!(py, "episode"), info.episode)?;
+    d.set_item(intern!(py, "episode_index"), info.episode_index)?;
     d.set_item(intern!(py, "seed"), info.seed)?;
     if let Some(a) = info.expert_action {
         d.set_item(intern!(py, "expert_action"), a)?;
@@ -405,7 +405,7 @@ fn add_info_arrays(d: &Bound<'_, PyDict>, infos: &[Info], holds: &[bool]) -> PyR
         d.set_item(mask_key, PyArray1::from_slice(py, holds))
     };
     put(intern!(py, "steps"), intern!(py, "_steps"), |i| i.steps)?;
-    put(intern!(py, "episode"), intern!(py, "_episode"), |i| i.episode)?;
+    put(intern!(py, "episode_index"), intern!(py, "_episode_index"), |i| i.episode_index)?;
     put(intern!(py, "seed"), intern!(py, "_seed"), |i| i.seed)?;
     if infos.first().is_some_and(|i| i.expert_action.is_some()) {
         put(intern!(py, "expert_action"), intern!(py, "_expert_action"), |i| i.expert_action.unwrap_or(-1))?;

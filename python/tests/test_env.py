@@ -83,7 +83,7 @@ def test_the_eval_split_plays_coin_evals_episodes():
     for i in (0, 1, 99):
         assert eval_env.reset(seed=i)[1]["seed"] == 2**32 + i
         assert train_env.reset(seed=i)[1]["seed"] == i
-        assert eval_env.reset(seed=i)[1]["episode"] == i
+        assert eval_env.reset(seed=i)[1]["episode_index"] == i
 
 
 def test_reward_terminated_and_truncated_follow_minigrid():
@@ -108,6 +108,18 @@ def test_reward_terminated_and_truncated_follow_minigrid():
         _, reward, terminated, truncated, info = env.step(0)
         assert truncated == (k == 99) and not terminated and reward == 0.0
     assert info["steps"] == 100 and not info["success"]
+
+
+def test_gymnasiums_episode_statistics_wrapper_keeps_the_envs_info():
+    # RecordEpisodeStatistics (and Stable Baselines3's Monitor) own info["episode"].
+    env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id("list:cardinals:go_to"), expert_in_info=True))
+    _, info = env.reset(seed=4)
+    steps, terminated, truncated = 0, False, False
+    while not (terminated or truncated):
+        _, reward, terminated, truncated, info = env.step(info["expert_action"])
+        steps += 1
+    assert info["episode"]["l"] == steps and info["episode"]["r"] == pytest.approx(reward)
+    assert info["episode_index"] == 4 and info["success"] and info["steps"] == steps
 
 
 def test_bad_input_raises_a_python_exception_naming_the_value():
