@@ -18,6 +18,24 @@
 //! Processes not listed are added with the defaults: the env worker, a perception process per
 //! observation space of `combos` (but those of `unplugged = ["list", ...]`, whose module is to
 //! be plugged in later with `coin plug`), the controller, an action head per action space.
+//!
+//! A graph may span hosts: each `[[host]]` has a name and the zenoh endpoint its `coin bridge`
+//! listens on, and a process names its host (by default the first, where `coin launch` runs):
+//!
+//! ```toml
+//! [[host]]
+//! name = "a"
+//! endpoint = "tcp/10.0.0.1:7447"
+//! [[host]]
+//! name = "b"
+//! endpoint = "tcp/10.0.0.2:7447"
+//!
+//! [[process]]
+//! name = "perception-grid"
+//! role = "perception"
+//! space = "grid"
+//! host = "b"
+//! ```
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -56,6 +74,9 @@ pub struct ProcessSpec {
     pub run: Option<PathBuf>,
     #[serde(default)]
     pub restart: Restart,
+    /// The host it runs on (a `[[host]]` name; the first host without one).
+    #[serde(default)]
+    pub host: Option<String>,
     /// The streams it reads and writes (derived from the role; listed for people).
     #[serde(default)]
     pub inputs: Vec<String>,
@@ -81,8 +102,19 @@ pub struct GraphFile {
     /// Observation spaces whose perception module is not started with the graph.
     #[serde(default)]
     pub unplugged: Vec<String>,
+    #[serde(default, rename = "host")]
+    pub hosts: Vec<Host>,
     #[serde(default, rename = "process")]
     pub processes: Vec<ProcessSpec>,
+}
+
+/// A host of a graph that spans several, and the zenoh endpoint its bridge listens on
+/// (`tcp/ADDRESS:PORT`, or `tls/...`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Host {
+    pub name: String,
+    pub endpoint: String,
 }
 
 /// A graph ready to launch: every process, checked.
@@ -95,10 +127,23 @@ pub struct Graph {
     pub envs: usize,
     pub json: Option<PathBuf>,
     pub unplugged: Vec<ObservationSpace>,
+    /// Empty for a graph on one host; else the first is the launcher's.
+    pub hosts: Vec<Host>,
+    /// Every process, its `host` filled in when the graph spans hosts.
     pub processes: Vec<ProcessSpec>,
 }
 
 impl Graph {
+    /// The processes of host `name` (all of them for a graph on one host).
+    pub fn processes_on(&self, name: Option<&str>) -> Vec<&ProcessSpec> {
+        self.processes.iter().filter(|p| p.host.as_deref() == name).collect()
+    }
+
+    /// The launcher's host, if the graph spans hosts.
+    pub fn first_host(&self) -> Option<&Host> {
+        self.hosts.first()
+    }
+
     pub fn obs_spaces(&self) -> Vec<ObservationSpace> {
         self.combos.iter().map(|c| c.obs).collect::<BTreeSet<_>>().into_iter().collect()
     }
@@ -122,6 +167,7 @@ impl Graph {
             envs,
             json: None,
             unplugged: unplugged.iter().map(|s| s.name().to_string()).collect(),
+            hosts: vec![],
             processes: vec![],
         }
         .resolve()
@@ -155,6 +201,29 @@ impl Graph {
         Ok(())
     }
 
+    /// The graph as a graph file (every process listed, paths as they are): what the other
+    /// hosts of a graph that spans hosts get from the first.
+    pub fn to_toml(&self) -> String {
+        let file = GraphFile {
+            graph: self.name.clone(),
+            run: self.run.clone(),
+            combos: coin_env::spaces::format_spec(&self.combos),
+            episodes: self.episodes,
+            envs: self.envs,
+            json: self.json.clone(),
+            unplugged: self.unplugged.iter().map(|s| s.name().to_string()).collect(),
+            hosts: self.hosts.clone(),
+            processes: self.processes.clone(),
+        };
+        toml::to_string(&file).expect("a graph serializes")
+    }
+
+    /// [`Graph::to_toml`]'s inverse.
+    pub fn from_toml(text: &str) -> Result<Graph, String> {
+        let file: GraphFile = toml::from_str(text).map_err(|e| format!("not a valid graph file: {e}"))?;
+        file.resolve()
+    }
+
     pub fn read(path: &Path) -> Result<Graph, String> {
         let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
         let file: GraphFile = toml::from_str(&text).map_err(|e| format!("{} is not a valid graph file: {e}", path.display()))?;
@@ -181,7 +250,7 @@ impl Graph {
 }
 
 fn spec(name: &str, role: Role, space: Option<&str>) -> ProcessSpec {
-    ProcessSpec { name: name.into(), role, space: space.map(Into::into), run: None, restart: Restart::default(), inputs: vec![], outputs: vec![] }
+    ProcessSpec { name: name.into(), role, space: space.map(Into::into), run: None, restart: Restart::default(), host: None, inputs: vec![], outputs: vec![] }
 }
 
 impl GraphFile {
@@ -198,8 +267,26 @@ impl GraphFile {
         let acts: BTreeSet<ActionSpace> = combos.iter().map(|c| c.action).collect();
         let unplugged: BTreeSet<ObservationSpace> =
             self.unplugged.iter().map(|s| s.parse::<ObservationSpace>().map_err(|e| format!("unplugged: {e}"))).collect::<Result<_, _>>()?;
+        let mut hosts = BTreeSet::new();
+        for h in &self.hosts {
+            if h.name.is_empty() || !h.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+                return Err(format!("host name '{}' must be letters, digits, - and _", h.name));
+            }
+            if !hosts.insert(h.name.as_str()) {
+                return Err(format!("host '{}' appears twice", h.name));
+            }
+            if !(h.endpoint.starts_with("tcp/") || h.endpoint.starts_with("tls/")) || !h.endpoint.contains(':') {
+                return Err(format!("host '{}': endpoint '{}' must be tcp/ADDRESS:PORT or tls/ADDRESS:PORT", h.name, h.endpoint));
+            }
+        }
         let mut names = BTreeSet::new();
         for p in &self.processes {
+            if let Some(h) = &p.host
+                && !hosts.contains(h.as_str())
+            {
+                let known = if hosts.is_empty() { "the graph lists no [[host]]".to_string() } else { format!("its hosts are {hosts:?}") };
+                return Err(format!("process '{}' runs on host '{h}', but {known}", p.name));
+            }
             if !names.insert(p.name.clone()) {
                 return Err(format!("process name '{}' appears twice", p.name));
             }
@@ -253,13 +340,17 @@ impl GraphFile {
                 processes.push(spec(&format!("action-head-{a}"), Role::ActionHead, Some(a.name())));
             }
         }
+        let first = self.hosts.first().map(|h| h.name.clone());
         for p in &mut processes {
             let (i, o) = streams(p.role, p.space.as_deref(), &obs, &acts);
             p.inputs = i;
             p.outputs = o;
+            if p.host.is_none() {
+                p.host = first.clone();
+            }
         }
         let unplugged = unplugged.into_iter().collect();
-        Ok(Graph { name: self.graph, run: self.run, combos, episodes: self.episodes, envs: self.envs, json: self.json, unplugged, processes })
+        Ok(Graph { name: self.graph, run: self.run, combos, episodes: self.episodes, envs: self.envs, json: self.json, unplugged, hosts: self.hosts, processes })
     }
 }
 
@@ -301,5 +392,25 @@ mod tests {
         assert!(bad(&base.replace("\"g\"", "\"a b\"")).contains("'a b'"));
         assert!(bad(&format!("{base}unplugged = [\"smell\"]\n")).contains("'smell'"));
         assert!(bad(&format!("{base}unplugged = [\"grid\"]\n[[process]]\nname = \"p\"\nrole = \"perception\"\nspace = \"grid\"\n")).contains("unplugged"));
+    }
+
+    #[test]
+    fn processes_are_placed_on_hosts_and_bad_placements_refused_by_name() {
+        let base = "graph = \"g\"\nrun = \"r\"\ncombos = \"grid:cardinals:go_to,text:cardinals:go_to\"\nepisodes = 1\n";
+        let hosts = "[[host]]\nname = \"a\"\nendpoint = \"tcp/10.0.0.1:7447\"\n[[host]]\nname = \"b\"\nendpoint = \"tcp/10.0.0.2:7447\"\n";
+        let placed = format!("{base}{hosts}[[process]]\nname = \"perception-grid\"\nrole = \"perception\"\nspace = \"grid\"\nhost = \"b\"\n");
+        let g = GraphFile::resolve(toml::from_str(&placed).unwrap()).unwrap();
+        let on = |h: &str| g.processes_on(Some(h)).iter().map(|p| p.name.clone()).collect::<Vec<_>>();
+        assert_eq!(on("b"), ["perception-grid"]);
+        assert_eq!(on("a"), ["env", "perception-text", "controller", "action-head-cardinals"], "the rest on the first host");
+        assert_eq!(g.first_host().unwrap().name, "a");
+        let one = Graph::new("g1", Path::new("r"), parse_spec("grid:cardinals:go_to").unwrap(), 1, 1, None).unwrap();
+        assert_eq!(one.processes_on(None).len(), one.processes.len(), "a graph on one host places nothing");
+        let bad = |toml: &str| GraphFile::resolve(toml::from_str(toml).unwrap()).unwrap_err();
+        assert!(bad(&placed.replace("host = \"b\"", "host = \"c\"")).contains("host 'c'"));
+        assert!(bad(&format!("{base}[[process]]\nname = \"e\"\nrole = \"env\"\nhost = \"b\"\n")).contains("no [[host]]"));
+        assert!(bad(&placed.replace("tcp/10.0.0.2:7447", "10.0.0.2")).contains("endpoint '10.0.0.2'"));
+        assert!(bad(&placed.replace("name = \"b\"", "name = \"a\"")).contains("host 'a' appears twice"));
+        assert_eq!(Graph::from_toml(&g.to_toml()).unwrap(), g, "the graph crosses to the other hosts as it is");
     }
 }

@@ -198,12 +198,12 @@ struct Running {
 
 /// What a process is started with besides its spec: where the env worker journals episodes,
 /// and how often the process has been restarted.
-struct Incarnation<'a> {
-    journal: &'a std::path::Path,
-    restarts: u32,
+pub struct Incarnation<'a> {
+    pub journal: &'a std::path::Path,
+    pub restarts: u32,
 }
 
-fn command(graph: &Graph, p: &ProcessSpec, opts: &LaunchOptions, image_size: usize, inc: Incarnation) -> Command {
+pub fn command(graph: &Graph, p: &ProcessSpec, opts: &LaunchOptions, image_size: usize, inc: Incarnation) -> Command {
     let mut c = Command::new(&opts.binary);
     let run = p.run.clone().unwrap_or_else(|| graph.run.clone());
     c.arg("serve");
@@ -249,33 +249,123 @@ fn command(graph: &Graph, p: &ProcessSpec, opts: &LaunchOptions, image_size: usi
     c
 }
 
+/// Starts this host's `coin bridge` for a graph that spans hosts, as a child that dies with
+/// this process, and waits up to `patience` for it to say the other hosts' bridges are there.
+pub fn start_bridge(binary: &std::path::Path, graph_file: &std::path::Path, host: &str, patience: Duration, stop: &AtomicBool) -> anyhow::Result<Child> {
+    let mut c = Command::new(binary);
+    c.arg("bridge").arg("--graph-file").arg(graph_file).args(["--host", host]);
+    c.stdout(std::process::Stdio::piped());
+    c.process_group(0);
+    // SAFETY: prctl is async-signal-safe; this runs in the child between fork and exec.
+    unsafe {
+        c.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+            Ok(())
+        });
+    }
+    let mut child = c.spawn().context("starting coin bridge")?;
+    let stdout = child.stdout.take().context("the bridge's output")?;
+    let (tx, rx) = crossbeam_channel::bounded(1);
+    std::thread::spawn(move || {
+        use std::io::BufRead;
+        for line in std::io::BufReader::new(stdout).lines().map_while(Result::ok) {
+            if line == READY_LINE {
+                let _ = tx.send(());
+            }
+        }
+    });
+    let deadline = Instant::now() + patience;
+    loop {
+        if rx.recv_timeout(Duration::from_millis(100)).is_ok() {
+            return Ok(child);
+        }
+        if let Some(status) = child.try_wait()? {
+            bail!("the bridge of host '{host}' ended before it was ready ({status})");
+        }
+        if stop.load(Ordering::Relaxed) || Instant::now() > deadline {
+            signal(&child, libc::SIGKILL);
+            let _ = child.wait();
+            if stop.load(Ordering::Relaxed) {
+                bail!("interrupted while the bridge of host '{host}' waited for the other hosts");
+            }
+            bail!("the bridge of host '{host}' did not reach the other hosts' bridges within {patience:?}; are they up (`coin host --join` on each)?");
+        }
+    }
+}
+
+/// What `coin bridge` prints once it is ready (`bridge::READY`, which needs the `scaleout`
+/// feature; the launcher only reads it).
+pub const READY_LINE: &str = "bridge ready";
+
+/// Ends a bridge child: SIGTERM, then SIGKILL after a few seconds.
+pub fn stop_bridge(child: &mut Child) {
+    signal(child, libc::SIGTERM);
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while Instant::now() < deadline {
+        if let Ok(Some(_)) = child.try_wait() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    signal(child, libc::SIGKILL);
+    let _ = child.wait();
+}
+
 /// The services of a graph, created by the launcher and held open until the launch ends.
 pub struct Services {
     _streams: Vec<Stream>,
     _services: Vec<crate::transport::Service>,
 }
 
-/// Creates `graph`'s services with its limits: the streams of every observation space (so a
-/// module can be plugged in for any of them later), the graph's action spaces, registration
-/// and the gradient services. Room is left for processes plugged in and tools.
+/// A stream of a graph: its name and space, and whether it is a stream of state (only the
+/// newest message matters).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StreamName {
+    pub stream: String,
+    pub space: String,
+    pub state: bool,
+}
+
+/// Every stream of `graph`: control, the state streams, and the data and error streams of
+/// every observation space (so a module can be plugged in for any of them later) and of the
+/// graph's action spaces.
+pub fn streams_of(graph: &Graph) -> Vec<StreamName> {
+    let name = |stream: &str, space: &str, state: bool| StreamName { stream: stream.into(), space: space.into(), state };
+    let mut s = vec![name("control", "down", false), name("control", "up", false), name("served", "all", true), name("progress", "all", true)];
+    let data = |s: &mut Vec<StreamName>, streams: [&str; 2], space: &str| {
+        for stream in streams {
+            s.push(name(stream, space, false));
+            s.push(name("error", &format!("{stream}-{space}"), false));
+        }
+    };
+    for o in coin_env::ObservationSpace::ALL {
+        data(&mut s, ["obs", "emb"], o.name());
+    }
+    for a in graph.action_spaces() {
+        data(&mut s, ["actemb", "action"], a.name());
+    }
+    s
+}
+
+/// Every request–response service of `graph` (service, space): registration and gradients.
+pub fn rpc_services_of(graph: &Graph) -> Vec<(String, String)> {
+    let mut rpc = vec![("register".to_string(), "controller".to_string()), ("grad".to_string(), "controller".to_string())];
+    rpc.extend(graph.action_spaces().iter().map(|a| ("grad".to_string(), format!("head/{}", a.name()))));
+    rpc
+}
+
+/// Creates `graph`'s services ([`streams_of`], [`rpc_services_of`]) with its limits. Room is
+/// left for processes plugged in, tools and a bridge.
 pub fn create_services(ports: &Ports, graph: &Graph) -> anyhow::Result<Services> {
     let limits = Limits::for_graph(graph.processes.len() + 1 + 12);
-    let mut s = vec![ports.create("control", "down", limits)?, ports.create("control", "up", limits)?, ports.create_state("served", "all", limits)?, ports.create_state("progress", "all", limits)?];
-    for o in coin_env::ObservationSpace::ALL {
-        for stream in ["obs", "emb"] {
-            s.push(ports.create(stream, o.name(), limits)?);
-            s.push(ports.create("error", &format!("{stream}-{}", o.name()), limits)?);
-        }
+    let mut streams = Vec::new();
+    for n in streams_of(graph) {
+        streams.push(if n.state { ports.create_state(&n.stream, &n.space, limits)? } else { ports.create(&n.stream, &n.space, limits)? });
     }
-    let mut rpc = vec![ports.create_service("register", "controller", limits)?, ports.create_service("grad", "controller", limits)?];
-    for a in graph.action_spaces() {
-        for stream in ["actemb", "action"] {
-            s.push(ports.create(stream, a.name(), limits)?);
-            s.push(ports.create("error", &format!("{stream}-{}", a.name()), limits)?);
-        }
-        rpc.push(ports.create_service("grad", &format!("head/{}", a.name()), limits)?);
-    }
-    Ok(Services { _streams: s, _services: rpc })
+    // This host's view of the others' nodes, which its bridge (if any) publishes: not bridged.
+    streams.push(ports.create_state("nodes", "remote", limits)?);
+    let services = rpc_services_of(graph).iter().map(|(s, space)| ports.create_service(s, space, limits)).collect::<anyhow::Result<_>>()?;
+    Ok(Services { _streams: streams, _services: services })
 }
 
 fn signal(child: &Child, sig: i32) {
@@ -407,6 +497,16 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
         .tempdir()
         .context("a folder for the episode journal")?;
     let journal = scratch.path().join("episodes.journal");
+    // A graph across hosts: this host's bridge first, which waits for the others'.
+    let here = graph.first_host().map(|h| h.name.clone());
+    let mut bridge = match &here {
+        Some(h) => {
+            let file = scratch.path().join("graph.toml");
+            std::fs::write(&file, graph.to_toml()).with_context(|| format!("writing {}", file.display()))?;
+            Some((start_bridge(&opts.binary, &file, h, opts.ready_timeout, stop)?, file, 0u32))
+        }
+        None => None,
+    };
 
     let image = manifest.config.model.image_size;
     let mut running: Vec<Running> = Vec::new();
@@ -417,7 +517,7 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
     let shape = (graph.combos.len(), graph.episodes);
     let mut memory: Vec<MemorySample> = Vec::new();
     let result = (|| -> anyhow::Result<LaunchReport> {
-        for p in &graph.processes {
+        for p in graph.processes_on(here.as_deref()) {
             running.push(Running { spec: p.clone(), child: spawn(p, 0)?, restarts: 0, finished: false });
         }
         // Every process says it is ready.
@@ -468,6 +568,16 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
                     running.iter().filter(|r| !r.finished).filter_map(|r| Some((r.spec.name.clone(), rss_kib(r.child.id())?))).collect();
                 rss.extend(rss_kib(std::process::id()).map(|k| ("launcher".to_string(), k)));
                 memory.push(MemorySample { seconds: t0.elapsed().as_secs_f64(), rss_kib: rss });
+            }
+            if let Some((child, file, restarts)) = &mut bridge
+                && let Some(status) = child.try_wait()?
+            {
+                if *restarts >= MAX_RESTARTS {
+                    bail!("this host's bridge ended ({status}) after {MAX_RESTARTS} restarts; not restarting it again");
+                }
+                eprintln!("[launcher] this host's bridge ended ({status}); restarting it");
+                *restarts += 1;
+                *child = start_bridge(&opts.binary, file, here.as_deref().expect("a host"), opts.ready_timeout, stop)?;
             }
             for r in running.iter_mut().filter(|r| !r.finished) {
                 let Some(status) = r.child.try_wait()? else { continue };
@@ -547,6 +657,15 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
                 }
             }
         }
+    }
+    if let Some((mut child, _, _)) = bridge {
+        // The other hosts' processes got Stop through it: their last accounting comes back.
+        let until = Instant::now() + Duration::from_secs(2);
+        while Instant::now() < until {
+            let _ = heard.read(&up, ports.graph, shape, &mut |_| {});
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        stop_bridge(&mut child);
     }
     let _ = heard.read(&up, ports.graph, shape, &mut |_| {});
     let mut messages = heard.messages();

@@ -47,6 +47,11 @@ enum Command {
     Report(cli::experiment::ReportArgs),
     /// The main job: the world, its expert and its datasets, end to end.
     Demo(cli::demo::DemoArgs),
+    /// Carry a graph's streams between its hosts over zenoh (one per host; needs the
+    /// `scaleout` feature).
+    Bridge(cli::bridge::BridgeArgs),
+    /// Run this machine's share of a graph that spans hosts (needs the `scaleout` feature).
+    Host(cli::host::HostArgs),
 }
 
 fn main() -> ExitCode {
@@ -65,6 +70,8 @@ fn main() -> ExitCode {
         Command::Experiment(a) => cli::experiment::run(a),
         Command::Report(a) => cli::experiment::run_report(a),
         Command::Demo(a) => cli::demo::run(a),
+        Command::Bridge(a) => cli::bridge::run(a),
+        Command::Host(a) => cli::host::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -51,6 +51,25 @@ pub const ALIGN: usize = 8;
 /// token table, is about 150 MiB); a receiver refuses a header that asks for more.
 pub const MAX_PAYLOAD: usize = 256 << 20;
 
+/// Reads little-endian words off the front of a slice long enough for them.
+struct LeReader<'a>(&'a [u8]);
+
+impl LeReader<'_> {
+    fn take<const N: usize>(&mut self) -> [u8; N] {
+        let (head, rest) = self.0.split_at(N);
+        self.0 = rest;
+        head.try_into().expect("N bytes")
+    }
+
+    fn u32(&mut self) -> u32 {
+        u32::from_le_bytes(self.take())
+    }
+
+    fn u64(&mut self) -> u64 {
+        u64::from_le_bytes(self.take())
+    }
+}
+
 /// What a message is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u32)]
@@ -74,6 +93,9 @@ pub enum Kind {
     /// A process's message accounting, about once a second and when it stops (control; data:
     /// u32 `[received lo, hi, lost lo, hi]`, see `transport::MessageCounts`).
     Stats = 16,
+    /// The graph's nodes alive on other hosts, as the bridge of this one sees them (the
+    /// `nodes/remote` stream of state; data: their ids, u8 text, one per line).
+    RemoteNodes = 17,
     /// A receiver refused a message (error streams; data: the reason).
     Error = 20,
     /// A perception module asks to be plugged in, or a tool to unplug or describe (JSON).
@@ -105,6 +127,7 @@ impl Kind {
             14 => Kind::Done,
             15 => Kind::Served,
             16 => Kind::Stats,
+            17 => Kind::RemoteNodes,
             20 => Kind::Error,
             30 => Kind::Register,
             31 => Kind::RegisterReply,
@@ -179,6 +202,59 @@ pub struct Header {
 }
 
 impl Header {
+    /// Bytes of [`Header::to_wire`].
+    pub const WIRE_LEN: usize = 4 * 12 + 4 * 4 + 8 * 5;
+
+    /// The header in little-endian field order, without the padding of its `repr(C)` layout:
+    /// how it crosses between hosts.
+    pub fn to_wire(&self) -> [u8; Header::WIRE_LEN] {
+        let mut out = [0u8; Header::WIRE_LEN];
+        let mut at = 0;
+        let mut put = |bytes: &[u8]| {
+            out[at..at + bytes.len()].copy_from_slice(bytes);
+            at += bytes.len();
+        };
+        for w in [self.kind, self.schema_version] {
+            put(&w.to_le_bytes());
+        }
+        for w in [self.graph, self.sender, self.seq] {
+            put(&w.to_le_bytes());
+        }
+        for w in [self.space, self.rows, self.prompt_width, self.prompt_dtype, self.dtype, self.rank] {
+            put(&w.to_le_bytes());
+        }
+        for w in self.shape {
+            put(&w.to_le_bytes());
+        }
+        put(&self.aux_len.to_le_bytes());
+        for w in [self.about_seq, self.about_sender] {
+            put(&w.to_le_bytes());
+        }
+        out
+    }
+
+    /// [`Header::to_wire`]'s inverse; `None` for fewer than [`Header::WIRE_LEN`] bytes.
+    pub fn from_wire(bytes: &[u8]) -> Option<Header> {
+        let mut r = LeReader(bytes.get(..Header::WIRE_LEN)?);
+        Some(Header {
+            kind: r.u32(),
+            schema_version: r.u32(),
+            graph: r.u64(),
+            sender: r.u64(),
+            seq: r.u64(),
+            space: r.u32(),
+            rows: r.u32(),
+            prompt_width: r.u32(),
+            prompt_dtype: r.u32(),
+            dtype: r.u32(),
+            rank: r.u32(),
+            shape: [r.u32(), r.u32(), r.u32(), r.u32()],
+            aux_len: r.u32(),
+            about_seq: r.u64(),
+            about_sender: r.u64(),
+        })
+    }
+
     pub fn new(kind: Kind, graph: u64, sender: u64, space: u32) -> Header {
         Header {
             kind: kind as u32,
@@ -597,4 +673,34 @@ pub fn service_name(graph: &str, stream: &str, space: &str) -> String {
 /// The numeric id of a graph name, carried in every header: stable across processes and builds.
 pub fn graph_id(name: &str) -> u64 {
     coin_modules::eval::digest(name.as_bytes())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_header_crosses_the_wire_unchanged_and_a_short_one_is_refused() {
+        // Every field a different value, so a swapped or skipped field shows.
+        let h = Header {
+            kind: 1,
+            schema_version: 2,
+            graph: 3 << 40,
+            sender: 4 << 41,
+            seq: 5 << 42,
+            space: 6,
+            rows: 7,
+            prompt_width: 8,
+            prompt_dtype: 9,
+            dtype: 10,
+            rank: 11,
+            shape: [12, 13, 14, 15],
+            aux_len: 16,
+            about_seq: 17 << 43,
+            about_sender: 18 << 44,
+        };
+        let wire = h.to_wire();
+        assert_eq!(Header::from_wire(&wire), Some(h));
+        assert_eq!(Header::from_wire(&wire[..Header::WIRE_LEN - 1]), None);
+    }
 }

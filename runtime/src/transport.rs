@@ -272,6 +272,20 @@ impl Ports {
     }
 }
 
+/// The iceoryx2 nodes alive on this machine: (id, name).
+pub fn alive_nodes() -> Vec<(String, String)> {
+    use iceoryx2::node::NodeView;
+    let mut alive = Vec::new();
+    let _ = Node::<Ipc>::list(Config::global_config(), |state| {
+        if let NodeState::<Ipc>::Alive(v) = state {
+            let name = v.details().as_ref().map(|d| d.name().as_str().to_string()).unwrap_or_default();
+            alive.push((v.id().to_string(), name));
+        }
+        CallbackProgression::Continue
+    });
+    alive
+}
+
 /// iceoryx2 warns on every start that it runs without a config file, which is how we run it;
 /// keep its errors. `IOX2_LOG_LEVEL` still sets the level.
 pub fn quiet_iceoryx2() {
@@ -314,6 +328,25 @@ impl Outbox {
         sample.send().map_err(|e| anyhow::anyhow!("sending on {}: {e:?}", self.name))?;
         self.notifier.notify().map_err(|e| anyhow::anyhow!("notifying {}: {e:?}", self.name))?;
         Ok(self.seq.get())
+    }
+}
+
+impl Outbox {
+    /// Sends a message another host's process sent, as it is: its header (sender and `seq`
+    /// included, so the receiver's accounting sees the original sender) and payload. For the
+    /// bridge; the receiver validates it as any other.
+    pub fn forward(&self, header: &Header, payload: &[u8]) -> anyhow::Result<()> {
+        let mut sample = self.publisher.loan_slice_uninit(payload.len()).map_err(|e| anyhow::anyhow!("loaning {} bytes on {}: {e:?}", payload.len(), self.name))?;
+        *sample.user_header_mut() = *header;
+        let sample = sample.write_from_slice(payload);
+        sample.send().map_err(|e| anyhow::anyhow!("sending on {}: {e:?}", self.name))?;
+        self.notifier.notify().map_err(|e| anyhow::anyhow!("notifying {}: {e:?}", self.name))?;
+        Ok(())
+    }
+
+    /// The publisher's id, which its messages carry as their origin.
+    pub fn publisher_id(&self) -> iceoryx2::identifiers::UniquePublisherId {
+        self.publisher.id()
     }
 }
 
@@ -429,6 +462,16 @@ impl Server {
         Ok(())
     }
 
+    /// Answers `request` with a message another host's server sent, as it is (the bridge).
+    pub fn respond_forwarded(&self, request: &Request, header: &Header, payload: &[u8]) -> anyhow::Result<()> {
+        let mut r = request.loan_slice_uninit(payload.len()).map_err(|e| anyhow::anyhow!("loaning {} bytes on {}: {e:?}", payload.len(), self.name))?;
+        *r.user_header_mut() = *header;
+        let r = r.write_from_slice(payload);
+        r.send().map_err(|e| anyhow::anyhow!("answering on {}: {e:?}", self.name))?;
+        self.notifier.notify().map_err(|e| anyhow::anyhow!("notifying {}: {e:?}", self.name))?;
+        Ok(())
+    }
+
     /// Answers `request` with an error saying `why`.
     pub fn refuse(&self, request: &Request, graph: u64, sender: u64, why: &str) -> anyhow::Result<()> {
         let mut h = Header::new(Kind::Error, graph, sender, request.user_header().space);
@@ -466,12 +509,31 @@ impl Client {
         // SAFETY: `write_message` initialised every byte.
         let r = unsafe { r.assume_init() };
         let pending = r.send().map_err(|e| anyhow::anyhow!("sending a request on {}: {e:?}", self.name))?;
+        self.answer(pending, timeout, true)
+    }
+
+    /// Sends a request another host's client sent, as it is (the bridge), and waits up to
+    /// `timeout` for the answer, which comes back as it is too (an error answer included).
+    pub fn call_forwarded(&self, header: &Header, payload: &[u8], timeout: Duration) -> anyhow::Result<Reply> {
+        let mut r = self.client.loan_slice_uninit(payload.len()).map_err(|e| anyhow::anyhow!("loaning {} bytes on {}: {e:?}", payload.len(), self.name))?;
+        *r.user_header_mut() = *header;
+        let r = r.write_from_slice(payload);
+        let pending = r.send().map_err(|e| anyhow::anyhow!("sending a request on {}: {e:?}", self.name))?;
+        self.answer(pending, timeout, false)
+    }
+
+    fn answer(
+        &self,
+        pending: iceoryx2::pending_response::PendingResponse<Ipc, [u8], Header, [u8], Header>,
+        timeout: Duration,
+        errors_fail: bool,
+    ) -> anyhow::Result<Reply> {
         self.notifier.notify().map_err(|e| anyhow::anyhow!("notifying {}: {e:?}", self.name))?;
         let deadline = std::time::Instant::now() + timeout;
         loop {
             if let Some(reply) = pending.receive().map_err(|e| anyhow::anyhow!("receiving on {}: {e:?}", self.name))? {
                 let h = reply.user_header();
-                if h.kind == Kind::Error as u32 {
+                if errors_fail && h.kind == Kind::Error as u32 {
                     let why = View::new(h, reply.payload(), h.graph, Kind::Error, None)
                         .map(|v| String::from_utf8_lossy(v.data_u8()).into_owned())
                         .unwrap_or_else(|e| format!("an unreadable error ({e})"));

@@ -1,10 +1,12 @@
 //! The subcommands of `coin`, and how their errors reach the user: one sentence naming the
 //! bad value and the fix, exit code 2 for usage errors, 130 for an interruption, 1 otherwise.
 
+pub mod bridge;
 pub mod data;
 pub mod demo;
 pub mod env;
 pub mod experiment;
+pub mod host;
 pub mod icl;
 pub mod launch;
 pub mod plug;

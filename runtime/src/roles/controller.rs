@@ -21,7 +21,6 @@ use coin_env::{ActionSpace, ObservationSpace};
 use coin_modules::checkpoint::RunDir;
 use coin_modules::controller::{Controller, Prompts};
 use coin_modules::train::RunManifest;
-use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 
 use super::{Control, read_errors, reject, wait};
@@ -43,6 +42,8 @@ struct Plugged {
     sender: u64,
     node: String,
     checkpoint: String,
+    /// When it registered: a module on another host is seen alive there a little later.
+    since: Instant,
 }
 
 /// What the controller knows and checks every message against.
@@ -116,6 +117,8 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
     let register = ports.server(&ports.open_service("register", "controller", patience)?)?;
     let grad = ports.server(&ports.open_service("grad", "controller", patience)?)?;
     let served_out = ports.outbox(&ports.open("served", "all", patience)?, 4096)?;
+    let remote_nodes = ports.inbox(&ports.open("nodes", "remote", patience)?)?;
+    let mut remote = RemoteNodes::default();
     let waitset = WaitSetBuilder::new().create::<Ipc>().map_err(|e| anyhow::anyhow!("a wait set: {e:?}"))?;
     let mut guards = Vec::new();
     for (_, inbox, _) in &inputs {
@@ -148,9 +151,12 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
         }
         if last_liveness.elapsed() > Duration::from_millis(250) {
             last_liveness = Instant::now();
-            let alive = alive_nodes();
+            remote.read(&remote_nodes, ports.graph)?;
+            let mut alive: BTreeSet<String> = crate::transport::alive_nodes().into_iter().map(|(id, _)| id).collect();
+            alive.extend(remote.alive());
             for (k, p) in plugged.iter_mut().enumerate() {
                 if let Some(m) = p
+                    && m.since.elapsed() > REMOTE_GRACE
                     && !alive.contains(&m.node)
                 {
                     eprintln!("[{role}] the {} module ({:#x}) died; its space is unplugged", ObservationSpace::ALL[k], m.sender);
@@ -240,16 +246,33 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
     }
 }
 
-/// The ids of the iceoryx2 nodes alive on this machine.
-fn alive_nodes() -> BTreeSet<String> {
-    let mut alive = BTreeSet::new();
-    let _ = Node::<Ipc>::list(Config::global_config(), |state| {
-        if let NodeState::<Ipc>::Alive(v) = state {
-            alive.insert(v.id().to_string());
+/// How long after its registration a module may not yet be seen alive: one on another host
+/// is announced by the bridges within a few hundred milliseconds.
+const REMOTE_GRACE: Duration = Duration::from_secs(1);
+
+/// The nodes of the graph alive on other hosts, as this host's bridge last said (none
+/// without a bridge, and none once it has been silent for a second: it is gone, and with it
+/// the way to them).
+#[derive(Default)]
+struct RemoteNodes {
+    ids: BTreeSet<String>,
+    at: Option<Instant>,
+}
+
+impl RemoteNodes {
+    fn read(&mut self, inbox: &Inbox, graph: u64) -> anyhow::Result<()> {
+        while let Some(s) = inbox.receive()? {
+            let Ok(v) = view(&s, graph, Kind::RemoteNodes, None) else { continue };
+            self.ids = String::from_utf8_lossy(v.data_u8()).lines().map(str::to_string).collect();
+            self.at = Some(Instant::now());
         }
-        CallbackProgression::Continue
-    });
-    alive
+        Ok(())
+    }
+
+    fn alive(&self) -> impl Iterator<Item = String> + '_ {
+        let fresh = self.at.is_some_and(|t| t.elapsed() < Duration::from_secs(1));
+        self.ids.iter().filter(move |_| fresh).cloned()
+    }
 }
 
 fn publish_served(out: &Outbox, ports: &Ports, plugged: &[Option<Plugged>; 6]) -> anyhow::Result<()> {
@@ -313,7 +336,7 @@ fn registration(
                 if sender == 0 || retired.contains(&sender) {
                     return Err(format!("sender id {sender:#x} is not usable"));
                 }
-                let old = plugged[s.index()].replace(Plugged { sender, node, checkpoint: checkpoint_sha256.clone() });
+                let old = plugged[s.index()].replace(Plugged { sender, node, checkpoint: checkpoint_sha256.clone(), since: Instant::now() });
                 *changed = true;
                 match old {
                     Some(o) if o.sender != sender => {

@@ -1,0 +1,63 @@
+//! `coin bridge --graph-file FILE --host NAME`: the bridge of one host of a graph that spans
+//! hosts (see `coin_runtime::bridge`). `coin launch` and `coin host` start it; it runs until
+//! Ctrl-C or SIGTERM.
+
+use std::path::PathBuf;
+
+use clap::Args;
+
+use super::UsageError;
+
+#[derive(Args)]
+pub struct BridgeArgs {
+    /// The graph file, with its `[[host]]` list.
+    #[arg(long)]
+    graph_file: PathBuf,
+    /// This host's name in the graph file.
+    #[arg(long)]
+    host: String,
+}
+
+#[cfg(feature = "scaleout")]
+pub fn run(a: BridgeArgs) -> anyhow::Result<()> {
+    use std::sync::atomic::Ordering;
+
+    use coin_runtime::bridge;
+    let graph = coin_runtime::graph::Graph::read(&a.graph_file).map_err(UsageError)?;
+    bridge::check_host(&graph, &a.host).map_err(|e| UsageError(e.to_string()))?;
+    let stop = super::stop_on_ctrl_c();
+    // The launcher stops its children with SIGTERM when Stop cannot reach them.
+    let term = stop.clone();
+    let _ = signal_hook_flag(libc::SIGTERM, term);
+    let carried = bridge::Carried::default();
+    bridge::run(&graph, &a.host, &bridge::BridgeOptions::default(), &stop, &carried)?;
+    eprintln!(
+        "[bridge {}] carried {} messages out and {} in; refused {}",
+        a.host,
+        carried.out.load(Ordering::Relaxed),
+        carried.r#in.load(Ordering::Relaxed),
+        carried.refused.load(Ordering::Relaxed)
+    );
+    Ok(())
+}
+
+/// Sets `flag` when `signal` arrives.
+#[cfg(feature = "scaleout")]
+fn signal_hook_flag(signal: i32, flag: std::sync::Arc<std::sync::atomic::AtomicBool>) -> std::io::Result<()> {
+    static FLAG: std::sync::OnceLock<std::sync::Arc<std::sync::atomic::AtomicBool>> = std::sync::OnceLock::new();
+    extern "C" fn on_signal(_: i32) {
+        if let Some(f) = FLAG.get() {
+            f.store(true, std::sync::atomic::Ordering::SeqCst);
+        }
+    }
+    let _ = FLAG.set(flag);
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    let previous = unsafe { libc::signal(signal, on_signal as *const () as libc::sighandler_t) };
+    if previous == libc::SIG_ERR { Err(std::io::Error::last_os_error()) } else { Ok(()) }
+}
+
+#[cfg(not(feature = "scaleout"))]
+pub fn run(a: BridgeArgs) -> anyhow::Result<()> {
+    let _ = (a.graph_file, a.host);
+    Err(UsageError("this coin was built without the scaleout feature; build it with `cargo build --release --features scaleout`".into()).into())
+}

@@ -1,0 +1,46 @@
+//! `coin host --join ENDPOINT`: run this machine's share of a graph that spans hosts (see
+//! `coin_runtime::host`), until the launcher on the first host stops the graph.
+
+use clap::Args;
+
+use super::UsageError;
+
+#[derive(Args)]
+pub struct HostArgs {
+    /// The first host's bridge endpoint, as in the graph file (tcp/ADDRESS:PORT).
+    #[arg(long)]
+    join: String,
+    /// This host's name in the graph file (default: the host whose endpoint address is one of
+    /// this machine's).
+    #[arg(long)]
+    host: Option<String>,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Seconds to wait for the first host to answer, and then for the bridges to meet.
+    #[arg(long, default_value_t = 120.0)]
+    patience: f64,
+}
+
+#[cfg(feature = "scaleout")]
+pub fn run(a: HostArgs) -> anyhow::Result<()> {
+    use std::time::Duration;
+
+    use coin_runtime::{host, launcher::LaunchOptions};
+    if !(a.join.starts_with("tcp/") || a.join.starts_with("tls/")) {
+        return Err(UsageError(format!("--join '{}' must be an endpoint like tcp/10.0.0.1:7447", a.join)).into());
+    }
+    let stop = super::stop_on_ctrl_c();
+    let patience = Duration::from_secs_f64(a.patience);
+    let graph = host::fetch_graph(&a.join, patience, &stop)?;
+    let name = host::which_host(&graph, a.host.as_deref()).map_err(|e| UsageError(e.to_string()))?;
+    eprintln!("[host {name}] joined graph '{}' at {}", graph.name, a.join);
+    let mut opts = LaunchOptions::new(std::env::current_exe()?, &a.device);
+    opts.ready_timeout = patience;
+    host::run(&graph, &name, &opts, &stop)
+}
+
+#[cfg(not(feature = "scaleout"))]
+pub fn run(a: HostArgs) -> anyhow::Result<()> {
+    let _ = (a.join, a.host, a.device, a.patience);
+    Err(UsageError("this coin was built without the scaleout feature; build it with `cargo build --release --features scaleout`".into()).into())
+}
