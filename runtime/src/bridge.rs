@@ -50,7 +50,7 @@ use crate::transport::{Inbox, Outbox, Ports};
 pub const READY: &str = crate::launcher::READY_LINE;
 
 /// How long a host may stay silent before the others take it (and its processes) for gone.
-pub const DEFAULT_LEASE: Duration = Duration::from_secs(3);
+pub const DEFAULT_LEASE: Duration = Duration::from_secs(5);
 
 /// What the bridges of a graph agree on, besides the graph file.
 #[derive(Debug, Clone)]
