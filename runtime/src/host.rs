@@ -158,7 +158,9 @@ pub fn run(graph: &Graph, host: &str, opts: &LaunchOptions, stop: &AtomicBool) -
                     bail!("the bridge ended ({status}) after {MAX_RESTARTS} restarts; not restarting it again");
                 }
                 bridge_restarts += 1;
-                eprintln!("[host {host}] the bridge ended ({status}); restarting it");
+                // Its ports stay in the services until removed, and could hold publishers up.
+                let cleaned = clean_dead_nodes();
+                eprintln!("[host {host}] the bridge ended ({status}); removed {cleaned} dead nodes' resources; restarting it");
                 bridge = start_bridge(&opts.binary, &file, host, opts.ready_timeout, stop)?;
             }
             for l in local.iter_mut().filter(|l| !l.done) {

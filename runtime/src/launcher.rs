@@ -575,7 +575,8 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
                 if *restarts >= MAX_RESTARTS {
                     bail!("this host's bridge ended ({status}) after {MAX_RESTARTS} restarts; not restarting it again");
                 }
-                eprintln!("[launcher] this host's bridge ended ({status}); restarting it");
+                let cleaned = clean_dead_nodes();
+                eprintln!("[launcher] this host's bridge ended ({status}); removed {cleaned} dead nodes' resources; restarting it");
                 *restarts += 1;
                 *child = start_bridge(&opts.binary, file, here.as_deref().expect("a host"), opts.ready_timeout, stop)?;
             }

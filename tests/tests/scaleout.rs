@@ -127,11 +127,10 @@ fn agent() -> &'static Path {
     })
 }
 
-const EPISODES: usize = 24;
-
-fn graph_file(hosts: &TwoHosts, graph: &str, dir: &Path) -> PathBuf {
+/// A graph of `grid:cardinals:go_to` with its perception process on host b.
+fn graph_file(hosts: &TwoHosts, graph: &str, episodes: usize, dir: &Path) -> PathBuf {
     let text = format!(
-        "graph = \"{graph}\"\nrun = \"{}\"\ncombos = \"grid:cardinals:go_to\"\nepisodes = {EPISODES}\nenvs = 8\n\n\
+        "graph = \"{graph}\"\nrun = \"{}\"\ncombos = \"grid:cardinals:go_to\"\nepisodes = {episodes}\nenvs = 8\n\n\
          [[host]]\nname = \"a\"\nendpoint = \"{}\"\n[[host]]\nname = \"b\"\nendpoint = \"{}\"\n\n\
          [[process]]\nname = \"perception-grid\"\nrole = \"perception\"\nspace = \"grid\"\nhost = \"b\"\n",
         agent().display(),
@@ -147,57 +146,144 @@ fn read(path: &Path) -> String {
     std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
-#[test]
-fn a_perception_module_on_another_host_plays_exactly_the_episodes_of_one_host_and_of_coin_eval() {
-    let Some(hosts) = TwoHosts::new("T1", 1) else { return };
-    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("scaleout-t1-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("a folder");
-    let graph = graph_file(&hosts, "t1", &dir);
+/// A child's standard error, gathered by a thread, and a channel that says when a line
+/// holding `signal` has come.
+fn gather(child: &mut Child, signal: &'static str) -> (std::thread::JoinHandle<String>, std::sync::mpsc::Receiver<()>) {
+    let stderr = child.stderr.take().expect("a piped stderr");
+    let (tx, rx) = std::sync::mpsc::channel();
+    let handle = std::thread::spawn(move || {
+        use std::io::BufRead;
+        let mut all = String::new();
+        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            if line.contains(signal) {
+                let _ = tx.send(());
+            }
+            all.push_str(&line);
+            all.push('\n');
+        }
+        all
+    });
+    (handle, rx)
+}
+
+/// What a launch across the two hosts gave.
+struct Played {
+    episodes: String,
+    stats: serde_json::Value,
+    a_log: String,
+    b_log: String,
+}
+
+/// Launches `graph` on host a with `coin host` on b; once b's module has plugged in, runs
+/// `during` (an outage, a kill) while the episodes play.
+fn play_across(hosts: &TwoHosts, graph: &Path, dir: &Path, during: impl FnOnce()) -> Played {
     let mut b = hosts.on("b", &coin_binary()).args(["host", "--join", &hosts.endpoint("a"), "--patience", "60"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("coin host");
-    let across = dir.join("across.jsonl");
-    let stats = dir.join("stats.json");
+    let (b_err, plugged) = gather(&mut b, "plugged the grid module");
+    let (episodes, stats) = (dir.join("across.jsonl"), dir.join("stats.json"));
     let mut a = hosts
         .on("a", &coin_binary())
         .arg("launch")
-        .arg(&graph)
+        .arg(graph)
         .arg("--episodes-out")
-        .arg(&across)
+        .arg(&episodes)
         .arg("--stats")
         .arg(&stats)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
         .expect("coin launch");
-    let launched = wait(&mut a, Duration::from_secs(120), "the launch");
+    let (a_err, _) = gather(&mut a, "never");
+    if plugged.recv_timeout(Duration::from_secs(60)).is_ok() {
+        during();
+    }
+    let launched = wait(&mut a, Duration::from_secs(180), "the launch");
     let joined = wait(&mut b, Duration::from_secs(30), "coin host");
-    let log = |c: &mut Child| {
-        let mut s = String::new();
-        std::io::Read::read_to_string(c.stderr.as_mut().expect("stderr"), &mut s).expect("a log");
-        s
-    };
-    let (a_log, b_log) = (log(&mut a), log(&mut b));
+    let (a_log, b_log) = (a_err.join().expect("a's log"), b_err.join().expect("b's log"));
     assert!(launched.success(), "the launch failed ({launched}):\n{a_log}\nhost b:\n{b_log}");
     assert!(joined.success(), "coin host failed ({joined}):\n{b_log}");
-    assert!(b_log.contains("plugged the grid module"), "the module ran on host b:\n{b_log}");
+    Played { episodes: read(&episodes), stats: serde_json::from_str(&read(&stats)).expect("the stats"), a_log, b_log }
+}
 
+/// `coin eval`'s episodes of the graph's agent.
+fn evaluated(episodes: usize, dir: &Path) -> String {
+    let eval = dir.join("eval.jsonl");
+    run(coin().arg("eval").arg("--run").arg(agent()).args(["--combos", "grid:cardinals:go_to", "--episodes", &episodes.to_string(), "--episodes-out"]).arg(&eval));
+    read(&eval)
+}
+
+fn lost(stats: &serde_json::Value) -> u64 {
+    stats["messages"].as_object().expect("messages by process").values().map(|m| m["lost"].as_u64().expect("lost")).sum()
+}
+
+fn scratch(test: &str) -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("scaleout-{test}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("a folder");
+    dir
+}
+
+#[test]
+fn a_perception_module_on_another_host_plays_exactly_the_episodes_of_one_host_and_of_coin_eval() {
+    let Some(hosts) = TwoHosts::new("T1", 1) else { return };
+    let dir = scratch("t1");
+    let episodes = 24;
+    let graph = graph_file(&hosts, "t1", episodes, &dir);
+    let played = play_across(&hosts, &graph, &dir, || {});
+    assert!(played.b_log.contains("plugged the grid module"), "the module ran on host b:\n{}", played.b_log);
     let one_host = dir.join("one-host.jsonl");
     let local = dir.join("local.toml");
     std::fs::write(&local, read(&graph).split("[[host]]").next().unwrap().replace("\"t1\"", "\"t1local\"")).expect("a graph file");
     run(coin().arg("launch").arg(&local).arg("--episodes-out").arg(&one_host));
-    let eval = dir.join("eval.jsonl");
-    run(coin().arg("eval").arg("--run").arg(agent()).args(["--combos", "grid:cardinals:go_to", "--episodes", &EPISODES.to_string(), "--episodes-out"]).arg(&eval));
-    let episodes = read(&across);
-    assert_eq!(episodes.lines().count(), EPISODES);
+    assert_eq!(played.episodes.lines().count(), episodes);
     // Played, not just ended: the agent completes GoTo episodes.
-    assert!(episodes.contains("\"success\":true"), "no episode succeeded:\n{episodes}");
-    assert_eq!(episodes, read(&one_host), "two hosts and one play the same episodes");
-    assert_eq!(episodes, read(&eval), "and coin eval's");
-    let stats: serde_json::Value = serde_json::from_str(&read(&stats)).expect("the stats");
-    let lost: u64 = stats["messages"].as_object().expect("messages by process").values().map(|m| m["lost"].as_u64().expect("lost")).sum();
-    assert_eq!(lost, 0, "no message lost: {}", stats["messages"]);
-    assert!(stats["messages"]["perception:grid"]["received"].as_u64().is_some_and(|n| n > 0), "host b's process reported: {}", stats["messages"]);
+    assert!(played.episodes.contains("\"success\":true"), "no episode succeeded:\n{}", played.episodes);
+    assert_eq!(played.episodes, read(&one_host), "two hosts and one play the same episodes");
+    assert_eq!(played.episodes, evaluated(episodes, &dir), "and coin eval's");
+    assert_eq!(lost(&played.stats), 0, "no message lost: {}", played.stats["messages"]);
+    let grid = &played.stats["messages"]["perception:grid"]["received"];
+    assert!(grid.as_u64().is_some_and(|n| n > 0), "host b's process reported: {}", played.stats["messages"]);
     for h in ["a", "b"] {
         assert_eq!(hosts.leftovers(h), Vec::<String>::new(), "nothing of the graph is left on host {h}");
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Takes host a's end of the link down for `outage`, then up again.
+fn outage(hosts: &TwoHosts, outage: Duration) {
+    let link = |state: &str| sh(&format!("ip -n coin{t}a link set cv{t}a {state}", t = hosts.tag));
+    std::thread::sleep(Duration::from_millis(500));
+    link("down");
+    std::thread::sleep(outage);
+    link("up");
+}
+
+#[test]
+fn a_link_down_for_three_seconds_mid_run_changes_no_episode_and_loses_no_message() {
+    let Some(hosts) = TwoHosts::new("T2", 2) else { return };
+    let dir = scratch("t2");
+    let episodes = 800;
+    let graph = graph_file(&hosts, "t2", episodes, &dir);
+    let played = play_across(&hosts, &graph, &dir, || outage(&hosts, Duration::from_secs(3)));
+    assert!(!played.a_log.contains("out of reach"), "within the lease the module stays plugged:\n{}", played.a_log);
+    assert_eq!(played.episodes, evaluated(episodes, &dir), "the evaluator's episodes, none unserved");
+    assert_eq!(lost(&played.stats), 0, "no message lost: {}", played.stats["messages"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn past_the_lease_and_a_killed_bridge_the_remote_module_is_unplugged_then_served_again() {
+    let Some(hosts) = TwoHosts::new("T3", 3) else { return };
+    let dir = scratch("t3");
+    let episodes = 800;
+    let graph = graph_file(&hosts, "t3", episodes, &dir);
+    let played = play_across(&hosts, &graph, &dir, || {
+        outage(&hosts, Duration::from_secs(8));
+        std::thread::sleep(Duration::from_millis(500));
+        // Host b's bridge (its graph file lives in coin host's scratch folder).
+        sh("pkill -KILL -f '[c]oin bridge --graph-file .*coin-host-t3-'");
+    });
+    assert!(played.a_log.contains("out of reach; its space is unplugged"), "past the lease the module is declared gone:\n{}", played.a_log);
+    assert!(played.a_log.contains("is back; its space is served again"), "and served again:\n{}", played.a_log);
+    assert!(played.b_log.contains("the bridge ended"), "host b restarted its bridge:\n{}", played.b_log);
+    assert_eq!(played.episodes, evaluated(episodes, &dir), "interrupted episodes are played again: the evaluator's episodes");
     let _ = std::fs::remove_dir_all(&dir);
 }

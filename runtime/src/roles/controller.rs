@@ -132,6 +132,9 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
     let mut plugged: [Option<Plugged>; 6] = Default::default();
     // Senders replaced or removed: their late messages are dropped without a word.
     let mut retired: BTreeSet<u64> = BTreeSet::new();
+    // Modules unplugged because their node was not seen alive: one on another host was only
+    // out of reach (a link down past the lease), and is plugged in again when it is seen.
+    let mut lost: [Option<Plugged>; 6] = Default::default();
     let mut last_served = Instant::now() - Duration::from_secs(1);
     let mut last_liveness = Instant::now();
     let mut changed = true;
@@ -155,13 +158,25 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
             let mut alive: BTreeSet<String> = crate::transport::alive_nodes().into_iter().map(|(id, _)| id).collect();
             alive.extend(remote.alive());
             for (k, p) in plugged.iter_mut().enumerate() {
+                if p.is_some() {
+                    // Another module took the space since.
+                    lost[k] = None;
+                }
                 if let Some(m) = p
                     && m.since.elapsed() > REMOTE_GRACE
                     && !alive.contains(&m.node)
                 {
-                    eprintln!("[{role}] the {} module ({:#x}) died; its space is unplugged", ObservationSpace::ALL[k], m.sender);
+                    eprintln!("[{role}] the {} module ({:#x}) died or is out of reach; its space is unplugged", ObservationSpace::ALL[k], m.sender);
                     retired.insert(m.sender);
-                    *p = None;
+                    lost[k] = p.take();
+                    changed = true;
+                }
+                if p.is_none()
+                    && let Some(m) = lost[k].take_if(|m| alive.contains(&m.node))
+                {
+                    eprintln!("[{role}] the {} module ({:#x}) is back; its space is served again", ObservationSpace::ALL[k], m.sender);
+                    retired.remove(&m.sender);
+                    *p = Some(Plugged { since: Instant::now(), ..m });
                     changed = true;
                 }
             }

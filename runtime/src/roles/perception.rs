@@ -22,6 +22,10 @@ use crate::transport::{Ipc, Ports, view};
 
 /// How long the controller may publish no served table before a module takes it for gone.
 const CONTROLLER_SILENCE: Duration = Duration::from_secs(30);
+/// How long the controller's table may name no module for this space before this one ends:
+/// a controller that lost sight of it (its host's link down past the lease) takes it back
+/// as soon as it sees it alive, which the first tables after the link returns may not show.
+const UNPLUGGED_GRACE: Duration = Duration::from_secs(2);
 
 pub struct PerceptionConfig {
     pub graph: String,
@@ -137,10 +141,16 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
     let mut serving: Option<u64> = None;
 
     let mut heard = std::time::Instant::now();
+    // Since when the controller's table names no module for this space (see below).
+    let mut unserved_since: Option<std::time::Instant> = None;
     loop {
         if let Some(now) = super::latest_served(&served, ports.graph)? {
             heard = std::time::Instant::now();
-            let mine = now.by_space[cfg.space.index()] == ports.sender;
+            let by = now.by_space[cfg.space.index()];
+            let mine = by == ports.sender;
+            if by != 0 {
+                unserved_since = None;
+            }
             if mine {
                 serving = Some(now.controller);
             } else if serving.is_some_and(|c| c != now.controller) {
@@ -148,6 +158,9 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
                 eprintln!("[{role}] a new controller ({:#x}) is serving; registering again", now.controller);
                 plug()?;
                 (serving, accepted) = (None, std::time::Instant::now());
+            } else if by == 0 && serving.is_some() && unserved_since.get_or_insert_with(std::time::Instant::now).elapsed() < UNPLUGGED_GRACE {
+                // None named: unplugged, or out of the controller's reach a while (another
+                // host's link was down), after which it takes this module back.
             } else if serving.is_some() || accepted.elapsed() > Duration::from_secs(5) {
                 // The controller that took this module names another for its space, or none.
                 eprintln!("[{role}] the controller no longer takes this module's embeddings (replaced or unplugged); ending");
