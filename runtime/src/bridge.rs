@@ -193,7 +193,10 @@ fn outbound(
             .map_err(|e| anyhow::anyhow!("a zenoh publisher on {key}: {e}"))?;
         ends.push((inbox, publisher));
     }
-    let waitset = WaitSetBuilder::new().create::<crate::transport::Ipc>().map_err(|e| anyhow::anyhow!("a waitset: {e:?}"))?;
+    let waitset = WaitSetBuilder::new()
+        // SIGTERM is the bridge's to handle (it stops it), not iceoryx2's.
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<crate::transport::Ipc>().map_err(|e| anyhow::anyhow!("a waitset: {e:?}"))?;
     let _guards = ends
         .iter()
         .map(|(i, _)| waitset.attach_notification(&i.listener).map_err(|e| anyhow::anyhow!("attaching {}: {e:?}", i.name)))
@@ -237,6 +240,20 @@ fn outbound(
                 publisher.put(wire).wait().map_err(|e| anyhow::anyhow!("forwarding on {}: {e}", inbox.name))?;
                 carried.out.fetch_add(1, Ordering::Relaxed);
             }
+        }
+    }
+    // The first host's bridge ends with its launcher: it tells the other hosts' processes and
+    // agents to stop, so a launcher that died leaves nothing running anywhere (after an
+    // orderly end they have had their Stop already, and a second changes nothing).
+    if graph.first_host().is_some_and(|h| h.name == host) {
+        let down = service_name(&graph.name, "control", "down");
+        if let Some((_, publisher)) = ends.iter().find(|(_, p)| p.key_expr().as_str() == down) {
+            let mut h = Header::new(Kind::Stop, ports.graph, ports.sender, 0);
+            h.dtype = DType::U8 as u32;
+            h.seq = 1;
+            let _ = publisher.put(h.to_wire().to_vec()).wait();
+            // Puts are sent by zenoh's own threads: give them the time to leave.
+            std::thread::sleep(Duration::from_millis(500));
         }
     }
     Ok(())
@@ -360,12 +377,21 @@ fn requests_out(graph: &Graph, host: &str, session: &zenoh::Session, stop: &Atom
         let server = ports.server(&ports.open_service(&service, &space, patience)?)?;
         servers.push((rpc_key(graph, &service, &space), there.to_string(), server));
     }
-    let waitset = WaitSetBuilder::new().create::<crate::transport::Ipc>().map_err(|e| anyhow::anyhow!("a waitset: {e:?}"))?;
+    let waitset = WaitSetBuilder::new()
+        // SIGTERM is the bridge's to handle (it stops it), not iceoryx2's.
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<crate::transport::Ipc>().map_err(|e| anyhow::anyhow!("a waitset: {e:?}"))?;
     let _guards = servers
         .iter()
         .map(|(_, _, s)| waitset.attach_notification(&s.listener).map_err(|e| anyhow::anyhow!("attaching {}: {e:?}", s.name)))
         .collect::<anyhow::Result<Vec<_>>>()?;
     while !stop.load(Ordering::Relaxed) {
+        if servers.is_empty() {
+            // Every server is on this host: nothing to relay (a wait set with nothing attached
+            // does not wait).
+            std::thread::sleep(Duration::from_millis(100));
+            continue;
+        }
         let _ = waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, Duration::from_millis(100));
         for (key, there, server) in &servers {
             server.drain_events();

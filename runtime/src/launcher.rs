@@ -256,10 +256,12 @@ pub fn start_bridge(binary: &std::path::Path, graph_file: &std::path::Path, host
     c.arg("bridge").arg("--graph-file").arg(graph_file).args(["--host", host]);
     c.stdout(std::process::Stdio::piped());
     c.process_group(0);
+    // SIGTERM, not SIGKILL, when this process dies: the bridge then stops the other hosts and
+    // removes what the graph left on this one.
     // SAFETY: prctl is async-signal-safe; this runs in the child between fork and exec.
     unsafe {
         c.pre_exec(|| {
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
             Ok(())
         });
     }

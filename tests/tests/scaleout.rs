@@ -115,6 +115,20 @@ fn wait(child: &mut Child, limit: Duration, what: &str) -> std::process::ExitSta
     }
 }
 
+/// Waits for `child` up to `limit`; past that kills it and gives `None`.
+fn wait_or_kill(child: &mut Child, limit: Duration) -> Option<std::process::ExitStatus> {
+    let deadline = Instant::now() + limit;
+    while Instant::now() < deadline {
+        if let Some(status) = child.try_wait().expect("try_wait") {
+            return Some(status);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    None
+}
+
 /// A small GoTo agent in a folder both hosts see (`/tmp` is each host's own), made once.
 fn agent() -> &'static Path {
     static RUN: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
@@ -146,24 +160,37 @@ fn read(path: &Path) -> String {
     std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
-/// A child's standard error, gathered by a thread, and a channel that says when a line
-/// holding `signal` has come.
-fn gather(child: &mut Child, signal: &'static str) -> (std::thread::JoinHandle<String>, std::sync::mpsc::Receiver<()>) {
+/// A child's standard error as a thread gathers it (its children may hold the pipe open, so
+/// it is read as far as it has come, never waited for to end).
+#[derive(Clone, Default)]
+struct Log(std::sync::Arc<std::sync::Mutex<String>>);
+
+impl Log {
+    fn join(&self) -> Result<String, ()> {
+        // What has come by now, after a moment for the last lines in the pipe.
+        std::thread::sleep(Duration::from_millis(200));
+        Ok(self.0.lock().expect("the log").clone())
+    }
+}
+
+/// Gathers `child`'s standard error; the channel says when a line holding `signal` has come.
+fn gather(child: &mut Child, signal: &'static str) -> (Log, std::sync::mpsc::Receiver<()>) {
     let stderr = child.stderr.take().expect("a piped stderr");
     let (tx, rx) = std::sync::mpsc::channel();
-    let handle = std::thread::spawn(move || {
+    let log = Log::default();
+    let all = log.0.clone();
+    std::thread::spawn(move || {
         use std::io::BufRead;
-        let mut all = String::new();
         for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
             if line.contains(signal) {
                 let _ = tx.send(());
             }
+            let mut all = all.lock().expect("the log");
             all.push_str(&line);
             all.push('\n');
         }
-        all
     });
-    (handle, rx)
+    (log, rx)
 }
 
 /// What a launch across the two hosts gave.
@@ -247,6 +274,46 @@ fn a_perception_module_on_another_host_plays_exactly_the_episodes_of_one_host_an
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+#[test]
+fn the_hosts_share_no_memory_and_a_killed_launcher_leaves_nothing_on_either() {
+    let Some(hosts) = TwoHosts::new("T4", 4) else { return };
+    let dir = scratch("t4");
+    // Each host's /dev/shm is its own file system, and neither is this machine's.
+    let device = |h: Option<&str>| {
+        let mut c = match h {
+            Some(h) => hosts.on(h, Path::new("stat")),
+            None => Command::new("stat"),
+        };
+        String::from_utf8_lossy(&run(c.args(["-c", "%d", "/dev/shm"])).stdout).trim().to_string()
+    };
+    let (a, b, here) = (device(Some("a")), device(Some("b")), device(None));
+    assert!(a != b && a != here && b != here, "/dev/shm devices: a {a}, b {b}, this machine {here}");
+    let graph = graph_file(&hosts, "t4", 100_000, &dir);
+    let mut b = hosts.on("b", &coin_binary()).args(["host", "--join", &hosts.endpoint("a"), "--patience", "60"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("coin host");
+    let (b_err, plugged) = gather(&mut b, "plugged the grid module");
+    let a_log = dir.join("launch.log");
+    let mut a = hosts.on("a", &coin_binary()).arg("launch").arg(&graph).stdout(Stdio::null()).stderr(std::fs::File::create(&a_log).expect("a log")).spawn().expect("coin launch");
+    plugged.recv_timeout(Duration::from_secs(60)).expect("host b's module plugged in");
+    std::thread::sleep(Duration::from_secs(1));
+    // While it plays, host b holds the graph's services of its own.
+    assert!(!hosts.leftovers("b").is_empty(), "host b has services while the graph runs");
+    a.kill().expect("SIGKILL the launcher");
+    let _ = a.wait();
+    let joined = wait_or_kill(&mut b, Duration::from_secs(30));
+    let b_log = b_err.join().expect("b's log");
+    assert!(joined.is_some_and(|s| s.success()), "coin host ends cleanly when the launcher is gone ({joined:?}):\n{b_log}\nhost a:\n{}", read(&a_log));
+    let pids = |h: &str| String::from_utf8_lossy(&run(Command::new("ip").args(["netns", "pids", &format!("coin{}{h}", hosts.tag)])).stdout).trim().to_string();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    for h in ["a", "b"] {
+        while !(hosts.leftovers(h).is_empty() && pids(h).is_empty()) && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        assert_eq!(hosts.leftovers(h), Vec::<String>::new(), "nothing of the graph is left on host {h}");
+        assert_eq!(pids(h), "", "no process is left on host {h}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// Takes host a's end of the link down for `outage`, then up again.
 fn outage(hosts: &TwoHosts, outage: Duration) {
     let link = |state: &str| sh(&format!("ip -n coin{t}a link set cv{t}a {state}", t = hosts.tag));
@@ -285,5 +352,65 @@ fn past_the_lease_and_a_killed_bridge_the_remote_module_is_unplugged_then_served
     assert!(played.a_log.contains("is back; its space is served again"), "and served again:\n{}", played.a_log);
     assert!(played.b_log.contains("the bridge ended"), "host b restarted its bridge:\n{}", played.b_log);
     assert_eq!(played.episodes, evaluated(episodes, &dir), "interrupted episodes are played again: the evaluator's episodes");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_module_trained_on_host_b_against_the_controller_on_host_a_plugs_in_and_plays() {
+    let Some(hosts) = TwoHosts::new("T5", 5) else { return };
+    let dir = scratch("t5");
+    let episodes = 100;
+    run(coin().args(["data", "gen", "--combos", "list:cardinals:go_to", "--episodes", "100", "--out"]).arg(dir.join("list-data")));
+    // Every process on host a; list has no module until one is plugged in from host b.
+    let text = format!(
+        "graph = \"t5\"\nrun = \"{}\"\ncombos = \"grid:cardinals:go_to,list:cardinals:go_to\"\nepisodes = {episodes}\nenvs = 8\nunplugged = [\"list\"]\n\n\
+         [[host]]\nname = \"a\"\nendpoint = \"{}\"\n[[host]]\nname = \"b\"\nendpoint = \"{}\"\n",
+        agent().display(),
+        hosts.endpoint("a"),
+        hosts.endpoint("b")
+    );
+    let graph = dir.join("t5.toml");
+    std::fs::write(&graph, text).expect("the graph file");
+    let mut b = hosts.on("b", &coin_binary()).args(["host", "--join", &hosts.endpoint("a"), "--patience", "60"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("coin host");
+    let (b_err, joined_line) = gather(&mut b, "starting 0 processes");
+    let out = dir.join("across.jsonl");
+    let mut a = hosts
+        .on("a", &coin_binary())
+        .arg("launch")
+        .arg(&graph)
+        .args(["--unserved-timeout", "600", "--episodes-out"])
+        .arg(&out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("coin launch");
+    let (a_err, _) = gather(&mut a, "never");
+    joined_line.recv_timeout(Duration::from_secs(60)).expect("host b joined");
+    let mut trainer = hosts
+        .on("b", &coin_binary())
+        .args(["plug", "train", "--space", "list", "--graph", "t5", "--epochs", "2", "--watch", "0", "--data"])
+        .arg(dir.join("list-data"))
+        .arg("--out")
+        .arg(dir.join("plug-list"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("coin plug train");
+    let (trainer_err, _) = gather(&mut trainer, "never");
+    let trained = wait(&mut trainer, Duration::from_secs(300), "coin plug train on host b");
+    let trainer_log = trainer_err.join().expect("the trainer's log");
+    assert!(trained.success(), "training on host b against host a's controller failed ({trained}):\n{trainer_log}");
+    assert!(trainer_log.contains("epoch 2:") && trainer_log.contains("plugged in: list"), "{trainer_log}");
+    let launched = wait(&mut a, Duration::from_secs(300), "the launch");
+    let joined = wait(&mut b, Duration::from_secs(30), "coin host");
+    let (a_log, b_log) = (a_err.join().expect("a's log"), b_err.join().expect("b's log"));
+    assert!(launched.success(), "the launch failed ({launched}):\n{a_log}\nhost b:\n{b_log}");
+    assert!(joined.success(), "coin host failed ({joined}):\n{b_log}");
+    let played = read(&out);
+    let list: Vec<&str> = played.lines().filter(|l| l.contains("list:")).collect();
+    assert_eq!(list.len(), episodes, "every list episode was played by the module from host b");
+    assert!(list.iter().all(|l| !l.contains("\"steps\":0")), "none unserved: {list:?}");
+    let grid: String = played.lines().filter(|l| l.contains("grid:")).map(|l| format!("{l}\n")).collect();
+    assert_eq!(grid, evaluated(episodes, &dir), "the grid episodes are the evaluator's");
     let _ = std::fs::remove_dir_all(&dir);
 }

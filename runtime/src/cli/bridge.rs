@@ -30,7 +30,21 @@ pub fn run(a: BridgeArgs) -> anyhow::Result<()> {
     let term = stop.clone();
     let _ = signal_hook_flag(libc::SIGTERM, term);
     let carried = bridge::Carried::default();
-    bridge::run(&graph, &a.host, &bridge::BridgeOptions::default(), &stop, &carried)?;
+    // SAFETY: getppid has no preconditions.
+    let parent = unsafe { libc::getppid() };
+    let result = bridge::run(&graph, &a.host, &bridge::BridgeOptions::default(), &stop, &carried);
+    // SAFETY: as above.
+    if unsafe { libc::getppid() } != parent {
+        // Its starter died (the launcher or `coin host`, killed): the graph's other processes
+        // here died with it. Remove what they left, and the starter's scratch folder.
+        std::thread::sleep(std::time::Duration::from_millis(300));
+        let cleaned = coin_runtime::launcher::clean_dead_nodes();
+        if let Some(dir) = a.graph_file.parent().filter(|d| d.file_name().is_some_and(|n| n.to_string_lossy().starts_with("coin-"))) {
+            let _ = std::fs::remove_dir_all(dir);
+        }
+        eprintln!("[bridge {}] its starter is gone: removed {cleaned} dead nodes' resources", a.host);
+    }
+    result?;
     eprintln!(
         "[bridge {}] carried {} messages out and {} in; refused {}",
         a.host,
