@@ -1,7 +1,8 @@
 //! One graph across two hosts, the hosts made on this machine: two network namespaces joined by
 //! a veth pair (addresses in 10.231.0.0/16, which exist only inside them), each with its own
-//! mount namespace holding a private tmpfs on `/dev/shm` and `/tmp`, so the hosts share no
-//! memory and talk only over the link. Processes enter them with `nsenter` on the persisted
+//! mount namespace holding a private tmpfs on `/dev/shm` and `/tmp` (with the workspace
+//! bound back in where it lives under /tmp), so the hosts share no memory and talk only over
+//! the link. Processes enter them with `nsenter` on the persisted
 //! namespace files. Needs root (CI runs as root); elsewhere each test says it is skipped. The
 //! namespaces are removed at the end of each test, pass or fail.
 
@@ -50,10 +51,15 @@ impl TwoHosts {
         let (d, t, s) = (hosts.dir.display(), &hosts.tag, subnet);
         // The folder holding the namespace files must not propagate mounts.
         sh(&format!("mkdir -p {d} && mount --bind {d} {d} && mount --make-private {d}"));
+        // The workspace (the `coin` binary, the test's run folders) stays where it is, also when
+        // it lives under /tmp, as a fresh clone may: it is bound back over the private /tmp.
+        let ws = Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace").canonicalize().expect("the workspace's path");
+        let ws = ws.display();
         for h in ["a", "b"] {
             sh(&format!(
-                "ip netns add coin{t}{h} && touch {d}/{h}.mnt && \
-                 unshare --mount={d}/{h}.mnt --propagation private sh -c 'mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp'"
+                "ip netns add coin{t}{h} && touch {d}/{h}.mnt && mkdir -p {d}/{h}.ws && \
+                 unshare --mount={d}/{h}.mnt --propagation private sh -c \
+                 'mount --bind {ws} {d}/{h}.ws && mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp && mkdir -p {ws} && mount --bind {d}/{h}.ws {ws}'"
             ));
         }
         sh(&format!(
@@ -86,13 +92,14 @@ impl TwoHosts {
 impl Drop for TwoHosts {
     fn drop(&mut self) {
         let (d, t) = (self.dir.display(), &self.tag);
-        // Whatever still runs in them first, then the namespaces, the mounts and the folder.
+        // Whatever still runs in them first, then the namespaces, the mounts and the folder
+        // (rmdir, never rm -r: the workspace was bound under it inside the namespaces).
         let _ = Command::new("sh")
             .args([
                 "-c",
                 &format!(
                     "for h in a b; do ip netns pids coin{t}$h 2>/dev/null | xargs -r kill -9; ip netns del coin{t}$h 2>/dev/null; \
-                     umount {d}/$h.mnt 2>/dev/null; done; umount {d} 2>/dev/null; rm -rf {d}"
+                     umount {d}/$h.mnt 2>/dev/null; rm -f {d}/$h.mnt; rmdir {d}/$h.ws 2>/dev/null; done; umount {d} 2>/dev/null; rmdir {d}"
                 ),
             ])
             .status();
