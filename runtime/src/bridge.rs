@@ -71,13 +71,7 @@ pub fn zenoh_config(graph: &Graph, host: &str, opts: &BridgeOptions) -> anyhow::
         format!("host '{host}' is not in the graph; its hosts are {:?}", graph.hosts.iter().map(|h| &h.name).collect::<Vec<_>>())
     })?;
     let others: Vec<&str> = graph.hosts.iter().filter(|h| h.name != host).map(|h| h.endpoint.as_str()).collect();
-    let mut c = zenoh::Config::default();
-    let set = |c: &mut zenoh::Config, key: &str, value: String| c.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"));
-    set(&mut c, "mode", "\"peer\"".into())?;
-    set(&mut c, "listen/endpoints", serde_json::to_string(&[&me.endpoint])?)?;
-    set(&mut c, "connect/endpoints", serde_json::to_string(&others)?)?;
-    set(&mut c, "scouting/multicast/enabled", "false".into())?;
-    set(&mut c, "scouting/gossip/enabled", "false".into())?;
+    let mut c = peer_config(&[&me.endpoint], &others)?;
     set(&mut c, "transport/link/tx/lease", opts.lease.as_millis().to_string())?;
     // A blocked put closes the link after this long: far beyond any stall a graph has, so that
     // only the lease (a silent host) ends a session.
@@ -85,6 +79,23 @@ pub fn zenoh_config(graph: &Graph, host: &str, opts: &BridgeOptions) -> anyhow::
     // Messages up to the schema's limit, in one piece after defragmentation.
     set(&mut c, "transport/link/rx/max_message_size", (MAX_PAYLOAD + Header::WIRE_LEN).to_string())?;
     Ok(c)
+}
+
+/// A zenoh peer listening on `listen` and connecting to `connect`, and to nothing it would
+/// find by itself (no multicast scouting, no gossip).
+pub fn peer_config(listen: &[&str], connect: &[&str]) -> anyhow::Result<zenoh::Config> {
+    let mut c = zenoh::Config::default();
+    set(&mut c, "mode", "\"peer\"".into())?;
+    set(&mut c, "listen/endpoints", serde_json::to_string(listen)?)?;
+    set(&mut c, "connect/endpoints", serde_json::to_string(connect)?)?;
+    set(&mut c, "scouting/multicast/enabled", "false".into())?;
+    set(&mut c, "scouting/gossip/enabled", "false".into())?;
+    Ok(c)
+}
+
+/// Sets `key` to the JSON5 `value`.
+fn set(c: &mut zenoh::Config, key: &str, value: String) -> anyhow::Result<()> {
+    c.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))
 }
 
 /// The streams processes of `host` read, by the graph's placement: their inputs, the error

@@ -23,13 +23,7 @@ use crate::transport::Ports;
 /// Asks the bridge at `endpoint` for its graph (the first graph that answers), for up to
 /// `patience`.
 pub fn fetch_graph(endpoint: &str, patience: Duration, stop: &AtomicBool) -> anyhow::Result<Graph> {
-    let mut c = zenoh::Config::default();
-    let set = |c: &mut zenoh::Config, key: &str, value: String| c.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"));
-    set(&mut c, "mode", "\"peer\"".into())?;
-    set(&mut c, "listen/endpoints", "[]".into())?;
-    set(&mut c, "connect/endpoints", serde_json::to_string(&[endpoint])?)?;
-    set(&mut c, "scouting/multicast/enabled", "false".into())?;
-    set(&mut c, "scouting/gossip/enabled", "false".into())?;
+    let c = crate::bridge::peer_config(&[], &[endpoint])?;
     let session = zenoh::open(c).wait().map_err(|e| anyhow::anyhow!("a zenoh session to {endpoint}: {e}"))?;
     let deadline = Instant::now() + patience;
     let graph = loop {
