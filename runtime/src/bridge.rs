@@ -45,10 +45,6 @@ use crate::launcher::{StreamName, rpc_services_of, streams_of};
 use crate::schema::{DType, Header, Kind, MAX_PAYLOAD, service_name};
 use crate::transport::{Inbox, Outbox, Ports};
 
-/// What the bridge prints on its standard output once the other hosts' bridges subscribe to
-/// what they read from this host: its starter waits for it before starting processes.
-pub const READY: &str = crate::launcher::READY_LINE;
-
 /// How long a host may stay silent before the others take it (and its processes) for gone.
 pub const DEFAULT_LEASE: Duration = Duration::from_secs(5);
 
@@ -235,7 +231,7 @@ fn outbound(
     {
         use std::io::Write;
         let mut out = std::io::stdout().lock();
-        writeln!(out, "{READY}")?;
+        writeln!(out, "{}", crate::launcher::READY_LINE)?;
         out.flush()?;
     }
     while !stop.load(Ordering::Relaxed) {

@@ -295,8 +295,8 @@ pub fn start_bridge(binary: &std::path::Path, graph_file: &std::path::Path, host
     }
 }
 
-/// What `coin bridge` prints once it is ready (`bridge::READY`, which needs the `scaleout`
-/// feature; the launcher only reads it).
+/// What `coin bridge` prints on its standard output once the other hosts' bridges subscribe
+/// to what they read from this host; its starter waits for it before starting processes.
 pub const READY_LINE: &str = "bridge ready";
 
 /// Ends a bridge child: SIGTERM, then SIGKILL after a few seconds.

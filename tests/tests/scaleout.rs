@@ -200,6 +200,11 @@ fn gather(child: &mut Child, signal: &'static str) -> (Log, std::sync::mpsc::Rec
     (log, rx)
 }
 
+/// `coin host --join` on host b, its standard error piped.
+fn join_b(hosts: &TwoHosts) -> Child {
+    hosts.on("b", &coin_binary()).args(["host", "--join", &hosts.endpoint("a"), "--patience", "60"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("coin host")
+}
+
 /// What a launch across the two hosts gave.
 struct Played {
     episodes: String,
@@ -211,7 +216,7 @@ struct Played {
 /// Launches `graph` on host a with `coin host` on b; once b's module has plugged in, runs
 /// `during` (an outage, a kill) while the episodes play.
 fn play_across(hosts: &TwoHosts, graph: &Path, dir: &Path, during: impl FnOnce()) -> Played {
-    let mut b = hosts.on("b", &coin_binary()).args(["host", "--join", &hosts.endpoint("a"), "--patience", "60"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("coin host");
+    let mut b = join_b(&hosts);
     let (b_err, plugged) = gather(&mut b, "plugged the grid module");
     let (episodes, stats) = (dir.join("across.jsonl"), dir.join("stats.json"));
     let mut a = hosts
@@ -296,7 +301,7 @@ fn the_hosts_share_no_memory_and_a_killed_launcher_leaves_nothing_on_either() {
     let (a, b, here) = (device(Some("a")), device(Some("b")), device(None));
     assert!(a != b && a != here && b != here, "/dev/shm devices: a {a}, b {b}, this machine {here}");
     let graph = graph_file(&hosts, "t4", 100_000, &dir);
-    let mut b = hosts.on("b", &coin_binary()).args(["host", "--join", &hosts.endpoint("a"), "--patience", "60"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("coin host");
+    let mut b = join_b(&hosts);
     let (b_err, plugged) = gather(&mut b, "plugged the grid module");
     let a_log = dir.join("launch.log");
     let mut a = hosts.on("a", &coin_binary()).arg("launch").arg(&graph).stdout(Stdio::null()).stderr(std::fs::File::create(&a_log).expect("a log")).spawn().expect("coin launch");
@@ -378,7 +383,7 @@ fn a_module_trained_on_host_b_against_the_controller_on_host_a_plugs_in_and_play
     );
     let graph = dir.join("t5.toml");
     std::fs::write(&graph, text).expect("the graph file");
-    let mut b = hosts.on("b", &coin_binary()).args(["host", "--join", &hosts.endpoint("a"), "--patience", "60"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("coin host");
+    let mut b = join_b(&hosts);
     let (b_err, joined_line) = gather(&mut b, "starting 0 processes");
     let out = dir.join("across.jsonl");
     let mut a = hosts
