@@ -7,6 +7,7 @@ mod hotplug;
 mod learn;
 mod mistakes;
 mod python;
+mod scaleout;
 mod soak;
 mod train;
 
@@ -40,11 +41,18 @@ enum Command {
     /// Python: `coin_gym` through Gymnasium beside MiniGrid and `SyncVectorEnv`, and
     /// `Agent.act` beside `coin eval`.
     Python(python::PythonArgs),
+    /// A graph across two hosts made on this machine (network namespaces, needs root): per-hop
+    /// latency through the bridges beside one host, steps/s with perception on the other host
+    /// beside all on one, the bridges' CPU.
+    Scaleout(scaleout::ScaleoutArgs),
     /// A markdown table (mean ± std over seeds, minimum) of `learn` results.
     LearnTable(learn::TableArgs),
     /// (Internal) the far end of the per-hop measurement.
     #[command(hide = true)]
     GraphEcho(graph::EchoArgs),
+    /// (Internal) an end of the scale-out per-hop measurement.
+    #[command(hide = true)]
+    ScaleoutHop(scaleout::HopArgs),
 }
 
 /// The `coin` binary built beside this one, which the graph benchmarks launch.
@@ -68,5 +76,7 @@ fn main() -> anyhow::Result<()> {
         Command::Learn(a) => learn::run(a),
         Command::LearnTable(a) => learn::table(a),
         Command::GraphEcho(a) => graph::echo(a),
+        Command::Scaleout(a) => scaleout::run(a),
+        Command::ScaleoutHop(a) => scaleout::hop(a),
     }
 }

@@ -5,6 +5,7 @@
 //! a running one. [`icl`] plays the in-context setting with any program as the policy.
 //! With the `scaleout` feature, [`bridge`] carries a graph's streams between hosts over zenoh
 //! and [`host`] runs a host's share of a graph that spans hosts.
+//! [`twohosts`] makes two hosts on one machine (network namespaces) to test and measure that.
 
 #[cfg(feature = "scaleout")]
 pub mod bridge;
@@ -17,3 +18,4 @@ pub mod plug;
 pub mod roles;
 pub mod schema;
 pub mod transport;
+pub mod twohosts;

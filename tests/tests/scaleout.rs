@@ -1,25 +1,15 @@
-//! One graph across two hosts, the hosts made on this machine: two network namespaces joined by
-//! a veth pair (addresses in 10.231.0.0/16, which exist only inside them), each with its own
-//! mount namespace holding a private tmpfs on `/dev/shm` and `/tmp` (with the workspace
-//! bound back in where it lives under /tmp), so the hosts share no memory and talk only over
-//! the link. Processes enter them with `nsenter` on the persisted
-//! namespace files. Needs root (CI runs as root); elsewhere each test says it is skipped. The
-//! namespaces are removed at the end of each test, pass or fail.
+//! One graph across two hosts, the hosts made on this machine by [`TwoHosts`]: two network
+//! namespaces joined by a veth pair, each with its own private `/dev/shm` and `/tmp`, so the
+//! hosts share no memory and talk only over the link. Needs root (CI runs as root); elsewhere
+//! each test says it is skipped. The namespaces are removed at the end of each test, pass or
+//! fail.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+use coin_runtime::twohosts::TwoHosts;
 use coin_tests::{coin, coin_binary};
-
-/// Two hosts, `a` and `b`, for one test.
-struct TwoHosts {
-    /// Namespace and interface names start with it (`coin<tag>a`, ...).
-    tag: String,
-    /// Where the mount namespaces are persisted.
-    dir: PathBuf,
-    subnet: u8,
-}
 
 fn run(cmd: &mut Command) -> Output {
     let out = cmd.output().unwrap_or_else(|e| panic!("{cmd:?}: {e}"));
@@ -27,83 +17,15 @@ fn run(cmd: &mut Command) -> Output {
     out
 }
 
-fn sh(script: &str) -> Output {
-    run(Command::new("sh").args(["-c", script]))
-}
-
-impl TwoHosts {
-    /// Makes the hosts; `None` (and a line saying why) where this machine cannot.
-    fn new(test: &str, subnet: u8) -> Option<TwoHosts> {
-        // SAFETY: geteuid has no preconditions.
-        if unsafe { libc::geteuid() } != 0 {
-            eprintln!("skipped {test}: making network namespaces needs root (CI runs as root)");
-            return None;
-        }
-        for tool in ["ip", "unshare", "nsenter", "mount"] {
-            if Command::new("sh").args(["-c", &format!("command -v {tool}")]).output().map_or(true, |o| !o.status.success()) {
-                eprintln!("skipped {test}: `{tool}` is not installed");
-                return None;
-            }
-        }
-        let tag = format!("{}{subnet}", std::process::id() % 10_000);
-        let dir = PathBuf::from(format!("/run/coin-hosts-{tag}"));
-        let hosts = TwoHosts { tag, dir, subnet };
-        let (d, t, s) = (hosts.dir.display(), &hosts.tag, subnet);
-        // The folder holding the namespace files must not propagate mounts.
-        sh(&format!("mkdir -p {d} && mount --bind {d} {d} && mount --make-private {d}"));
-        // The workspace (the `coin` binary, the test's run folders) stays where it is, also when
-        // it lives under /tmp, as a fresh clone may: it is bound back over the private /tmp.
-        let ws = Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace").canonicalize().expect("the workspace's path");
-        let ws = ws.display();
-        for h in ["a", "b"] {
-            sh(&format!(
-                "ip netns add coin{t}{h} && touch {d}/{h}.mnt && mkdir -p {d}/{h}.ws && \
-                 unshare --mount={d}/{h}.mnt --propagation private sh -c \
-                 'mount --bind {ws} {d}/{h}.ws && mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp && mkdir -p {ws} && mount --bind {d}/{h}.ws {ws}'"
-            ));
-        }
-        sh(&format!(
-            "ip link add cv{t}a type veth peer name cv{t}b && ip link set cv{t}a netns coin{t}a && ip link set cv{t}b netns coin{t}b && \
-             ip -n coin{t}a addr add 10.231.{s}.1/30 dev cv{t}a && ip -n coin{t}b addr add 10.231.{s}.2/30 dev cv{t}b && \
-             ip -n coin{t}a link set lo up && ip -n coin{t}b link set lo up && ip -n coin{t}a link set cv{t}a up && ip -n coin{t}b link set cv{t}b up"
-        ));
-        Some(hosts)
+/// The two hosts of one test; `None` (and a line saying why) where this machine cannot make
+/// them. The workspace (the `coin` binary, the tests' run folders) is seen inside both.
+fn two_hosts(test: &str, subnet: u8) -> Option<TwoHosts> {
+    if let Some(why) = TwoHosts::unavailable() {
+        eprintln!("skipped {test}: {why}");
+        return None;
     }
-
-    fn endpoint(&self, host: &str) -> String {
-        format!("tcp/10.231.{}.{}:7447", self.subnet, if host == "a" { 1 } else { 2 })
-    }
-
-    /// `program args..` to run on `host`.
-    fn on(&self, host: &str, program: &Path) -> Command {
-        let mut c = Command::new("nsenter");
-        c.arg(format!("--net=/run/netns/coin{}{host}", self.tag)).arg(format!("--mount={}/{host}.mnt", self.dir.display())).arg("--").arg(program);
-        c
-    }
-
-    /// What `host`'s `/dev/shm` and iceoryx2 folders hold: the files iceoryx2 keeps for every
-    /// user of it (its global management file, its empty folders) left out.
-    fn leftovers(&self, host: &str) -> Vec<String> {
-        let out = run(self.on(host, Path::new("sh")).args(["-c", "ls -A /dev/shm; find /tmp/iceoryx2 -mindepth 2 2>/dev/null"]));
-        String::from_utf8_lossy(&out.stdout).lines().filter(|l| !l.ends_with("global_mgmt")).map(str::to_string).collect()
-    }
-}
-
-impl Drop for TwoHosts {
-    fn drop(&mut self) {
-        let (d, t) = (self.dir.display(), &self.tag);
-        // Whatever still runs in them first, then the namespaces, the mounts and the folder
-        // (rmdir, never rm -r: the workspace was bound under it inside the namespaces).
-        let _ = Command::new("sh")
-            .args([
-                "-c",
-                &format!(
-                    "for h in a b; do ip netns pids coin{t}$h 2>/dev/null | xargs -r kill -9; ip netns del coin{t}$h 2>/dev/null; \
-                     umount {d}/$h.mnt 2>/dev/null; rm -f {d}/$h.mnt; rmdir {d}/$h.ws 2>/dev/null; done; umount {d} 2>/dev/null; rmdir {d}"
-                ),
-            ])
-            .status();
-    }
+    let ws = Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace");
+    Some(TwoHosts::new(subnet, &[ws]).expect("two hosts"))
 }
 
 /// Waits for `child` up to `limit`; kills it past that.
@@ -262,7 +184,7 @@ fn scratch(test: &str) -> PathBuf {
 
 #[test]
 fn a_perception_module_on_another_host_plays_exactly_the_episodes_of_one_host_and_of_coin_eval() {
-    let Some(hosts) = TwoHosts::new("T1", 1) else { return };
+    let Some(hosts) = two_hosts("T1", 1) else { return };
     let dir = scratch("t1");
     let episodes = 24;
     let graph = graph_file(&hosts, "t1", episodes, &dir);
@@ -281,14 +203,14 @@ fn a_perception_module_on_another_host_plays_exactly_the_episodes_of_one_host_an
     let grid = &played.stats["messages"]["perception:grid"]["received"];
     assert!(grid.as_u64().is_some_and(|n| n > 0), "host b's process reported: {}", played.stats["messages"]);
     for h in ["a", "b"] {
-        assert_eq!(hosts.leftovers(h), Vec::<String>::new(), "nothing of the graph is left on host {h}");
+        assert_eq!(hosts.leftovers(h).expect("leftovers"), Vec::<String>::new(), "nothing of the graph is left on host {h}");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn the_hosts_share_no_memory_and_a_killed_launcher_leaves_nothing_on_either() {
-    let Some(hosts) = TwoHosts::new("T4", 4) else { return };
+    let Some(hosts) = two_hosts("T4", 4) else { return };
     let dir = scratch("t4");
     // Each host's /dev/shm is its own file system, and neither is this machine's.
     let device = |h: Option<&str>| {
@@ -308,36 +230,35 @@ fn the_hosts_share_no_memory_and_a_killed_launcher_leaves_nothing_on_either() {
     plugged.recv_timeout(Duration::from_secs(60)).expect("host b's module plugged in");
     std::thread::sleep(Duration::from_secs(1));
     // While it plays, host b holds the graph's services of its own.
-    assert!(!hosts.leftovers("b").is_empty(), "host b has services while the graph runs");
+    assert!(!hosts.leftovers("b").expect("leftovers").is_empty(), "host b has services while the graph runs");
     a.kill().expect("SIGKILL the launcher");
     let _ = a.wait();
     let joined = wait_or_kill(&mut b, Duration::from_secs(30));
     let b_log = b_err.join().expect("b's log");
     assert!(joined.is_some_and(|s| s.success()), "coin host ends cleanly when the launcher is gone ({joined:?}):\n{b_log}\nhost a:\n{}", read(&a_log));
-    let pids = |h: &str| String::from_utf8_lossy(&run(Command::new("ip").args(["netns", "pids", &format!("coin{}{h}", hosts.tag)])).stdout).trim().to_string();
+    let pids = |h: &str| hosts.pids(h).expect("the hosts' processes");
     let deadline = Instant::now() + Duration::from_secs(10);
     for h in ["a", "b"] {
-        while !(hosts.leftovers(h).is_empty() && pids(h).is_empty()) && Instant::now() < deadline {
+        while !(hosts.leftovers(h).expect("leftovers").is_empty() && pids(h).is_empty()) && Instant::now() < deadline {
             std::thread::sleep(Duration::from_millis(100));
         }
-        assert_eq!(hosts.leftovers(h), Vec::<String>::new(), "nothing of the graph is left on host {h}");
-        assert_eq!(pids(h), "", "no process is left on host {h}");
+        assert_eq!(hosts.leftovers(h).expect("leftovers"), Vec::<String>::new(), "nothing of the graph is left on host {h}");
+        assert_eq!(pids(h), Vec::<u32>::new(), "no process is left on host {h}");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Takes host a's end of the link down for `outage`, then up again.
 fn outage(hosts: &TwoHosts, outage: Duration) {
-    let link = |state: &str| sh(&format!("ip -n coin{t}a link set cv{t}a {state}", t = hosts.tag));
     std::thread::sleep(Duration::from_millis(500));
-    link("down");
+    hosts.set_link("a", false).expect("the link down");
     std::thread::sleep(outage);
-    link("up");
+    hosts.set_link("a", true).expect("the link up");
 }
 
 #[test]
 fn a_link_down_for_three_seconds_mid_run_changes_no_episode_and_loses_no_message() {
-    let Some(hosts) = TwoHosts::new("T2", 2) else { return };
+    let Some(hosts) = two_hosts("T2", 2) else { return };
     let dir = scratch("t2");
     let episodes = 800;
     let graph = graph_file(&hosts, "t2", episodes, &dir);
@@ -350,7 +271,7 @@ fn a_link_down_for_three_seconds_mid_run_changes_no_episode_and_loses_no_message
 
 #[test]
 fn past_the_lease_and_a_killed_bridge_the_remote_module_is_unplugged_then_served_again() {
-    let Some(hosts) = TwoHosts::new("T3", 3) else { return };
+    let Some(hosts) = two_hosts("T3", 3) else { return };
     let dir = scratch("t3");
     let episodes = 800;
     let graph = graph_file(&hosts, "t3", episodes, &dir);
@@ -358,7 +279,7 @@ fn past_the_lease_and_a_killed_bridge_the_remote_module_is_unplugged_then_served
         outage(&hosts, Duration::from_secs(8));
         std::thread::sleep(Duration::from_millis(500));
         // Host b's bridge (its graph file lives in coin host's scratch folder).
-        sh("pkill -KILL -f '[c]oin bridge --graph-file .*coin-host-t3-'");
+        run(Command::new("pkill").args(["-KILL", "-f", "[c]oin bridge --graph-file .*coin-host-t3-"]));
     });
     assert!(played.a_log.contains("out of reach; its space is unplugged"), "past the lease the module is declared gone:\n{}", played.a_log);
     assert!(played.a_log.contains("is back; its space is served again"), "and served again:\n{}", played.a_log);
@@ -369,7 +290,7 @@ fn past_the_lease_and_a_killed_bridge_the_remote_module_is_unplugged_then_served
 
 #[test]
 fn a_module_trained_on_host_b_against_the_controller_on_host_a_plugs_in_and_plays() {
-    let Some(hosts) = TwoHosts::new("T5", 5) else { return };
+    let Some(hosts) = two_hosts("T5", 5) else { return };
     let dir = scratch("t5");
     let episodes = 100;
     run(coin().args(["data", "gen", "--combos", "list:cardinals:go_to", "--episodes", "100", "--out"]).arg(dir.join("list-data")));
