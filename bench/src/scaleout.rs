@@ -290,7 +290,8 @@ impl CpuWatch {
     /// (the bridges' CPU seconds, every process's).
     fn totals(&self) -> (f64, f64) {
         let seen = self.seen.lock().expect("the readings");
-        (seen.values().filter(|v| v.0).map(|v| v.1).sum(), seen.values().map(|v| v.1).sum())
+        let sum = |bridges_only: bool| seen.values().filter(|v| v.0 || !bridges_only).fold(0.0, |t, v| t + v.1);
+        (sum(true), sum(false))
     }
 }
 
@@ -405,15 +406,13 @@ pub fn run(a: ScaleoutArgs) -> anyhow::Result<()> {
                 let (stats, bridges, all) = launch(&hosts, &coin, &file, &dir.path().join(format!("{name}.json")), across)?;
                 let seconds = stats["seconds"].as_f64().unwrap_or(f64::NAN);
                 let lost: u64 = stats["messages"].as_object().map_or(0, |m| m.values().filter_map(|v| v["lost"].as_u64()).sum());
-                measured.push(json!({
-                    "steps_per_s": stats["steps_per_s"],
-                    "seconds": seconds,
-                    "lost": lost,
-                    "cpu_s": all,
-                    "bridge_cpu_s": bridges,
-                    "bridge_cores": bridges / seconds,
-                    "bridge_share_of_graph_cpu": if all > 0.0 { bridges / all } else { 0.0 },
-                }));
+                let mut m = json!({"steps_per_s": stats["steps_per_s"], "seconds": seconds, "lost": lost, "cpu_s": all});
+                if across {
+                    m["bridge_cpu_s"] = json!(bridges);
+                    m["bridge_cores"] = json!(bridges / seconds);
+                    m["bridge_share_of_graph_cpu"] = json!(if all > 0.0 { bridges / all } else { 0.0 });
+                }
+                measured.push(m);
             }
             let (local, remote) = (&measured[0], &measured[1]);
             let ratio = remote["steps_per_s"].as_f64().unwrap_or(0.0) / local["steps_per_s"].as_f64().unwrap_or(f64::NAN);

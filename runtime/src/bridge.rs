@@ -61,32 +61,76 @@ impl Default for BridgeOptions {
 }
 
 /// The zenoh configuration of host `host`'s bridge: a peer listening on the host's endpoint,
-/// connecting to every other host's, with multicast scouting and gossip off.
+/// connecting to every other host's, with multicast scouting and gossip off; with the graph's
+/// `tls`, TLS only, mutual authentication and an access-control list (see [`access_control`]).
 pub fn zenoh_config(graph: &Graph, host: &str, opts: &BridgeOptions) -> anyhow::Result<zenoh::Config> {
     let me = graph.hosts.iter().find(|h| h.name == host).with_context(|| {
         format!("host '{host}' is not in the graph; its hosts are {:?}", graph.hosts.iter().map(|h| &h.name).collect::<Vec<_>>())
     })?;
     let others: Vec<&str> = graph.hosts.iter().filter(|h| h.name != host).map(|h| h.endpoint.as_str()).collect();
-    let mut c = peer_config(&[&me.endpoint], &others)?;
+    let mut c = peer_config(&[&me.endpoint], &others, graph.tls.as_deref())?;
     set(&mut c, "transport/link/tx/lease", opts.lease.as_millis().to_string())?;
     // A blocked put closes the link after this long: far beyond any stall a graph has, so that
     // only the lease (a silent host) ends a session.
     set(&mut c, "transport/link/tx/queue/congestion_control/block/wait_before_close", (3_600u64 * 1_000_000).to_string())?;
     // Messages up to the schema's limit, in one piece after defragmentation.
     set(&mut c, "transport/link/rx/max_message_size", (MAX_PAYLOAD + Header::WIRE_LEN).to_string())?;
+    if graph.tls.is_some() {
+        set(&mut c, "access_control", access_control(graph).to_string())?;
+    }
     Ok(c)
 }
 
 /// A zenoh peer listening on `listen` and connecting to `connect`, and to nothing it would
-/// find by itself (no multicast scouting, no gossip).
-pub fn peer_config(listen: &[&str], connect: &[&str]) -> anyhow::Result<zenoh::Config> {
+/// find by itself (no multicast scouting, no gossip). With `tls` (a folder holding this host's
+/// `ca.pem`, `cert.pem` and `key.pem`), its links are TLS only, and both ends of each link
+/// show a certificate the common CA signed (mutual authentication).
+pub fn peer_config(listen: &[&str], connect: &[&str], tls: Option<&std::path::Path>) -> anyhow::Result<zenoh::Config> {
     let mut c = zenoh::Config::default();
     set(&mut c, "mode", "\"peer\"".into())?;
     set(&mut c, "listen/endpoints", serde_json::to_string(listen)?)?;
     set(&mut c, "connect/endpoints", serde_json::to_string(connect)?)?;
     set(&mut c, "scouting/multicast/enabled", "false".into())?;
     set(&mut c, "scouting/gossip/enabled", "false".into())?;
+    if let Some(dir) = tls {
+        let file = |name: &str| -> anyhow::Result<String> {
+            let path = dir.join(name);
+            if !path.is_file() {
+                bail!("the tls folder {} has no {name}: it holds this host's ca.pem (the CA every host's certificate is signed by), cert.pem and key.pem", dir.display());
+            }
+            Ok(serde_json::to_string(&path.to_string_lossy())?)
+        };
+        let (ca, cert, key) = (file("ca.pem")?, file("cert.pem")?, file("key.pem")?);
+        set(&mut c, "transport/link/protocols", "[\"tls\"]".into())?;
+        set(&mut c, "transport/link/tls/root_ca_certificate", ca)?;
+        for side in ["listen", "connect"] {
+            set(&mut c, &format!("transport/link/tls/{side}_certificate"), cert.clone())?;
+            set(&mut c, &format!("transport/link/tls/{side}_private_key"), key.clone())?;
+        }
+        set(&mut c, "transport/link/tls/enable_mtls", "true".into())?;
+    }
     Ok(c)
+}
+
+/// The bridge's access-control list for a graph with `tls`: every message on `coin/<graph>/**`
+/// (and the query for the graph that `coin host --join` sends) is allowed, in and out, over TLS
+/// links whose far end's certificate names one of the graph's hosts (its common name); anything
+/// else is denied.
+pub fn access_control(graph: &Graph) -> serde_json::Value {
+    let hosts: Vec<&str> = graph.hosts.iter().map(|h| h.name.as_str()).collect();
+    serde_json::json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": [{
+            "id": "graph",
+            "messages": ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"],
+            "flows": ["ingress", "egress"],
+            "permission": "allow",
+            "key_exprs": [format!("coin/{}/**", graph.name), "coin/*/graph".to_string()],
+        }],
+        "subjects": [{"id": "hosts", "cert_common_names": hosts, "link_protocols": ["tls"]}],
+        "policies": [{"id": "hosts-on-the-graph", "rules": ["graph"], "subjects": ["hosts"]}],
+    })
 }
 
 /// Sets `key` to the JSON5 `value`.

@@ -102,6 +102,11 @@ pub struct GraphFile {
     /// Observation spaces whose perception module is not started with the graph.
     #[serde(default)]
     pub unplugged: Vec<String>,
+    /// For a graph across hosts: the folder (the same path on every host) holding each host's
+    /// `ca.pem`, `cert.pem` and `key.pem`; its bridges then talk TLS with mutual
+    /// authentication, and take only the graph's hosts' certificates for `coin/<graph>/**`.
+    #[serde(default)]
+    pub tls: Option<PathBuf>,
     #[serde(default, rename = "host")]
     pub hosts: Vec<Host>,
     #[serde(default, rename = "process")]
@@ -129,6 +134,8 @@ pub struct Graph {
     pub unplugged: Vec<ObservationSpace>,
     /// Empty for a graph on one host; else the first is the launcher's.
     pub hosts: Vec<Host>,
+    /// See [`GraphFile::tls`].
+    pub tls: Option<PathBuf>,
     /// Every process, its `host` filled in when the graph spans hosts.
     pub processes: Vec<ProcessSpec>,
 }
@@ -167,6 +174,7 @@ impl Graph {
             envs,
             json: None,
             unplugged: unplugged.iter().map(|s| s.name().to_string()).collect(),
+            tls: None,
             hosts: vec![],
             processes: vec![],
         }
@@ -212,6 +220,7 @@ impl Graph {
             envs: self.envs,
             json: self.json.clone(),
             unplugged: self.unplugged.iter().map(|s| s.name().to_string()).collect(),
+            tls: self.tls.clone(),
             hosts: self.hosts.clone(),
             processes: self.processes.clone(),
         };
@@ -245,6 +254,11 @@ impl Graph {
         {
             g.json = Some(base.join(j));
         }
+        if let Some(t) = &g.tls
+            && t.is_relative()
+        {
+            g.tls = Some(base.join(t));
+        }
         Ok(g)
     }
 }
@@ -267,6 +281,11 @@ impl GraphFile {
         let acts: BTreeSet<ActionSpace> = combos.iter().map(|c| c.action).collect();
         let unplugged: BTreeSet<ObservationSpace> =
             self.unplugged.iter().map(|s| s.parse::<ObservationSpace>().map_err(|e| format!("unplugged: {e}"))).collect::<Result<_, _>>()?;
+        if let Some(t) = &self.tls
+            && self.hosts.is_empty()
+        {
+            return Err(format!("tls = '{}' is for a graph across hosts, and this one lists no [[host]]", t.display()));
+        }
         let mut hosts = BTreeSet::new();
         for h in &self.hosts {
             if h.name.is_empty() || !h.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
@@ -277,6 +296,12 @@ impl GraphFile {
             }
             if !(h.endpoint.starts_with("tcp/") || h.endpoint.starts_with("tls/")) || !h.endpoint.contains(':') {
                 return Err(format!("host '{}': endpoint '{}' must be tcp/ADDRESS:PORT or tls/ADDRESS:PORT", h.name, h.endpoint));
+            }
+            // One protocol for the graph: with `tls`, only TLS links are taken.
+            match (&self.tls, h.endpoint.starts_with("tls/")) {
+                (Some(_), false) => return Err(format!("host '{}': endpoint '{}' must be tls/ADDRESS:PORT, since the graph sets tls", h.name, h.endpoint)),
+                (None, true) => return Err(format!("host '{}': endpoint '{}' is TLS, but the graph sets no tls folder of certificates", h.name, h.endpoint)),
+                _ => {}
             }
         }
         let mut names = BTreeSet::new();
@@ -350,7 +375,7 @@ impl GraphFile {
             }
         }
         let unplugged = unplugged.into_iter().collect();
-        Ok(Graph { name: self.graph, run: self.run, combos, episodes: self.episodes, envs: self.envs, json: self.json, unplugged, hosts: self.hosts, processes })
+        Ok(Graph { name: self.graph, run: self.run, combos, episodes: self.episodes, envs: self.envs, json: self.json, unplugged, hosts: self.hosts, tls: self.tls, processes })
     }
 }
 
@@ -412,5 +437,13 @@ mod tests {
         assert!(bad(&placed.replace("tcp/10.0.0.2:7447", "10.0.0.2")).contains("endpoint '10.0.0.2'"));
         assert!(bad(&placed.replace("name = \"b\"", "name = \"a\"")).contains("host 'a' appears twice"));
         assert_eq!(Graph::from_toml(&g.to_toml()).unwrap(), g, "the graph crosses to the other hosts as it is");
+        // TLS: all endpoints or none, and only across hosts.
+        let tls = format!("tls = \"certs\"\n{}", placed.replace("tcp/", "tls/"));
+        let g = GraphFile::resolve(toml::from_str(&tls).unwrap()).unwrap();
+        assert_eq!(g.tls.as_deref(), Some(Path::new("certs")));
+        assert_eq!(Graph::from_toml(&g.to_toml()).unwrap(), g, "tls crosses too");
+        assert!(bad(&tls.replacen("tls/", "tcp/", 1)).contains("endpoint 'tcp/10.0.0.1:7447' must be tls/"));
+        assert!(bad(&placed.replacen("tcp/", "tls/", 1)).contains("sets no tls folder"));
+        assert!(bad(&format!("tls = \"certs\"\n{base}")).contains("lists no [[host]]"));
     }
 }

@@ -21,9 +21,9 @@ use crate::schema::Kind;
 use crate::transport::Ports;
 
 /// Asks the bridge at `endpoint` for its graph (the first graph that answers), for up to
-/// `patience`.
-pub fn fetch_graph(endpoint: &str, patience: Duration, stop: &AtomicBool) -> anyhow::Result<Graph> {
-    let c = crate::bridge::peer_config(&[], &[endpoint])?;
+/// `patience`; over TLS with this host's certificates in `tls` (see [`Graph::tls`]).
+pub fn fetch_graph(endpoint: &str, tls: Option<&std::path::Path>, patience: Duration, stop: &AtomicBool) -> anyhow::Result<Graph> {
+    let c = crate::bridge::peer_config(&[], &[endpoint], tls)?;
     let session = zenoh::open(c).wait().map_err(|e| anyhow::anyhow!("a zenoh session to {endpoint}: {e}"))?;
     let deadline = Instant::now() + patience;
     let graph = loop {

@@ -122,9 +122,15 @@ fn gather(child: &mut Child, signal: &'static str) -> (Log, std::sync::mpsc::Rec
     (log, rx)
 }
 
-/// `coin host --join` on host b, its standard error piped.
-fn join_b(hosts: &TwoHosts) -> Child {
-    hosts.on("b", &coin_binary()).args(["host", "--join", &hosts.endpoint("a"), "--patience", "60"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("coin host")
+/// `coin host --join` on host b, its standard error piped; with b's certificates for a graph
+/// with `tls`.
+fn join_b(hosts: &TwoHosts, tls: Option<&Path>) -> Child {
+    let mut c = hosts.on("b", &coin_binary());
+    match tls {
+        Some(dir) => c.args(["host", "--join", &hosts.endpoint("a").replace("tcp/", "tls/"), "--tls"]).arg(dir),
+        None => c.args(["host", "--join", &hosts.endpoint("a")]),
+    };
+    c.args(["--patience", "60"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("coin host")
 }
 
 /// What a launch across the two hosts gave.
@@ -137,8 +143,8 @@ struct Played {
 
 /// Launches `graph` on host a with `coin host` on b; once b's module has plugged in, runs
 /// `during` (an outage, a kill) while the episodes play.
-fn play_across(hosts: &TwoHosts, graph: &Path, dir: &Path, during: impl FnOnce()) -> Played {
-    let mut b = join_b(&hosts);
+fn play_across(hosts: &TwoHosts, graph: &Path, dir: &Path, tls: Option<&Path>, during: impl FnOnce()) -> Played {
+    let mut b = join_b(hosts, tls);
     let (b_err, plugged) = gather(&mut b, "plugged the grid module");
     let (episodes, stats) = (dir.join("across.jsonl"), dir.join("stats.json"));
     let mut a = hosts
@@ -188,7 +194,7 @@ fn a_perception_module_on_another_host_plays_exactly_the_episodes_of_one_host_an
     let dir = scratch("t1");
     let episodes = 24;
     let graph = graph_file(&hosts, "t1", episodes, &dir);
-    let played = play_across(&hosts, &graph, &dir, || {});
+    let played = play_across(&hosts, &graph, &dir, None, || {});
     assert!(played.b_log.contains("plugged the grid module"), "the module ran on host b:\n{}", played.b_log);
     let one_host = dir.join("one-host.jsonl");
     let local = dir.join("local.toml");
@@ -223,7 +229,7 @@ fn the_hosts_share_no_memory_and_a_killed_launcher_leaves_nothing_on_either() {
     let (a, b, here) = (device(Some("a")), device(Some("b")), device(None));
     assert!(a != b && a != here && b != here, "/dev/shm devices: a {a}, b {b}, this machine {here}");
     let graph = graph_file(&hosts, "t4", 100_000, &dir);
-    let mut b = join_b(&hosts);
+    let mut b = join_b(&hosts, None);
     let (b_err, plugged) = gather(&mut b, "plugged the grid module");
     let a_log = dir.join("launch.log");
     let mut a = hosts.on("a", &coin_binary()).arg("launch").arg(&graph).stdout(Stdio::null()).stderr(std::fs::File::create(&a_log).expect("a log")).spawn().expect("coin launch");
@@ -262,7 +268,7 @@ fn a_link_down_for_three_seconds_mid_run_changes_no_episode_and_loses_no_message
     let dir = scratch("t2");
     let episodes = 800;
     let graph = graph_file(&hosts, "t2", episodes, &dir);
-    let played = play_across(&hosts, &graph, &dir, || outage(&hosts, Duration::from_secs(3)));
+    let played = play_across(&hosts, &graph, &dir, None, || outage(&hosts, Duration::from_secs(3)));
     assert!(!played.a_log.contains("out of reach"), "within the lease the module stays plugged:\n{}", played.a_log);
     assert_eq!(played.episodes, evaluated(episodes, &dir), "the evaluator's episodes, none unserved");
     assert_eq!(lost(&played.stats), 0, "no message lost: {}", played.stats["messages"]);
@@ -275,7 +281,7 @@ fn past_the_lease_and_a_killed_bridge_the_remote_module_is_unplugged_then_served
     let dir = scratch("t3");
     let episodes = 800;
     let graph = graph_file(&hosts, "t3", episodes, &dir);
-    let played = play_across(&hosts, &graph, &dir, || {
+    let played = play_across(&hosts, &graph, &dir, None, || {
         outage(&hosts, Duration::from_secs(8));
         std::thread::sleep(Duration::from_millis(500));
         // Host b's bridge (its graph file lives in coin host's scratch folder).
@@ -304,7 +310,7 @@ fn a_module_trained_on_host_b_against_the_controller_on_host_a_plugs_in_and_play
     );
     let graph = dir.join("t5.toml");
     std::fs::write(&graph, text).expect("the graph file");
-    let mut b = join_b(&hosts);
+    let mut b = join_b(&hosts, None);
     let (b_err, joined_line) = gather(&mut b, "starting 0 processes");
     let out = dir.join("across.jsonl");
     let mut a = hosts
@@ -345,5 +351,81 @@ fn a_module_trained_on_host_b_against_the_controller_on_host_a_plugs_in_and_play
     assert!(list.iter().all(|l| !l.contains("\"steps\":0")), "none unserved: {list:?}");
     let grid: String = played.lines().filter(|l| l.contains("grid:")).map(|l| format!("{l}\n")).collect();
     assert_eq!(grid, evaluated(episodes, &dir), "the grid episodes are the evaluator's");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Certificates made for one test: a CA, and per host a folder of `ca.pem`, `cert.pem` and
+/// `key.pem` as a graph's `tls` and `coin host --tls` take them.
+struct Certificates {
+    ca: rcgen::Certificate,
+    ca_key: rcgen::KeyPair,
+}
+
+impl Certificates {
+    fn new(name: &str) -> Certificates {
+        let mut params = rcgen::CertificateParams::new(Vec::<String>::new()).expect("CA parameters");
+        params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+        params.distinguished_name.push(rcgen::DnType::CommonName, name);
+        params.key_usages = vec![rcgen::KeyUsagePurpose::KeyCertSign, rcgen::KeyUsagePurpose::DigitalSignature];
+        let ca_key = rcgen::KeyPair::generate().expect("a CA key");
+        Certificates { ca: params.self_signed(&ca_key).expect("the CA"), ca_key }
+    }
+
+    /// A folder holding the CA and a certificate naming `common_name`, valid for `address`.
+    fn host(&self, dir: &Path, common_name: &str, address: &str) -> PathBuf {
+        let mut params = rcgen::CertificateParams::new(vec![address.to_string()]).expect("host parameters");
+        params.distinguished_name.push(rcgen::DnType::CommonName, common_name);
+        params.extended_key_usages = vec![rcgen::ExtendedKeyUsagePurpose::ServerAuth, rcgen::ExtendedKeyUsagePurpose::ClientAuth];
+        let key = rcgen::KeyPair::generate().expect("a host key");
+        let cert = params.signed_by(&key, &self.ca, &self.ca_key).expect("a host certificate");
+        std::fs::create_dir_all(dir).expect("a folder");
+        std::fs::write(dir.join("ca.pem"), self.ca.pem()).expect("ca.pem");
+        std::fs::write(dir.join("cert.pem"), cert.pem()).expect("cert.pem");
+        std::fs::write(dir.join("key.pem"), key.serialize_pem()).expect("key.pem");
+        dir.to_path_buf()
+    }
+}
+
+#[test]
+fn over_tls_only_the_graphs_hosts_certificates_get_in_and_the_graph_plays_as_on_one_host() {
+    let Some(hosts) = two_hosts("T6", 6) else { return };
+    let dir = scratch("t6");
+    let episodes = 400;
+    let ca = Certificates::new("coin test CA");
+    let (a, b) = (ca.host(&dir.join("tls-a"), "a", &hosts.address("a")), ca.host(&dir.join("tls-b"), "b", &hosts.address("b")));
+    // Signed by the graph's CA, but not one of its hosts: only the access-control list keeps it out.
+    let mallory = ca.host(&dir.join("tls-mallory"), "mallory", &hosts.address("b"));
+    // Host b's name and address, but signed by another CA: TLS keeps it out.
+    let eve = Certificates::new("another CA").host(&dir.join("tls-eve"), "b", &hosts.address("b"));
+    let graph = graph_file(&hosts, "t6", episodes, &dir);
+    let text = format!("tls = \"{}\"\n{}", a.display(), read(&graph).replace("tcp/", "tls/"));
+    std::fs::write(&graph, text).expect("the graph file");
+    let intruders = std::cell::RefCell::new(Vec::new());
+    let played = play_across(&hosts, &graph, &dir, Some(&b), || {
+        let tls = hosts.endpoint("a").replace("tcp/", "tls/");
+        let mut tries: Vec<(&str, Child)> = [("mallory", Some(&mallory)), ("eve", Some(&eve)), ("plain TCP", None)]
+            .into_iter()
+            .map(|(who, certs)| {
+                let mut c = hosts.on("b", &coin_binary());
+                match certs {
+                    Some(certs) => c.args(["host", "--join", &tls, "--tls"]).arg(certs),
+                    None => c.args(["host", "--join", &hosts.endpoint("a")]),
+                };
+                (who, c.args(["--patience", "4"]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("coin host"))
+            })
+            .collect();
+        for (who, child) in &mut tries {
+            let (log, _) = gather(child, "never");
+            let status = wait(child, Duration::from_secs(60), who);
+            intruders.borrow_mut().push((who.to_string(), status, log.join().expect("its log")));
+        }
+    });
+    for (who, status, log) in intruders.into_inner() {
+        assert!(!status.success() && !log.contains("joined graph"), "{who} was kept out ({status}):\n{log}");
+        assert!(log.contains("no graph's first host answered"), "{who} got no answer:\n{log}");
+    }
+    assert!(played.b_log.contains("plugged the grid module"), "host b's own certificate got in:\n{}", played.b_log);
+    assert_eq!(played.episodes, evaluated(episodes, &dir), "the evaluator's episodes, over TLS");
+    assert_eq!(lost(&played.stats), 0, "no message lost: {}", played.stats["messages"]);
     let _ = std::fs::remove_dir_all(&dir);
 }
