@@ -42,6 +42,10 @@ pub struct ScaleoutArgs {
     /// Episodes per environment in each end-to-end run.
     #[arg(long, default_value_t = 4)]
     episodes_per_env: usize,
+    /// Pairs of end-to-end runs (one host, then across, or the other way round) per count;
+    /// the figures are the medians of the pairs' ratios.
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
     /// Write the results as JSON here too.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -361,7 +365,10 @@ pub fn run(a: ScaleoutArgs) -> anyhow::Result<()> {
     }
     let coin = crate::coin_binary()?;
     if !has_bridge(&coin) {
-        bail!("{} has no `coin bridge`: build it with the scale-out tests' features, `cargo build --release --workspace`", coin.display());
+        bail!("{} has no `coin bridge`: build it with the test command's features, `cargo test --release --workspace --no-run`", coin.display());
+    }
+    if a.rounds == 0 {
+        bail!("--rounds 0: at least one pair of end-to-end runs is needed");
     }
     if let Some(&big) = a.sizes.iter().find(|&&s| s > coin_runtime::schema::MAX_PAYLOAD - 4096) {
         bail!("hop size {big} is past what a message holds ({} bytes)", coin_runtime::schema::MAX_PAYLOAD);
@@ -399,32 +406,60 @@ pub fn run(a: ScaleoutArgs) -> anyhow::Result<()> {
         let mut rows = Vec::new();
         for &envs in &a.envs {
             let episodes = envs * a.episodes_per_env;
-            let mut measured = Vec::new();
-            for across in [false, true] {
-                let name = format!("sb{id}e{envs}{}", if across { "x" } else { "l" });
-                let file = graph_file(dir.path(), &name, &run, envs, episodes, across.then_some(&hosts))?;
-                let (stats, bridges, all) = launch(&hosts, &coin, &file, &dir.path().join(format!("{name}.json")), across)?;
-                let seconds = stats["seconds"].as_f64().unwrap_or(f64::NAN);
-                let lost: u64 = stats["messages"].as_object().map_or(0, |m| m.values().filter_map(|v| v["lost"].as_u64()).sum());
-                let mut m = json!({"steps_per_s": stats["steps_per_s"], "seconds": seconds, "lost": lost, "cpu_s": all});
-                if across {
-                    m["bridge_cpu_s"] = json!(bridges);
-                    m["bridge_cores"] = json!(bridges / seconds);
-                    m["bridge_share_of_graph_cpu"] = json!(if all > 0.0 { bridges / all } else { 0.0 });
+            let mut rounds = Vec::new();
+            for round in 0..a.rounds {
+                // Which goes first alternates, so a drift of the machine favours neither.
+                let mut pair = [serde_json::Value::Null, serde_json::Value::Null];
+                for across in if round % 2 == 0 { [false, true] } else { [true, false] } {
+                    let name = format!("sb{id}e{envs}r{round}{}", if across { "x" } else { "l" });
+                    let file = graph_file(dir.path(), &name, &run, envs, episodes, across.then_some(&hosts))?;
+                    let (stats, bridges, all) = launch(&hosts, &coin, &file, &dir.path().join(format!("{name}.json")), across)?;
+                    let seconds = stats["seconds"].as_f64().unwrap_or(f64::NAN);
+                    let lost: u64 = stats["messages"].as_object().map_or(0, |m| m.values().filter_map(|v| v["lost"].as_u64()).sum());
+                    let mut m = json!({"steps_per_s": stats["steps_per_s"], "seconds": seconds, "lost": lost, "cpu_s": all});
+                    if across {
+                        m["bridge_cpu_s"] = json!(bridges);
+                        m["bridge_cores"] = json!(bridges / seconds);
+                        m["bridge_share_of_graph_cpu"] = json!(if all > 0.0 { bridges / all } else { 0.0 });
+                    }
+                    pair[usize::from(across)] = m;
                 }
-                measured.push(m);
+                let [local, remote] = pair;
+                let ratio = remote["steps_per_s"].as_f64().unwrap_or(0.0) / local["steps_per_s"].as_f64().unwrap_or(f64::NAN);
+                let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(0.0);
+                println!(
+                    "envs {envs:>4} round {round}: one host {:8.0} steps/s | perception on b {:8.0} steps/s | {ratio:.3} x | bridges {:.2} cores, {:.0} % of the graph's CPU",
+                    f(&local, "steps_per_s"),
+                    f(&remote, "steps_per_s"),
+                    f(&remote, "bridge_cores"),
+                    f(&remote, "bridge_share_of_graph_cpu") * 100.0
+                );
+                rounds.push(json!({"one_host": local, "perception_on_b": remote, "ratio": ratio}));
             }
-            let (local, remote) = (&measured[0], &measured[1]);
-            let ratio = remote["steps_per_s"].as_f64().unwrap_or(0.0) / local["steps_per_s"].as_f64().unwrap_or(f64::NAN);
+            let median = |key: &dyn Fn(&serde_json::Value) -> f64| {
+                let mut v: Vec<f64> = rounds.iter().map(key).collect();
+                v.sort_by(f64::total_cmp);
+                v[v.len() / 2]
+            };
+            let ratio = median(&|r| r["ratio"].as_f64().unwrap_or(f64::NAN));
+            let bridge_cores = median(&|r| r["perception_on_b"]["bridge_cores"].as_f64().unwrap_or(f64::NAN));
+            let share = median(&|r| r["perception_on_b"]["bridge_share_of_graph_cpu"].as_f64().unwrap_or(f64::NAN));
             println!(
-                "envs {envs:>4}: one host {:8.0} steps/s | perception on b {:8.0} steps/s | {ratio:.3} x (cost {:.1} %) | bridges {:.2} cores, {:.0} % of the graph's CPU",
-                local["steps_per_s"].as_f64().unwrap_or(0.0),
-                remote["steps_per_s"].as_f64().unwrap_or(0.0),
+                "envs {envs:>4}: perception on b / one host {ratio:.3} x (cost {:.1} %), bridges {bridge_cores:.2} cores, {:.0} % of the graph's CPU (medians of {} rounds)",
                 (1.0 - ratio) * 100.0,
-                remote["bridge_cores"].as_f64().unwrap_or(0.0),
-                remote["bridge_share_of_graph_cpu"].as_f64().unwrap_or(0.0) * 100.0
+                share * 100.0,
+                rounds.len()
             );
-            rows.push(json!({"envs": envs, "episodes": episodes, "combos": COMBOS, "one_host": local, "perception_on_b": remote, "ratio": ratio, "cost_percent": (1.0 - ratio) * 100.0}));
+            rows.push(json!({
+                "envs": envs,
+                "episodes": episodes,
+                "combos": COMBOS,
+                "ratio_median": ratio,
+                "cost_percent_median": (1.0 - ratio) * 100.0,
+                "bridge_cores_median": bridge_cores,
+                "bridge_share_of_graph_cpu_median": share,
+                "rounds": rounds,
+            }));
         }
         results["end_to_end"] = json!(rows);
     }

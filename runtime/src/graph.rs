@@ -236,7 +236,9 @@ impl Graph {
     pub fn read(path: &Path) -> Result<Graph, String> {
         let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
         let file: GraphFile = toml::from_str(&text).map_err(|e| format!("{} is not a valid graph file: {e}", path.display()))?;
-        let base = path.parent().unwrap_or(Path::new("."));
+        // Absolute, so that the graph means the same when written elsewhere (the bridge's copy).
+        let base = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let base = std::path::absolute(base).map_err(|e| format!("{}: {e}", path.display()))?;
         let mut g = file.resolve().map_err(|e| format!("{}: {e}", path.display()))?;
         // Paths in the file are relative to it.
         if g.run.is_relative() {
@@ -445,5 +447,19 @@ mod tests {
         assert!(bad(&tls.replacen("tls/", "tcp/", 1)).contains("endpoint 'tcp/10.0.0.1:7447' must be tls/"));
         assert!(bad(&placed.replacen("tcp/", "tls/", 1)).contains("sets no tls folder"));
         assert!(bad(&format!("tls = \"certs\"\n{base}")).contains("lists no [[host]]"));
+    }
+
+    #[test]
+    fn a_graph_files_relative_paths_become_absolute_so_a_copy_elsewhere_means_the_same() {
+        // A folder given by a relative path, as `coin launch graph.toml` gives its file.
+        let dir = tempfile::tempdir_in(".").unwrap();
+        let relative = Path::new(".").join(dir.path().file_name().unwrap()).join("g.toml");
+        let hosts = "[[host]]\nname = \"a\"\nendpoint = \"tls/10.0.0.1:7447\"\n";
+        std::fs::write(&relative, format!("graph = \"g\"\nrun = \"r\"\ncombos = \"grid:cardinals:go_to\"\nepisodes = 1\ntls = \"certs\"\n{hosts}")).unwrap();
+        let g = Graph::read(&relative).unwrap();
+        let here = dir.path().canonicalize().unwrap();
+        assert!(g.run.is_absolute() && g.run.parent().unwrap().canonicalize().unwrap() == here, "{}", g.run.display());
+        let tls = g.tls.expect("tls");
+        assert!(tls.is_absolute() && tls.parent().unwrap().canonicalize().unwrap() == here, "{}", tls.display());
     }
 }
