@@ -197,8 +197,8 @@ pub fn hop(a: HopArgs) -> anyhow::Result<()> {
     result
 }
 
-/// Runs both ends of the hop measurement, `ping` on host a and `echo` on `echo_host`, and
-/// gives the ping's rows.
+/// Runs both ends of the hop measurement, the ping on host a and the echo on host b (across)
+/// or beside the ping (within one host), and gives the ping's rows.
 fn hops(hosts: &TwoHosts, graph_file: &Path, across: bool, a: &ScaleoutArgs) -> anyhow::Result<Vec<serde_json::Value>> {
     let me = std::env::current_exe()?;
     let sizes = a.sizes.iter().map(usize::to_string).collect::<Vec<_>>().join(",");

@@ -390,7 +390,8 @@ impl Certificates {
 fn over_tls_only_the_graphs_hosts_certificates_get_in_and_the_graph_plays_as_on_one_host() {
     let Some(hosts) = two_hosts("T6", 6) else { return };
     let dir = scratch("t6");
-    let episodes = 400;
+    // Enough that the graph still plays while the strangers try (4 s each, side by side).
+    let episodes = 800;
     let ca = Certificates::new("coin test CA");
     let (a, b) = (ca.host(&dir.join("tls-a"), "a", &hosts.address("a")), ca.host(&dir.join("tls-b"), "b", &hosts.address("b")));
     // Signed by the graph's CA, but not one of its hosts: only the access-control list keeps it out.
