@@ -25,7 +25,7 @@ use coin_runtime::graph::Graph;
 use coin_runtime::launcher::{create_services, start_bridge, stop_bridge};
 use coin_runtime::schema::{DType, Header, Kind};
 use coin_runtime::transport::{Inbox, Ports, view};
-use coin_runtime::twohosts::TwoHosts;
+use coin_runtime::twohosts::{TwoHosts, wait_or_kill};
 use serde_json::json;
 
 #[derive(Args)]
@@ -225,19 +225,6 @@ fn hops(hosts: &TwoHosts, graph_file: &Path, across: bool, a: &ScaleoutArgs) -> 
     Ok(serde_json::from_str(line)?)
 }
 
-fn wait_or_kill(child: &mut std::process::Child, limit: Duration) -> Option<std::process::ExitStatus> {
-    let deadline = Instant::now() + limit;
-    while Instant::now() < deadline {
-        if let Ok(Some(s)) = child.try_wait() {
-            return Some(s);
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-    None
-}
-
 /// CPU seconds of every process under some roots, sampled from `/proc` until stopped: each
 /// process's last reading is kept (a process that ends loses at most one interval).
 #[derive(Default)]
@@ -283,6 +270,7 @@ impl CpuWatch {
         let mut seen = self.seen.lock().expect("the readings");
         for (&pid, &s) in &cpu {
             if under(pid) {
+                // Read at every sample: a child's first reading may come between fork and exec.
                 let bridge = std::fs::read_to_string(format!("/proc/{pid}/cmdline")).is_ok_and(|c| c.split('\0').nth(1) == Some("bridge"));
                 let e = seen.entry(pid).or_insert((bridge, 0.0));
                 e.0 |= bridge;
@@ -304,10 +292,8 @@ fn graph_file(dir: &Path, name: &str, run: &Path, envs: usize, episodes: usize, 
     let mut text = format!("graph = \"{name}\"\nrun = \"{}\"\ncombos = \"{COMBOS}\"\nepisodes = {episodes}\nenvs = {envs}\n", run.display());
     if let Some(h) = across {
         text.push_str(&format!(
-            "\n[[host]]\nname = \"a\"\nendpoint = \"{}\"\n[[host]]\nname = \"b\"\nendpoint = \"{}\"\n\n\
-             [[process]]\nname = \"perception-{SPACE}\"\nrole = \"perception\"\nspace = \"{SPACE}\"\nhost = \"b\"\n",
-            h.endpoint("a"),
-            h.endpoint("b")
+            "\n{}\n[[process]]\nname = \"perception-{SPACE}\"\nrole = \"perception\"\nspace = \"{SPACE}\"\nhost = \"b\"\n",
+            h.hosts_toml()
         ));
     }
     let path = dir.join(format!("{name}.toml"));

@@ -92,6 +92,11 @@ impl TwoHosts {
         format!("tcp/{}:7447", self.address(host))
     }
 
+    /// The graph file's `[[host]]` table for `a` and `b`, a first.
+    pub fn hosts_toml(&self) -> String {
+        format!("[[host]]\nname = \"a\"\nendpoint = \"{}\"\n[[host]]\nname = \"b\"\nendpoint = \"{}\"\n", self.endpoint("a"), self.endpoint("b"))
+    }
+
     /// `program` to run on `host` (add its arguments).
     pub fn on(&self, host: &str, program: &Path) -> Command {
         let mut c = Command::new("nsenter");
@@ -116,6 +121,20 @@ impl TwoHosts {
         let out = run(self.on(host, Path::new("sh")).args(["-c", "ls -A /dev/shm; find /tmp/iceoryx2 -mindepth 2 2>/dev/null"]))?;
         Ok(String::from_utf8_lossy(&out.stdout).lines().filter(|l| !l.ends_with("global_mgmt")).map(str::to_string).collect())
     }
+}
+
+/// Waits for `child` up to `limit`; past that kills it and gives `None`.
+pub fn wait_or_kill(child: &mut std::process::Child, limit: std::time::Duration) -> Option<std::process::ExitStatus> {
+    let deadline = std::time::Instant::now() + limit;
+    while std::time::Instant::now() < deadline {
+        if let Ok(Some(status)) = child.try_wait() {
+            return Some(status);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    None
 }
 
 impl Drop for TwoHosts {

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use coin_runtime::twohosts::TwoHosts;
+use coin_runtime::twohosts::{TwoHosts, wait_or_kill};
 use coin_tests::{coin, coin_binary};
 
 fn run(cmd: &mut Command) -> Output {
@@ -44,20 +44,6 @@ fn wait(child: &mut Child, limit: Duration, what: &str) -> std::process::ExitSta
     }
 }
 
-/// Waits for `child` up to `limit`; past that kills it and gives `None`.
-fn wait_or_kill(child: &mut Child, limit: Duration) -> Option<std::process::ExitStatus> {
-    let deadline = Instant::now() + limit;
-    while Instant::now() < deadline {
-        if let Some(status) = child.try_wait().expect("try_wait") {
-            return Some(status);
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-    None
-}
-
 /// A small GoTo agent in a folder both hosts see (`/tmp` is each host's own), made once.
 fn agent() -> &'static Path {
     static RUN: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
@@ -74,11 +60,9 @@ fn agent() -> &'static Path {
 fn graph_file(hosts: &TwoHosts, graph: &str, episodes: usize, dir: &Path) -> PathBuf {
     let text = format!(
         "graph = \"{graph}\"\nrun = \"{}\"\ncombos = \"grid:cardinals:go_to\"\nepisodes = {episodes}\nenvs = 8\n\n\
-         [[host]]\nname = \"a\"\nendpoint = \"{}\"\n[[host]]\nname = \"b\"\nendpoint = \"{}\"\n\n\
-         [[process]]\nname = \"perception-grid\"\nrole = \"perception\"\nspace = \"grid\"\nhost = \"b\"\n",
+         {}\n[[process]]\nname = \"perception-grid\"\nrole = \"perception\"\nspace = \"grid\"\nhost = \"b\"\n",
         agent().display(),
-        hosts.endpoint("a"),
-        hosts.endpoint("b")
+        hosts.hosts_toml()
     );
     let path = dir.join(format!("{graph}.toml"));
     std::fs::write(&path, text).expect("the graph file");
@@ -302,11 +286,9 @@ fn a_module_trained_on_host_b_against_the_controller_on_host_a_plugs_in_and_play
     run(coin().args(["data", "gen", "--combos", "list:cardinals:go_to", "--episodes", "100", "--out"]).arg(dir.join("list-data")));
     // Every process on host a; list has no module until one is plugged in from host b.
     let text = format!(
-        "graph = \"t5\"\nrun = \"{}\"\ncombos = \"grid:cardinals:go_to,list:cardinals:go_to\"\nepisodes = {episodes}\nenvs = 8\nunplugged = [\"list\"]\n\n\
-         [[host]]\nname = \"a\"\nendpoint = \"{}\"\n[[host]]\nname = \"b\"\nendpoint = \"{}\"\n",
+        "graph = \"t5\"\nrun = \"{}\"\ncombos = \"grid:cardinals:go_to,list:cardinals:go_to\"\nepisodes = {episodes}\nenvs = 8\nunplugged = [\"list\"]\n\n{}",
         agent().display(),
-        hosts.endpoint("a"),
-        hosts.endpoint("b")
+        hosts.hosts_toml()
     );
     let graph = dir.join("t5.toml");
     std::fs::write(&graph, text).expect("the graph file");
