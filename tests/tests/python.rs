@@ -49,7 +49,7 @@ fn the_python_package_passes_its_tests() {
     );
     run(
         Command::new(bin.join("python"))
-            .args(["-m", "pytest", "-q", "-p", "no:cacheprovider", "tests"])
+            .args(["-m", "pytest", "-q", "-p", "no:cacheprovider", "-n", "auto", "tests"])
             .current_dir(root.join("python"))
             .env("PATH", &path)
             .env("COIN_BIN", coin_testkit::coin_binary())

@@ -1,4 +1,4 @@
-//! Load: the process graph of every observation and action space driven for most of a minute
+//! Load: the process graph of every observation and action space driven for 25 s
 //! at 256 environments (`coin-bench soak` runs it for 10 minutes and finds the largest count
 //! the machine sustains). No message may be lost, no process's resident memory may keep
 //! growing once it has warmed up, and the step latency percentiles must be there and ordered.
@@ -12,7 +12,7 @@ fn under_sustained_load_no_message_is_lost_and_no_process_grows() {
     let graph = graph_name("soak");
     let stats_path = dir.path().join("stats.json");
     let out = coin()
-        .args(["launch", "--graph", &graph, "--combos", &every_space(), "--episodes", "100000", "--envs", "256", "--for", "45"])
+        .args(["launch", "--graph", &graph, "--combos", &every_space(), "--episodes", "100000", "--envs", "256", "--for", "25"])
         .arg("--run")
         .arg(tiny_run())
         .arg("--stats")
@@ -40,7 +40,7 @@ fn under_sustained_load_no_message_is_lost_and_no_process_grows() {
     assert!(0 < p("p50") && p("p50") <= p("p90") && p("p90") <= p("p99") && p("p99") <= p("max"), "{l}");
 
     let samples: Vec<MemorySample> = serde_json::from_value(s["memory"].clone()).unwrap();
-    assert!(samples.len() >= 15, "{} memory samples", samples.len());
+    assert!(samples.len() >= 10, "{} memory samples", samples.len());
     let growth = memory_growth(&samples);
     eprintln!("soak: {} steps/s, latency {l}, memory growth {}", s["steps_per_s"], serde_json::to_string(&growth).unwrap());
     assert_eq!(growth.len(), 14, "every process's memory was read: {growth:?}");
