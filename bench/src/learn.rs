@@ -424,6 +424,7 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
     let fresh = CoinModel::build(&m.config, &obs, &acts, Source::Fresh, &Learning::none(), &Device::Cpu)?;
     let signal = json!({"initial": signal(&fresh, &encoder, &set, &val_idx)?, "trained": signal(&model, &encoder, &set, &val_idx)?});
     let subgoals = subgoal_accuracy(&model, &encoder, &set, &val_idx)?;
+    let pointer = pointer_accuracy(&model, &encoder, &set, &val_idx)?;
     let inside = inspection(&model, &encoder, &set, &val_idx, swap_rows)?;
     let last = m.history.last().context("a finished run has epochs")?;
     Ok(json!({
@@ -448,6 +449,9 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
         "first_mistakes": mistakes,
         "signal": signal,
         "subgoal_accuracy": subgoals,
+        // Per `obs:instruction`, the share of validation rows whose pointer points at a slot of
+        // their subgoal cell (rows where no slot shows it left out).
+        "pointer_accuracy": pointer,
         // Attention entropy and targets, dead MLP units, the adapters' pooling entropy.
         "inspection": inside,
         "history": m.history,
@@ -567,7 +571,10 @@ fn input_dependence(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, 
             })
             .collect();
         let swapped = act(&items)?;
-        let (mut model_changed, mut expert_changed, mut agrees, mut labelled) = (0usize, 0usize, 0usize, 0usize);
+        // `model_changed` counts over every pair (as the earliest results did); the expert has a
+        // label only where its plan exists, so the like-for-like pair of figures is
+        // `model_changed_labelled` against `expert_changed`, both over the labelled pairs.
+        let (mut model_changed, mut model_changed_labelled, mut expert_changed, mut agrees, mut labelled) = (0usize, 0usize, 0usize, 0usize, 0usize);
         // The expert on the swapped inputs, on every core: a goal whose objects the other
         // state lacks makes the search exhaust the state space.
         let experts: Vec<Option<u8>> = pairs
@@ -590,6 +597,7 @@ fn input_dependence(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, 
             let expert_before = s.action;
             if let Some(e) = experts[n] {
                 labelled += 1;
+                model_changed_labelled += usize::from(swapped[n] != base[k]);
                 if e != expert_before {
                     expert_changed += 1;
                 }
@@ -601,7 +609,9 @@ fn input_dependence(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, 
         let rate = |x: usize, n: usize| if n == 0 { Value::Null } else { json!(x as f64 / n as f64) };
         Ok(json!({
             "pairs": pairs.len(),
+            "labelled": labelled,
             "model_changed": rate(model_changed, pairs.len()),
+            "model_changed_labelled": rate(model_changed_labelled, labelled),
             "expert_changed": rate(expert_changed, labelled),
             "model_matches_expert": rate(agrees, labelled),
         }))
@@ -630,7 +640,7 @@ fn signal(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, val: &[usi
         let input = &batch.groups[0].1;
         let (v, mask) = module.encode(input, &Device::Cpu)?;
         let h = module.forward(input, &Device::Cpu)?;
-        let emb = model.controller.forward(&h, &batch.prompts)?;
+        let emb = model.embed(&batch)?.1;
         out.insert(
             space.name().into(),
             json!({
@@ -663,6 +673,30 @@ fn subgoal_accuracy(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, 
         for (&r, &cell) in with.iter().zip(cells) {
             let e = counts.entry(set.samples[rows[r]].combo.instruction.name()).or_default();
             e.0 += (named[r] == cell) as usize;
+            e.1 += 1;
+        }
+    }
+    Ok(counts.into_iter().map(|(k, (right, n))| (k, right as f64 / n as f64)).collect())
+}
+
+/// Per `obs:instruction`, the share of validation rows (up to 256 per observation space)
+/// whose pointer's largest weight is on a slot that shows their subgoal cell (the pointer
+/// loss's target, [`BatchEncoder::pointer_slots`]). Empty without a pointer.
+fn pointer_accuracy(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, val: &[usize]) -> anyhow::Result<BTreeMap<String, f64>> {
+    let mut counts = BTreeMap::<String, (usize, usize)>::new();
+    for space in model.perception.keys() {
+        let rows: Vec<usize> = val.iter().copied().filter(|&i| set.samples[i].combo.obs == *space).take(256).collect();
+        if rows.is_empty() {
+            continue;
+        }
+        let items: Vec<Item> = rows.iter().map(|&i| set.item(i)).collect();
+        let batch = encoder.encode(&items)?;
+        let (Some(weights), Some((with, slots))) = (model.pointer_weights(&batch)?, &batch.pointer_targets) else { continue };
+        let top = weights.argmax(1)?.to_vec1::<u32>()?;
+        for (&r, targets) in with.iter().zip(slots) {
+            let c = set.samples[rows[batch.order[r]]].combo;
+            let e = counts.entry(format!("{}:{}", c.obs, c.instruction)).or_default();
+            e.0 += targets.contains(&top[r]) as usize;
             e.1 += 1;
         }
     }
@@ -713,6 +747,15 @@ fn wrong_object_share(r: &Value) -> Option<f64> {
     (all > 0).then(|| wrong as f64 / all as f64)
 }
 
+/// The model's share of changed actions on the pairs the expert labels (like for like with
+/// `expert_changed`); results from before that figure give their share over every pair.
+fn swap_model_changed(swap: &Value) -> Value {
+    match &swap["model_changed_labelled"] {
+        Value::Null => swap["model_changed"].clone(),
+        v => v.clone(),
+    }
+}
+
 fn summary_line(r: &Value) -> String {
     let f = |v: &Value| v.as_f64().map_or("-".into(), |x| format!("{x:.3}"));
     format!(
@@ -725,7 +768,7 @@ fn summary_line(r: &Value) -> String {
         f(&r["completion"]["at_unseen_instructions"]["unseen"]),
         f(&looped_share(r).into()),
         f(&wrong_object_share(r).into()),
-        f(&r["input_dependence"]["instruction_swap"]["model_changed"]),
+        f(&swap_model_changed(&r["input_dependence"]["instruction_swap"])),
         f(&r["input_dependence"]["instruction_swap"]["expert_changed"]),
         r["train_seconds"].as_f64().unwrap_or(0.0),
         r["samples_per_second"].as_f64().unwrap_or(0.0),
@@ -763,8 +806,10 @@ fn aggregate(runs: &[Value]) -> Value {
         "failures_looped": stat(&looped_share),
         "failures_for_another_object": stat(&wrong_object_share),
         "instruction_swap_changed": stat(&at(&["input_dependence", "instruction_swap", "model_changed"])),
+        "instruction_swap_changed_labelled": stat(&at(&["input_dependence", "instruction_swap", "model_changed_labelled"])),
         "instruction_swap_expert_changed": stat(&at(&["input_dependence", "instruction_swap", "expert_changed"])),
         "observation_swap_changed": stat(&at(&["input_dependence", "observation_swap", "model_changed"])),
+        "observation_swap_changed_labelled": stat(&at(&["input_dependence", "observation_swap", "model_changed_labelled"])),
         "observation_swap_expert_changed": stat(&at(&["input_dependence", "observation_swap", "expert_changed"])),
         "train_seconds": stat(&at(&["train_seconds"])),
         "samples_per_second": stat(&at(&["samples_per_second"])),

@@ -30,6 +30,11 @@ struct Play {
     plan: Option<Vec<u8>>,
     first: usize,
     mistake: Option<Mistake>,
+    /// Whether the episode's first pick took the object the expert would have picked (`None`
+    /// before it picks), and whether its first move brought the expert's plan closer: before
+    /// any pick, toward the object the instruction names.
+    first_pick_named: Option<bool>,
+    first_move_toward: Option<bool>,
 }
 
 struct Mistake {
@@ -104,7 +109,7 @@ fn first_mistakes(combos: &[Combination], episodes: usize, act: &mut dyn FnMut(&
             let env = Env::new(combo, Split::Eval.seed(i));
             let plan = plan_of(&env);
             let first = plan.as_ref().map_or(0, Vec::len);
-            running.push(Play { combo, env, plan, first, mistake: None });
+            running.push(Play { combo, env, plan, first, mistake: None, first_pick_named: None, first_move_toward: None });
         }
         if running.is_empty() {
             break;
@@ -116,7 +121,20 @@ fn first_mistakes(combos: &[Combination], episodes: usize, act: &mut dyn FnMut(&
             .map(|(p, a)| {
                 let before = p.plan.take();
                 let state = *p.env.state();
+                let space = p.combo.action;
+                let action = space.action(a);
+                let first_pick = p.first_pick_named.is_none() && action == Some(Action::Pick);
+                let first_move = p.first_move_toward.is_none() && action.is_some_and(|x| kind(x) == "move");
+                let target = first_pick.then(|| subgoal(&state, p.env.instruction(), space)).flatten();
+                let plan_before = first_move.then(|| plan_of(&p.env)).flatten();
                 let status = p.env.step(a).expect("the policy's actions are the space's");
+                if let Some(target) = target {
+                    p.first_pick_named = Some(state.agent == target);
+                }
+                // Toward the named object: the expert's plan, which goes there first, shrank.
+                if let Some(before) = plan_before {
+                    p.first_move_toward = Some(plan_of(&p.env).is_some_and(|after| after.len() < before.len()) || status == Status::Succeeded);
+                }
                 if let Some(before) = before {
                     let after = plan_of(&p.env);
                     let shrank = after.as_ref().is_some_and(|l| l.len() + 1 == before.len()) || status == Status::Succeeded;
@@ -172,7 +190,27 @@ fn first_mistakes(combos: &[Combination], episodes: usize, act: &mut dyn FnMut(&
             "holding_after": mean(&|m| m.holding as u8 as f64),
         })
     };
-    Ok(json!({"failed": summary(false), "completed": summary(true)}))
+    // Per `obs:instruction`, over every episode: whether the agent finds the named object.
+    let mut named: BTreeMap<String, [usize; 4]> = BTreeMap::new();
+    for (p, _) in &finished {
+        let e = named.entry(format!("{}:{}", p.combo.obs, p.combo.instruction)).or_default();
+        if let Some(ok) = p.first_pick_named {
+            e[0] += ok as usize;
+            e[1] += 1;
+        }
+        if let Some(ok) = p.first_move_toward {
+            e[2] += ok as usize;
+            e[3] += 1;
+        }
+    }
+    let share = |k: usize, n: usize| if n == 0 { Value::Null } else { json!(k as f64 / n as f64) };
+    let named: BTreeMap<String, Value> = named
+        .into_iter()
+        .map(|(k, [picked, picks, toward, moves])| {
+            (k, json!({"first_pick_named": share(picked, picks), "picks": picks, "first_move_toward": share(toward, moves), "moves": moves}))
+        })
+        .collect();
+    Ok(json!({"failed": summary(false), "completed": summary(true), "named_object": named}))
 }
 
 #[cfg(test)]
@@ -190,6 +228,12 @@ mod tests {
         assert_eq!(r["completed"]["episodes"], 10, "{r}");
         assert_eq!(r["completed"]["with_a_mistake"], 0, "{r}");
         assert_eq!(r["failed"]["episodes"], 0, "{r}");
+        // The expert's first pick takes the named object, and its first move nears it.
+        for (space, n) in r["named_object"].as_object().unwrap() {
+            assert_eq!(n["first_pick_named"], 1.0, "{space}: {r}");
+            assert!(n["first_move_toward"].is_null() || n["first_move_toward"] == 1.0, "{space}: {r}");
+            assert!(n["picks"].as_u64().unwrap() > 0, "{space}: {r}");
+        }
 
         let done = |envs: &[&Env]| Ok(envs.iter().map(|e| e.combo().action.num_actions() as u8 - 1).collect());
         let r = first_mistakes(&combos(), 5, &mut { done }).unwrap();

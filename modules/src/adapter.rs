@@ -38,9 +38,15 @@ impl Adapter {
 
     /// `v` `[n, Lo, d]` with `mask` `[n, Lo]` (1 where a position holds something) to `[n, L, d]`.
     pub fn forward(&self, v: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        Ok(self.forward_with_values(v, mask)?.0)
+    }
+
+    /// The pooled vectors `[n, L, d]` and what they pool, `v_i + b_i` `[n, Lo, d]`: each
+    /// position's vector with its place (the pointer's slots).
+    pub fn forward_with_values(&self, v: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
         let (values, alpha) = self.pool(v, mask)?;
         let h = alpha.transpose(1, 2)?.contiguous()?.matmul(&values)?;
-        Ok(candle_core::Module::forward(&self.ln, &h)?)
+        Ok((candle_core::Module::forward(&self.ln, &h)?, values))
     }
 
     /// The pooling weights `α` `[n, Lo, L]` (each column sums to 1 over the positions that hold

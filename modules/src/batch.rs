@@ -47,6 +47,9 @@ pub struct Batch {
     /// The rows with a subgoal and their cells, when the encoder makes them (for the subgoal
     /// loss).
     pub subgoals: Option<(Vec<usize>, Vec<u32>)>,
+    /// For the pointer loss, when the encoder makes them: the rows whose subgoal cell is one of
+    /// their perception module's slots, and those slots (see [`BatchEncoder::pointer_slots`]).
+    pub pointer_targets: Option<(Vec<usize>, Vec<Vec<u32>>)>,
 }
 
 impl Batch {
@@ -68,6 +71,16 @@ pub struct BatchEncoder {
     pub grid_anchor: bool,
     /// Whether samples and batches carry the expert's subgoal.
     pub subgoal_targets: bool,
+    /// Whether batches carry the pointer's target slots, and whether the images' slots are
+    /// cells (the `cells` encoder; the CNN's are not, so it gets none).
+    pub pointer_targets: Option<PointerLayout>,
+    period: Option<u32>,
+}
+
+/// How slots map to cells where the model is not alone in knowing it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PointerLayout {
+    pub image_cells: bool,
 }
 
 impl BatchEncoder {
@@ -78,14 +91,58 @@ impl BatchEncoder {
             descriptions.insert(a, tokenizer.encode(&a.description())?);
         }
         let pad = tokenizer.pad_id();
-        Ok(BatchEncoder { tokenizer, observer, descriptions, pad, state_targets: false, grid_anchor: false, subgoal_targets: false })
+        let period = tokenizer.encode(".")?.first().copied();
+        Ok(BatchEncoder {
+            tokenizer,
+            observer,
+            descriptions,
+            pad,
+            state_targets: false,
+            grid_anchor: false,
+            subgoal_targets: false,
+            pointer_targets: None,
+            period,
+        })
     }
 
     /// Batches that carry what the model's auxiliary losses need (state targets, Grid anchors,
-    /// subgoals).
+    /// subgoals, the pointer's targets).
     pub fn for_losses_of(mut self, m: &crate::config::ModelConfig) -> BatchEncoder {
-        (self.state_targets, self.grid_anchor, self.subgoal_targets) = (m.state_loss > 0.0, m.align_loss > 0.0, m.subgoal_loss > 0.0);
+        // With a pointer the targets come along even unweighed: the learning benchmark reports
+        // where it points.
+        (self.state_targets, self.grid_anchor, self.subgoal_targets) = (m.state_loss > 0.0, m.align_loss > 0.0, m.subgoal_loss > 0.0 || m.pointer);
+        self.pointer_targets =
+            m.pointer.then_some(PointerLayout { image_cells: m.image_encoder == crate::perception::image::ImageBackbone::Cells && !m.resnet18() });
         self
+    }
+
+    /// The slots of `item`'s perception module that show its subgoal cell: the cell for Grid
+    /// and the cell-wise images (49 cells row-major, then the inventory); for List the row of
+    /// the object there (row 0 is the agent, then the floor objects row-major); for Text and
+    /// Symbol the tokens of that object's sentence (the agent's sentence first, then one per
+    /// floor object, row-major). Empty where no slot shows it: an empty cell in List, Text or
+    /// Symbol, any cell of the CNN's images.
+    pub fn pointer_slots(&self, item: &Item, layout: PointerLayout, tokens: Option<&[u32]>) -> Vec<u32> {
+        let Some(cell) = item.subgoal else { return Vec::new() };
+        let object_rank = || item.state.floor_objects_row_major().into_iter().position(|(_, p)| p.cell() == cell as usize);
+        match item.obs {
+            ObservationSpace::Grid => vec![cell as u32],
+            ObservationSpace::TopView | ObservationSpace::SideView if layout.image_cells => vec![cell as u32],
+            ObservationSpace::TopView | ObservationSpace::SideView => Vec::new(),
+            ObservationSpace::List => object_rank().map(|k| vec![1 + k as u32]).unwrap_or_default(),
+            ObservationSpace::Text | ObservationSpace::Symbol => {
+                let (Some(k), Some(tokens), Some(period)) = (object_rank(), tokens, self.period) else { return Vec::new() };
+                let mut sentence = 0;
+                let mut out = Vec::new();
+                for (i, &t) in tokens.iter().enumerate() {
+                    if sentence == k + 1 {
+                        out.push(i as u32);
+                    }
+                    sentence += usize::from(t == period);
+                }
+                out
+            }
+        }
     }
 
     /// The tokens of a Text or Symbol observation.
@@ -135,6 +192,26 @@ impl BatchEncoder {
                 let cells = rows.iter().map(|&r| items[order[r]].subgoal.expect("filtered") as u32).collect();
                 (rows, cells)
             }),
+            pointer_targets: match self.pointer_targets {
+                Some(layout) => {
+                    let (mut rows, mut slots) = (Vec::new(), Vec::new());
+                    for (r, &i) in order.iter().enumerate() {
+                        let it = &items[i];
+                        let tokens = match (it.obs.is_text(), it.obs_tokens) {
+                            (true, Some(t)) => Some(t.to_vec()),
+                            (true, None) => Some(self.observation_tokens(it.obs, it.state)?),
+                            (false, _) => None,
+                        };
+                        let s = self.pointer_slots(it, layout, tokens.as_deref());
+                        if !s.is_empty() {
+                            rows.push(r);
+                            slots.push(s);
+                        }
+                    }
+                    Some((rows, slots))
+                }
+                None => None,
+            },
             order,
         })
     }
@@ -154,6 +231,7 @@ impl BatchEncoder {
             state_targets: None,
             grid_anchor: None,
             subgoals: None,
+            pointer_targets: None,
         }
     }
 

@@ -160,6 +160,17 @@ pub struct ModelConfig {
     /// `false` keeps PyTorch's uniform draw.
     #[serde(default)]
     pub head_prior_bias: bool,
+    /// The controller's action queries, once they have read the instruction, also attend
+    /// over the perception module's un-pooled vectors (its slots: cells, list rows, tokens)
+    /// and add what they read to the action embedding ([`crate::pointer`]), so an object can
+    /// be picked out by what the instruction names, not found in a pooled blur. `false`, the
+    /// paper's, reads the adapter's pooled vectors only.
+    #[serde(default)]
+    pub pointer: bool,
+    /// Weight of the loss pulling the first query's pointer onto the slots of the cell where
+    /// the expert next picks, drops or says done (needs `pointer`).
+    #[serde(default)]
+    pub pointer_loss: f64,
 }
 
 fn one() -> f64 {
@@ -337,6 +348,8 @@ impl Preset {
             zero_residual_branches: false,
             prefix_attention: false,
             head_prior_bias: false,
+            pointer: false,
+            pointer_loss: 0.0,
         };
         let train = match self {
             Preset::Tiny => TrainConfig {
@@ -447,10 +460,13 @@ impl RunConfig {
         if !m.image_size.is_multiple_of(8) || m.image_size < 32 {
             return Err(format!("image_size {} must be a multiple of 8, at least 32", m.image_size));
         }
-        for (name, weight) in [("state_loss", m.state_loss), ("align_loss", m.align_loss), ("subgoal_loss", m.subgoal_loss)] {
+        for (name, weight) in [("state_loss", m.state_loss), ("align_loss", m.align_loss), ("subgoal_loss", m.subgoal_loss), ("pointer_loss", m.pointer_loss)] {
             if !(weight >= 0.0 && weight.is_finite()) {
                 return Err(format!("{name} {weight} must be finite, at least 0"));
             }
+        }
+        if m.pointer_loss > 0.0 && !m.pointer {
+            return Err(format!("pointer_loss {} needs pointer = true", m.pointer_loss));
         }
         if m.obs_tokens == 0 || m.action_tokens == 0 {
             return Err("obs_tokens and action_tokens must be positive".into());

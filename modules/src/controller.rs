@@ -16,6 +16,7 @@ use crate::config::Gpt2Config;
 use crate::error::{ModelError, Result};
 use crate::fused::Gpt2Block;
 use crate::nn::{Dense, LayerNorm};
+use crate::pointer::Pointer;
 
 #[derive(Debug, Clone)]
 struct Attention {
@@ -127,11 +128,13 @@ pub struct ControllerInit {
     pub query_std: Option<f64>,
     /// Residual projections at zero, so each block starts as the identity.
     pub zero_residual: bool,
+    /// With a [`Pointer`] over the perception module's slots.
+    pub pointer: bool,
 }
 
 impl ControllerInit {
     pub fn of(model: &crate::config::ModelConfig) -> ControllerInit {
-        ControllerInit { query_std: model.action_query_std, zero_residual: model.zero_residual_branches }
+        ControllerInit { query_std: model.action_query_std, zero_residual: model.zero_residual_branches, pointer: model.pointer }
     }
 }
 
@@ -148,6 +151,8 @@ pub struct Controller {
     ln_f: LayerNorm,
     queries: Tensor,
     obs_tokens: usize,
+    /// Reads the perception module's slots from the query positions (`ModelConfig::pointer`).
+    pub pointer: Option<Pointer>,
 }
 
 impl Controller {
@@ -169,6 +174,7 @@ impl Controller {
                 Init::Randn { mean: 0.0, stdev: init.query_std.unwrap_or(cfg.initializer_range) },
             )?,
             obs_tokens,
+            pointer: init.pointer.then(|| Pointer::new(vb.pp("pointer"), d, cfg.initializer_range)).transpose()?,
         })
     }
 
@@ -208,6 +214,13 @@ impl Controller {
         let (x, gather) = self.inputs(obs, prompts)?;
         let hidden = self.transform(&x, &self.prefix(prompts))?.reshape((b * x.dim(1)?, d))?;
         Ok(hidden.index_select(&Tensor::from_vec(gather, b * q, obs.device())?, 0)?.reshape((b, q, d))?)
+    }
+
+    /// With the pointer: the action embeddings `[B, action_tokens, d]` after the queries have
+    /// read `slots` `[B, S, d]` (`mask` `[B, S]`), and the pointer's logits `[B, S]`.
+    pub fn forward_pointed(&self, obs: &Tensor, prompts: &Prompts, slots: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
+        let pointer = self.pointer.as_ref().ok_or_else(|| ModelError::Invalid("this controller has no pointer".into()))?;
+        pointer.forward(&self.forward(obs, prompts)?, slots, mask)
     }
 
     /// Each row's positions that attend to each other in full: its observation and prompt, or

@@ -21,6 +21,7 @@ pub mod optim;
 pub mod params;
 pub mod perception;
 pub mod plug;
+pub mod pointer;
 pub mod state_decoder;
 pub mod subgoal;
 pub mod tokenizer;

@@ -142,6 +142,8 @@ pub struct ControllerConfig {
     pub coin_token_order: TokenOrder,
     #[serde(default)]
     pub coin_prefix_attention: bool,
+    #[serde(default)]
+    pub coin_pointer: bool,
 }
 
 /// Loads the perception module of `space` alone from its folder.
@@ -184,10 +186,20 @@ pub fn load_controller(dir: &Path, device: &Device, frozen: bool, defaults: &Mod
         })?,
         None => defaults.token_order,
     };
-    let store =
-        ParamStore::from_safetensors("controller", &dir.join("model.safetensors"), &["transformer."], device)?.drawing_missing(seed, &["action_queries"]);
+    let pointer = match value.get("coin_pointer") {
+        Some(v) => v.as_bool().ok_or_else(|| ModelError::Config {
+            path: dir.join("config.json"),
+            what: "controller config",
+            reason: format!("coin_pointer: {v} is not true or false"),
+        })?,
+        None => defaults.pointer,
+    };
+    // A Hugging Face GPT-2 has neither action queries nor a pointer: they are drawn fresh.
+    let fresh: &[&str] = if value.get("coin_pointer").is_none() { &["action_queries", "pointer."] } else { &["action_queries"] };
+    let store = ParamStore::from_safetensors("controller", &dir.join("model.safetensors"), &["transformer."], device)?.drawing_missing(seed, fresh);
     let store = if frozen { store.freezing(&[""]) } else { store };
-    let mut c = Controller::new(store.var_builder(), &gpt2, obs, act, order, ControllerInit::of(defaults)).map_err(|e| at(dir, e))?;
+    let init = ControllerInit { pointer, ..ControllerInit::of(defaults) };
+    let mut c = Controller::new(store.var_builder(), &gpt2, obs, act, order, init).map_err(|e| at(dir, e))?;
     c.prefix_attention = match value.get("coin_prefix_attention") {
         Some(v) => v.as_bool().ok_or_else(|| ModelError::Config {
             path: dir.join("config.json"),
@@ -446,6 +458,7 @@ impl CoinModel {
                         coin_action_tokens: self.config.model.action_tokens,
                         coin_token_order: self.controller.token_order,
                         coin_prefix_attention: self.controller.prefix_attention,
+                        coin_pointer: self.controller.pointer.is_some(),
                     };
                     (run.module("controller", None), serde_json::to_value(c))
                 }
@@ -487,6 +500,47 @@ impl CoinModel {
         Ok(Tensor::cat(&parts, 0)?)
     }
 
+    /// The observation embeddings `[rows, L, d]`, and with them the slots `[rows, S, d]` and
+    /// their mask `[rows, S]`, each group's padded with empty slots to the batch's longest.
+    fn observe_slots(&self, batch: &Batch) -> Result<(Tensor, Tensor, Tensor)> {
+        let mut parts = Vec::with_capacity(batch.groups.len());
+        for (space, input) in &batch.groups {
+            let m = self.perception.get(space).ok_or_else(|| ModelError::Invalid(format!("this agent has no perception module for {space}")))?;
+            parts.push(m.forward_slots(input, &self.device)?);
+        }
+        let longest = parts.iter().map(|(_, s, _)| s.dim(1)).collect::<candle_core::Result<Vec<_>>>()?.into_iter().max().unwrap_or(0);
+        let (mut pooled, mut slots, mut masks) = (Vec::new(), Vec::new(), Vec::new());
+        for (p, s, m) in parts {
+            let short = longest - s.dim(1)?;
+            pooled.push(p);
+            slots.push(s.pad_with_zeros(1, 0, short)?);
+            masks.push(m.pad_with_zeros(1, 0, short)?);
+        }
+        Ok((Tensor::cat(&pooled, 0)?, Tensor::cat(&slots, 0)?, Tensor::cat(&masks, 0)?))
+    }
+
+    /// The observation embeddings, the action embeddings `[rows, action_tokens, d]` and, with
+    /// a pointer, its logits over the slots `[rows, S]`.
+    pub fn embed(&self, batch: &Batch) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+        if self.controller.pointer.is_none() {
+            let obs = self.observe(batch)?;
+            let emb = self.controller.forward(&obs, &batch.prompts)?;
+            return Ok((obs, emb, None));
+        }
+        let (obs, slots, mask) = self.observe_slots(batch)?;
+        let (emb, logits) = self.controller.forward_pointed(&obs, &batch.prompts, &slots, &mask)?;
+        Ok((obs, emb, Some(logits)))
+    }
+
+    /// The pointer's probabilities over the slots `[rows, S]` (no gradient), for looking into
+    /// where it points; `None` without a pointer.
+    pub fn pointer_weights(&self, batch: &Batch) -> Result<Option<Tensor>> {
+        match self.embed(batch)?.2 {
+            Some(logits) => Ok(Some(crate::nn::softmax(&logits.detach(), 1)?)),
+            None => Ok(None),
+        }
+    }
+
     /// Inside the agent on a batch: each controller layer's [`LayerReport`], and per observation
     /// space the entropy of its adapter's pooling over the positions that hold something, as a
     /// share of the most it could be (1: every pooled vector an even mean, 0: each one
@@ -519,7 +573,7 @@ impl CoinModel {
 
     /// Logits per action space for the batch's rows: `(space, rows, [rows, actions])`.
     pub fn logits(&self, batch: &Batch) -> Result<Vec<(ActionSpace, Vec<usize>, Tensor)>> {
-        self.logits_of(batch, &self.controller.forward(&self.observe(batch)?, &batch.prompts)?)
+        self.logits_of(batch, &self.embed(batch)?.1)
     }
 
     /// The heads' logits of the action embeddings `emb` `[rows, action_tokens, d]`.
@@ -549,13 +603,12 @@ impl CoinModel {
         // Summed in this order, so a run without a term adds up as it did before the term existed.
         let mut terms: Vec<Tensor> = Vec::new();
         let mut correct = 0;
-        let obs = self.observe(batch)?;
+        let (obs, emb, pointer) = self.embed(batch)?;
         if let (Some(decoder), Some(t)) = (&self.state_decoder, &batch.state_targets) {
             let t = Tensor::from_slice(t, (batch.rows(), crate::state_decoder::TARGETS), &self.device)?;
             terms.push((decoder.loss(&obs, &t)? * self.config.model.state_loss)?);
         }
         terms.extend(self.align_loss(batch, &obs)?);
-        let emb = self.controller.forward(&obs, &batch.prompts)?;
         if let (Some(decoder), Some((rows, cells))) = (&self.subgoal_decoder, &batch.subgoals)
             && !rows.is_empty()
         {
@@ -564,6 +617,22 @@ impl CoinModel {
             // Weighted by the share of rows that have one, as each head's loss is.
             let share = rows.len() as f64 / batch.rows() as f64;
             terms.push((decoder.loss(&emb.index_select(&idx, 0)?, &t)? * (self.config.model.subgoal_loss * share))?);
+        }
+        if let (Some(logits), Some((rows, slots))) = (&pointer, &batch.pointer_targets)
+            && self.config.model.pointer_loss > 0.0
+            && !rows.is_empty()
+        {
+            let width = logits.dim(1)?;
+            let mut t = vec![0f32; rows.len() * width];
+            for (k, row_slots) in slots.iter().enumerate() {
+                for &i in row_slots {
+                    t[k * width + i as usize] = 1.0;
+                }
+            }
+            let idx = Tensor::from_vec(rows.iter().map(|&r| r as u32).collect::<Vec<_>>(), rows.len(), &self.device)?;
+            let t = Tensor::from_vec(t, (rows.len(), width), &self.device)?;
+            let share = rows.len() as f64 / batch.rows() as f64;
+            terms.push((crate::pointer::loss(&logits.index_select(&idx, 0)?, &t)? * (self.config.model.pointer_loss * share))?);
         }
         for (_, rows, logits) in self.logits_of(batch, &emb)? {
             let targets: Vec<u32> = rows.iter().map(|&r| batch.targets[r]).collect();

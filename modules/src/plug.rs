@@ -56,6 +56,9 @@ pub struct LocalRest<'a> {
 
 impl FrozenRest for LocalRest<'_> {
     fn forward(&mut self, obs: &Tensor, prompts: &Prompts, _: &[ActionSpace]) -> Result<Tensor> {
+        if self.controller.pointer.is_some() {
+            return Err(ModelError::Invalid("a controller with a pointer (model.pointer) reads slots that plugged training does not send yet".into()));
+        }
         self.controller.forward(obs, prompts)
     }
 

@@ -181,4 +181,13 @@ impl PerceptionModule {
         let (v, mask) = self.encode(input, device)?;
         self.adapter.forward(&v, &mask)
     }
+
+    /// The observation embedding `[n, L, d]` and the slots the pointer reads: every
+    /// position's vector with the adapter's position bias `[n, Lo, d]` (zero where the
+    /// position holds nothing) and their mask `[n, Lo]`.
+    pub fn forward_slots(&self, input: &ObsInput, device: &Device) -> Result<(Tensor, Tensor, Tensor)> {
+        let (v, mask) = self.encode(input, device)?;
+        let (pooled, values) = self.adapter.forward_with_values(&v, &mask)?;
+        Ok((pooled, values.broadcast_mul(&mask.unsqueeze(2)?)?, mask))
+    }
 }

@@ -89,6 +89,7 @@ fn every_variant() -> Vec<RunConfig> {
     (m.zero_encoder_biases, m.encoder_norm, m.token_embedding_scale, m.state_loss, m.align_loss, m.subgoal_loss) = (true, true, 50.0, 1.0, 1.0, 1.0);
     m.action_query_std = Some(0.0);
     m.prefix_attention = true;
+    (m.pointer, m.pointer_loss) = (true, 1.0);
     let mut cnn = tiny_config();
     (cnn.model.image_encoder, cnn.model.image_subtract_background) = (crate::perception::image::ImageBackbone::Cnn, false);
     vec![tiny_config(), all_on, cnn]
@@ -106,6 +107,11 @@ fn every_trainable_tensor_gets_a_nonzero_gradient() {
         let grads = loss.backward().unwrap();
         let mut missing = Vec::new();
         for (name, var) in model.trainable() {
+            // The pointer's output projection starts at zero, so its values learn from the
+            // second step on.
+            if name.starts_with("controller/pointer.value.") {
+                continue;
+            }
             match grads.get(var.as_tensor()) {
                 Some(g) => {
                     let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
@@ -488,4 +494,43 @@ fn the_inspection_reports_attention_shares_that_sum_to_one_and_bounded_entropies
         assert_eq!(inside.adapter_entropy.len(), ObservationSpace::ALL.len(), "{:?}", inside.adapter_entropy);
         assert!(inside.adapter_entropy.values().all(|e| *e > 0.0 && *e <= 1.0 + 1e-6), "{:?}", inside.adapter_entropy);
     }
+}
+
+/// The pointer's targets are the slots that show the subgoal cell: Grid's and the cell-wise
+/// images' cell, List's row of the object there, Text's and Symbol's tokens of that object's
+/// sentence (which name its position).
+#[test]
+fn the_pointer_targets_the_slots_of_the_subgoal_cell_in_every_space() {
+    let mut cfg = tiny_config();
+    (cfg.model.pointer, cfg.model.pointer_loss) = (true, 1.0);
+    let enc = encoder().for_losses_of(&cfg.model);
+    let layout = enc.pointer_targets.expect("a pointer's encoder makes targets");
+    let rows = Rows::new(4);
+    let (mut objects, mut checked) = (0, 0);
+    for it in rows.items() {
+        let Some(cell) = it.subgoal else { continue };
+        let tokens = enc.observation_tokens(it.obs, it.state).unwrap();
+        let slots = enc.pointer_slots(&it, layout, Some(&tokens));
+        let object = it.state.floor_objects_row_major().into_iter().position(|(_, p)| p.cell() == cell as usize);
+        match it.obs {
+            ObservationSpace::Grid | ObservationSpace::TopView | ObservationSpace::SideView => assert_eq!(slots, [cell as u32]),
+            ObservationSpace::List => assert_eq!(slots, object.map(|k| vec![1 + k as u32]).unwrap_or_default()),
+            ObservationSpace::Text | ObservationSpace::Symbol => {
+                let Some(k) = object else {
+                    assert!(slots.is_empty());
+                    continue;
+                };
+                let (o, p) = it.state.floor_objects_row_major()[k];
+                let sentence = match it.obs {
+                    ObservationSpace::Text => format!("There is a {} at {p}.", o.words()),
+                    _ => format!("{} {} @ x{}y{}.", o.color.symbol(), o.shape.symbol(), p.x, p.y),
+                };
+                let got: Vec<u32> = slots.iter().map(|&i| tokens[i as usize]).collect();
+                assert_eq!(got, tokenizer().encode(&sentence).unwrap(), "the tokens of {sentence:?}");
+                objects += 1;
+            }
+        }
+        checked += 1;
+    }
+    assert!(checked > 100 && objects > 20, "{checked} rows, {objects} object sentences");
 }

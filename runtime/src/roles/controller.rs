@@ -94,6 +94,13 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
     let modules = manifest.modules(&run)?;
     let m = &manifest.config.model;
     let (controller, store) = coin_modules::model::load_controller(&modules.module("controller", None), &cfg.device, true, m, 0)?;
+    if controller.pointer.is_some() {
+        // Without the slots its queries would read nothing and it would act as another agent.
+        anyhow::bail!(
+            "the run {} has a controller with a pointer (model.pointer), whose slots the process graph does not carry; play it with `coin eval`",
+            cfg.run.display()
+        );
+    }
     let vocab = controller.cfg.vocab_size as u32;
     let model = Model {
         controller,

@@ -1,0 +1,64 @@
+//! The pointer: after the transformer, each action query, which has read the instruction and
+//! the pooled observation, attends over the perception module's un-pooled vectors (its
+//! slots: Grid's and the images' cells, List's rows, Text's and Symbol's tokens, and the
+//! inventory) and adds what it reads to its output. Pooling blurs the objects into a few
+//! vectors; here the instruction picks one out by its content and its place.
+//!
+//! `read_k = Σ_i α_ki (s_i W_v)`, `α_k = softmax_i((e_k W_q) · (s_i W_k) / √d)` over the slots
+//! that hold something, and the query's output becomes `e_k + read_k W_o`. `W_o` starts at
+//! zero, so a fresh pointer changes nothing and the controller starts as without it (drawn
+//! like the other weights, the read was as large as the embedding it joined, and `goto3`
+//! completed 0.50 instead of 0.76; docs/results/learning). The first query's scores are the
+//! pointer's logits, which the pointer loss pulls onto the slots of the cell where the expert
+//! next picks, drops or says done.
+
+use candle_core::{Module, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::error::Result;
+use crate::nn::{Dense, softmax};
+
+#[derive(Debug, Clone)]
+pub struct Pointer {
+    query: Dense,
+    key: Dense,
+    value: Dense,
+    out: Dense,
+}
+
+impl Pointer {
+    pub fn new(vb: VarBuilder, d: usize, std: f64) -> Result<Pointer> {
+        Ok(Pointer {
+            query: Dense::new(vb.pp("query"), d, d, std)?,
+            key: Dense::new(vb.pp("key"), d, d, std)?,
+            value: Dense::new(vb.pp("value"), d, d, std)?,
+            out: Dense::new(vb.pp("out"), d, d, 0.0)?,
+        })
+    }
+
+    /// `emb` `[B, Q, d]`, `slots` `[B, S, d]` and their `mask` `[B, S]` to the action
+    /// embeddings `[B, Q, d]` and the first query's logits over the slots `[B, S]` (empty
+    /// slots at -1e9).
+    pub fn forward(&self, emb: &Tensor, slots: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
+        let d = emb.dim(2)?;
+        let q = self.query.forward(emb)?;
+        let k = self.key.forward(slots)?;
+        let v = self.value.forward(slots)?;
+        // [B, Q, d] × [B, d, S] → [B, Q, S]
+        let scores = (q.matmul(&k.transpose(1, 2)?.contiguous()?)? / (d as f64).sqrt())?;
+        let hole = ((mask.ones_like()? - mask)? * -1e9)?.unsqueeze(1)?;
+        let scores = scores.broadcast_add(&hole)?;
+        let alpha = softmax(&scores, 2)?;
+        let read = self.out.forward(&alpha.matmul(&v)?)?;
+        Ok(((emb + read)?, scores.narrow(1, 0, 1)?.squeeze(1)?.contiguous()?))
+    }
+}
+
+/// The pointer loss: the mean over rows of `-ln` of the pointer's probability on the row's
+/// target slots (`targets` `[rows, S]`, 1 on each target slot; several where one object
+/// spans several slots, as a sentence spans tokens).
+pub fn loss(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
+    let p = softmax(logits, 1)?;
+    let on_target = (p * targets)?.sum(1)?;
+    Ok(on_target.clamp(1e-9, 1.0)?.log()?.mean_all()?.neg()?)
+}
