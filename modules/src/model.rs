@@ -186,28 +186,23 @@ pub fn load_controller(dir: &Path, device: &Device, frozen: bool, defaults: &Mod
         })?,
         None => defaults.token_order,
     };
-    let pointer = match value.get("coin_pointer") {
+    // COIN's switches, absent from a Hugging Face GPT-2's config: then the defaults'.
+    let switch = |key: &str, default: bool| match value.get(key) {
         Some(v) => v.as_bool().ok_or_else(|| ModelError::Config {
             path: dir.join("config.json"),
             what: "controller config",
-            reason: format!("coin_pointer: {v} is not true or false"),
-        })?,
-        None => defaults.pointer,
+            reason: format!("{key}: {v} is not true or false"),
+        }),
+        None => Ok(default),
     };
+    let pointer = switch("coin_pointer", defaults.pointer)?;
     // A Hugging Face GPT-2 has neither action queries nor a pointer: they are drawn fresh.
     let fresh: &[&str] = if value.get("coin_pointer").is_none() { &["action_queries", "pointer."] } else { &["action_queries"] };
     let store = ParamStore::from_safetensors("controller", &dir.join("model.safetensors"), &["transformer."], device)?.drawing_missing(seed, fresh);
     let store = if frozen { store.freezing(&[""]) } else { store };
     let init = ControllerInit { pointer, ..ControllerInit::of(defaults) };
     let mut c = Controller::new(store.var_builder(), &gpt2, obs, act, order, init).map_err(|e| at(dir, e))?;
-    c.prefix_attention = match value.get("coin_prefix_attention") {
-        Some(v) => v.as_bool().ok_or_else(|| ModelError::Config {
-            path: dir.join("config.json"),
-            what: "controller config",
-            reason: format!("coin_prefix_attention: {v} is not true or false"),
-        })?,
-        None => defaults.prefix_attention,
-    };
+    c.prefix_attention = switch("coin_prefix_attention", defaults.prefix_attention)?;
     // Only whole layers past n_layer: a Hugging Face checkpoint also holds its tied head and,
     // in each layer, the attention's mask buffers.
     let past_the_last =

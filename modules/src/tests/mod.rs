@@ -210,18 +210,32 @@ fn save_then_load_is_bit_exact_and_modules_load_alone() {
     }
 }
 
+/// A fresh pointer's output projection is zero and its read changes nothing; this draws it
+/// (deterministically), so that what the pointer reads shows in the logits.
+fn with_live_pointer(model: CoinModel) -> CoinModel {
+    if model.controller.pointer.is_some() {
+        let d = model.config.d();
+        let w = (Tensor::arange(0f32, (d * d) as f32, &Device::Cpu).unwrap().sin().unwrap() * 0.2).unwrap().reshape((d, d)).unwrap();
+        model.stores[&crate::model::ModuleId::Controller].set("pointer.out.weight", &w).unwrap();
+    }
+    model
+}
+
 fn save_then_load(cfg: &RunConfig) {
     let (obs, act) = all_spaces();
-    let model = CoinModel::build(cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let run = crate::checkpoint::ModuleDir(dir.path().to_path_buf());
-    model.save(&run).unwrap();
-    let back = CoinModel::build(cfg, &obs, &act, Source::Run { dir: &run, fill: false }, &Learning::default(), &Device::Cpu).unwrap();
     let rows = Rows::new(1);
     let b = batch(&rows);
     let bits = |m: &CoinModel| -> Vec<u32> {
         m.logits(&b).unwrap().iter().flat_map(|(_, _, l)| l.flatten_all().unwrap().to_vec1::<f32>().unwrap()).map(f32::to_bits).collect()
     };
+    let model = CoinModel::build(cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+    let fresh = bits(&model);
+    let model = with_live_pointer(model);
+    assert_eq!(fresh != bits(&model), cfg.model.pointer, "a live pointer's read reaches the logits");
+    let dir = tempfile::tempdir().unwrap();
+    let run = crate::checkpoint::ModuleDir(dir.path().to_path_buf());
+    model.save(&run).unwrap();
+    let back = CoinModel::build(cfg, &obs, &act, Source::Run { dir: &run, fill: false }, &Learning::default(), &Device::Cpu).unwrap();
     assert_eq!(bits(&model), bits(&back));
     let (head, _) = crate::model::load_action_head(&run.module("action_head", Some("rotations")), &Device::Cpu, true).unwrap();
     assert_eq!(head.space, ActionSpace::Rotations);
@@ -231,6 +245,7 @@ fn save_then_load(cfg: &RunConfig) {
     let (c, _) = crate::model::load_controller(&run.module("controller", None), &Device::Cpu, true, &Preset::Tiny.config(0).model, 0).unwrap();
     assert_eq!(c.token_order, cfg.model.token_order);
     assert_eq!(c.prefix_attention, cfg.model.prefix_attention);
+    assert_eq!(c.pointer.is_some(), cfg.model.pointer);
 }
 
 #[test]
@@ -242,7 +257,7 @@ fn a_row_does_not_depend_on_the_rest_of_its_batch() {
 
 fn row_independence(cfg: &RunConfig) {
     let (obs, act) = all_spaces();
-    let model = CoinModel::build(cfg, &obs, &act, Source::Fresh, &Learning::none(), &Device::Cpu).unwrap();
+    let model = with_live_pointer(CoinModel::build(cfg, &obs, &act, Source::Fresh, &Learning::none(), &Device::Cpu).unwrap());
     let rows = Rows::new(2);
     let items = rows.items();
     let all = encoder().encode(&items).unwrap();
