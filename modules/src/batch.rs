@@ -71,13 +71,14 @@ pub struct BatchEncoder {
     pub grid_anchor: bool,
     /// Whether samples and batches carry the expert's subgoal.
     pub subgoal_targets: bool,
-    /// Whether batches carry the pointer's target slots, and whether the images' slots are
-    /// cells (the `cells` encoder; the CNN's are not, so it gets none).
+    /// Whether batches carry the pointer's target slots (with a pointer).
     pub pointer_targets: Option<PointerLayout>,
+    /// The token that ends a sentence, which splits Text and Symbol into objects.
     period: Option<u32>,
 }
 
-/// How slots map to cells where the model is not alone in knowing it.
+/// What mapping a cell to its slots needs to know of the model: whether TopView's and
+/// SideView's slots are cells (the `cells` encoder) or not (the CNN, ResNet-18).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PointerLayout {
     pub image_cells: bool,
@@ -197,12 +198,16 @@ impl BatchEncoder {
                     let (mut rows, mut slots) = (Vec::new(), Vec::new());
                     for (r, &i) in order.iter().enumerate() {
                         let it = &items[i];
+                        let made;
                         let tokens = match (it.obs.is_text(), it.obs_tokens) {
-                            (true, Some(t)) => Some(t.to_vec()),
-                            (true, None) => Some(self.observation_tokens(it.obs, it.state)?),
+                            (true, Some(t)) => Some(t),
+                            (true, None) => {
+                                made = self.observation_tokens(it.obs, it.state)?;
+                                Some(&made[..])
+                            }
                             (false, _) => None,
                         };
-                        let s = self.pointer_slots(it, layout, tokens.as_deref());
+                        let s = self.pointer_slots(it, layout, tokens);
                         if !s.is_empty() {
                             rows.push(r);
                             slots.push(s);
