@@ -639,8 +639,7 @@ fn signal(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, val: &[usi
         let batch = encoder.encode(&items)?;
         let input = &batch.groups[0].1;
         let (v, mask) = module.encode(input, &Device::Cpu)?;
-        let h = module.forward(input, &Device::Cpu)?;
-        let emb = model.embed(&batch)?.1;
+        let (h, emb, _) = model.embed(&batch)?;
         out.insert(
             space.name().into(),
             json!({

@@ -126,14 +126,15 @@ fn first_mistakes(combos: &[Combination], episodes: usize, act: &mut dyn FnMut(&
                 let first_pick = p.first_pick_named.is_none() && action == Some(Action::Pick);
                 let first_move = p.first_move_toward.is_none() && action.is_some_and(|x| kind(x) == "move");
                 let target = first_pick.then(|| subgoal(&state, p.env.instruction(), space)).flatten();
-                let plan_before = first_move.then(|| plan_of(&p.env)).flatten();
+                // Until the first mistake the plan from here is at hand already.
+                let plan_before = first_move.then(|| before.as_ref().map(Vec::len).or_else(|| plan_of(&p.env).map(|l| l.len()))).flatten();
                 let status = p.env.step(a).expect("the policy's actions are the space's");
                 if let Some(target) = target {
                     p.first_pick_named = Some(state.agent == target);
                 }
                 // Toward the named object: the expert's plan, which goes there first, shrank.
                 if let Some(before) = plan_before {
-                    p.first_move_toward = Some(plan_of(&p.env).is_some_and(|after| after.len() < before.len()) || status == Status::Succeeded);
+                    p.first_move_toward = Some(plan_of(&p.env).is_some_and(|after| after.len() < before) || status == Status::Succeeded);
                 }
                 if let Some(before) = before {
                     let after = plan_of(&p.env);
