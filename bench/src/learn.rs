@@ -40,7 +40,7 @@ use serde_json::{Value, json};
 
 #[derive(Args)]
 pub struct LearnArgs {
-    /// goto3, s24, cpu or full.
+    /// goto3, pick3, s24, cpu or full.
     #[arg(long)]
     probe: String,
     /// Seeds 0..K (of the weights and the batch order; the data and hold-out are the probe's).
@@ -262,6 +262,12 @@ impl Probe {
                 let combos = combos.iter().map(|c| c.parse().expect("a valid combination")).collect();
                 everything("goto3", Preset::Tiny, combos, 256, 12, 40)
             }
+            // The object the instruction names, and nothing else: three spaces' PickupColor.
+            "pick3" => {
+                let combos = ["grid:cardinals:pickup_color", "list:cardinals:pickup_color", "symbol:cardinals:pickup_color"];
+                let combos = combos.iter().map(|c| c.parse().expect("a valid combination")).collect();
+                everything("pick3", Preset::Tiny, combos, 256, 12, 40)
+            }
             "s24" => {
                 let combos = grid(&[O::Grid, O::Text, O::TopView], &[A::Cardinals, A::Rotations], &[I::GoTo, I::PickupColor, I::BringShape, I::PickupInOrder]);
                 everything("s24", Preset::Tiny, combos, 200, 6, 20)
@@ -270,7 +276,7 @@ impl Probe {
             "cpu" => held_out("cpu", grid(O::ALL, &[A::Cardinals, A::MoveNw], &[I::GoTo, I::PickupColor, I::BringObject, I::PickupInOrder]), 1, 30, 6)?,
             // `coin data split --train-fraction 0.75 --seed 0` of all 240.
             "full" => held_out("full", Combination::all().collect(), 4, 20, 4)?,
-            other => bail!("unknown probe '{other}'; expected goto3, s24, cpu or full"),
+            other => bail!("unknown probe '{other}'; expected goto3, pick3, s24, cpu or full"),
         })
     }
 

@@ -167,6 +167,10 @@ pub struct ModelConfig {
     /// paper's, reads the adapter's pooled vectors only.
     #[serde(default)]
     pub pointer: bool,
+    /// Where the pointer's read goes: added to the queries' outputs (`output`), or back into
+    /// the transformer as one more observation token for a second pass (`token`).
+    #[serde(default)]
+    pub pointer_read: crate::pointer::PointerRead,
     /// Weight of the loss pulling the first query's pointer onto the slots of the cell where
     /// the expert next picks, drops or says done (needs `pointer`).
     #[serde(default)]
@@ -349,6 +353,7 @@ impl Preset {
             prefix_attention: false,
             head_prior_bias: false,
             pointer: false,
+            pointer_read: crate::pointer::PointerRead::Output,
             pointer_loss: 0.0,
         };
         let train = match self {
@@ -467,6 +472,9 @@ impl RunConfig {
         }
         if m.pointer_loss > 0.0 && !m.pointer {
             return Err(format!("pointer_loss {} needs pointer = true", m.pointer_loss));
+        }
+        if m.pointer_read != crate::pointer::PointerRead::Output && !m.pointer {
+            return Err(format!("pointer_read {:?} needs pointer = true", m.pointer_read));
         }
         if m.obs_tokens == 0 || m.action_tokens == 0 {
             return Err("obs_tokens and action_tokens must be positive".into());

@@ -16,7 +16,7 @@ use crate::config::Gpt2Config;
 use crate::error::{ModelError, Result};
 use crate::fused::Gpt2Block;
 use crate::nn::{Dense, LayerNorm};
-use crate::pointer::Pointer;
+use crate::pointer::{Pointer, PointerRead};
 
 #[derive(Debug, Clone)]
 struct Attention {
@@ -128,13 +128,13 @@ pub struct ControllerInit {
     pub query_std: Option<f64>,
     /// Residual projections at zero, so each block starts as the identity.
     pub zero_residual: bool,
-    /// With a [`Pointer`] over the perception module's slots.
-    pub pointer: bool,
+    /// With a [`Pointer`] over the perception module's slots, its read going there.
+    pub pointer: Option<PointerRead>,
 }
 
 impl ControllerInit {
     pub fn of(model: &crate::config::ModelConfig) -> ControllerInit {
-        ControllerInit { query_std: model.action_query_std, zero_residual: model.zero_residual_branches, pointer: model.pointer }
+        ControllerInit { query_std: model.action_query_std, zero_residual: model.zero_residual_branches, pointer: model.pointer.then_some(model.pointer_read) }
     }
 }
 
@@ -174,7 +174,7 @@ impl Controller {
                 Init::Randn { mean: 0.0, stdev: init.query_std.unwrap_or(cfg.initializer_range) },
             )?,
             obs_tokens,
-            pointer: init.pointer.then(|| Pointer::new(vb.pp("pointer"), d, cfg.initializer_range)).transpose()?,
+            pointer: init.pointer.map(|read| Pointer::new(vb.pp("pointer"), d, cfg.initializer_range, read)).transpose()?,
         })
     }
 
@@ -209,10 +209,15 @@ impl Controller {
 
     /// The action embeddings `[B, action_tokens, d]` of observation vectors `obs` `[B, L, d]`.
     pub fn forward(&self, obs: &Tensor, prompts: &Prompts) -> Result<Tensor> {
-        let (b, _, d) = obs.dims3()?;
+        self.forward_with(obs, prompts, 0)
+    }
+
+    /// [`Controller::forward`] with `extra` observation vectors past the `obs_tokens`.
+    fn forward_with(&self, obs: &Tensor, prompts: &Prompts, extra: usize) -> Result<Tensor> {
+        let (b, l, d) = obs.dims3()?;
         let q = self.action_tokens();
-        let (x, gather) = self.inputs(obs, prompts)?;
-        let hidden = self.transform(&x, &self.prefix(prompts))?.reshape((b * x.dim(1)?, d))?;
+        let (x, gather) = self.inputs(obs, prompts, extra)?;
+        let hidden = self.transform(&x, &self.prefix(prompts, l))?.reshape((b * x.dim(1)?, d))?;
         Ok(hidden.index_select(&Tensor::from_vec(gather, b * q, obs.device())?, 0)?.reshape((b, q, d))?)
     }
 
@@ -220,26 +225,33 @@ impl Controller {
     /// read `slots` `[B, S, d]` (`mask` `[B, S]`), and the pointer's logits `[B, S]`.
     pub fn forward_pointed(&self, obs: &Tensor, prompts: &Prompts, slots: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
         let pointer = self.pointer.as_ref().ok_or_else(|| ModelError::Invalid("this controller has no pointer".into()))?;
-        pointer.forward(&self.forward(obs, prompts)?, slots, mask)
+        let emb = self.forward(obs, prompts)?;
+        match pointer.read {
+            PointerRead::Output => pointer.forward(&emb, slots, mask),
+            PointerRead::Token => {
+                let (token, logits) = pointer.token(&emb, slots, mask)?;
+                Ok((self.forward_with(&Tensor::cat(&[obs, &token], 1)?, prompts, 1)?, logits))
+            }
+        }
     }
 
     /// Each row's positions that attend to each other in full: its observation and prompt, or
     /// none (causal).
-    fn prefix(&self, prompts: &Prompts) -> Vec<usize> {
+    fn prefix(&self, prompts: &Prompts, obs_tokens: usize) -> Vec<usize> {
         match self.prefix_attention {
-            true => prompts.lens.iter().map(|n| self.obs_tokens + n).collect(),
+            true => prompts.lens.iter().map(|n| obs_tokens + n).collect(),
             false => Vec::new(),
         }
     }
 
     /// The input sequences `[B, T, d]` of observations and prompts, checked, and the flat
     /// indices of their query positions in `[B · T]`.
-    fn inputs(&self, obs: &Tensor, prompts: &Prompts) -> Result<(Tensor, Vec<u32>)> {
+    fn inputs(&self, obs: &Tensor, prompts: &Prompts, extra: usize) -> Result<(Tensor, Vec<u32>)> {
         let (b, l, d) = obs.dims3()?;
-        if l != self.obs_tokens || d != self.cfg.n_embd || prompts.lens.len() != b {
+        if l != self.obs_tokens + extra || d != self.cfg.n_embd || prompts.lens.len() != b {
             return Err(ModelError::Invalid(format!(
                 "the controller takes [{b}, {}, {}] observations for {} prompts, got {:?}",
-                self.obs_tokens,
+                self.obs_tokens + extra,
                 self.cfg.n_embd,
                 prompts.lens.len(),
                 obs.dims()
@@ -283,8 +295,8 @@ impl Controller {
     /// What each layer does with a batch: where the action queries look and how widely, and
     /// how many MLP units never open (the diagnostics of seeds that land apart).
     pub fn inspect(&self, obs: &Tensor, prompts: &Prompts) -> Result<Vec<LayerReport>> {
-        let (x, _) = self.inputs(obs, prompts)?;
-        let prefix = self.prefix(prompts);
+        let (x, _) = self.inputs(obs, prompts, 0)?;
+        let prefix = self.prefix(prompts, self.obs_tokens);
         let (b, l, _) = obs.dims3()?;
         let q = self.action_tokens();
         let t = x.dim(1)?;

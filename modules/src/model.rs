@@ -144,6 +144,8 @@ pub struct ControllerConfig {
     pub coin_prefix_attention: bool,
     #[serde(default)]
     pub coin_pointer: bool,
+    #[serde(default)]
+    pub coin_pointer_read: crate::pointer::PointerRead,
 }
 
 /// Loads the perception module of `space` alone from its folder.
@@ -178,37 +180,36 @@ pub fn load_controller(dir: &Path, device: &Device, frozen: bool, defaults: &Mod
     let gpt2 = Gpt2Config::read(&dir.join("config.json"))?;
     let obs = value.get("coin_obs_tokens").and_then(|v| v.as_u64()).map_or(defaults.obs_tokens, |v| v as usize);
     let act = value.get("coin_action_tokens").and_then(|v| v.as_u64()).map_or(defaults.action_tokens, |v| v as usize);
-    let order = match value.get("coin_token_order") {
-        Some(v) => serde_json::from_value(v.clone()).map_err(|e| ModelError::Config {
-            path: dir.join("config.json"),
-            what: "controller config",
-            reason: format!("coin_token_order: {e}"),
-        })?,
-        None => defaults.token_order,
-    };
-    // COIN's switches, absent from a Hugging Face GPT-2's config: then the defaults'.
-    let switch = |key: &str, default: bool| match value.get(key) {
-        Some(v) => v.as_bool().ok_or_else(|| ModelError::Config {
-            path: dir.join("config.json"),
-            what: "controller config",
-            reason: format!("{key}: {v} is not true or false"),
-        }),
-        None => Ok(default),
-    };
-    let pointer = switch("coin_pointer", defaults.pointer)?;
+    // COIN's settings, absent from a Hugging Face GPT-2's config: then the defaults'.
+    let order = coin_setting(dir, &value, "coin_token_order", defaults.token_order)?;
+    let read = coin_setting(dir, &value, "coin_pointer_read", defaults.pointer_read)?;
+    let pointer = coin_setting(dir, &value, "coin_pointer", defaults.pointer)?.then_some(read);
+    let prefix_attention = coin_setting(dir, &value, "coin_prefix_attention", defaults.prefix_attention)?;
     // A Hugging Face GPT-2 has neither action queries nor a pointer: they are drawn fresh.
     let fresh: &[&str] = if value.get("coin_pointer").is_none() { &["action_queries", "pointer."] } else { &["action_queries"] };
     let store = ParamStore::from_safetensors("controller", &dir.join("model.safetensors"), &["transformer."], device)?.drawing_missing(seed, fresh);
     let store = if frozen { store.freezing(&[""]) } else { store };
     let init = ControllerInit { pointer, ..ControllerInit::of(defaults) };
     let mut c = Controller::new(store.var_builder(), &gpt2, obs, act, order, init).map_err(|e| at(dir, e))?;
-    c.prefix_attention = switch("coin_prefix_attention", defaults.prefix_attention)?;
+    c.prefix_attention = prefix_attention;
     // Only whole layers past n_layer: a Hugging Face checkpoint also holds its tied head and,
     // in each layer, the attention's mask buffers.
     let past_the_last =
         |n: &str| n.strip_prefix("h.").and_then(|r| r.split('.').next()).and_then(|i| i.parse::<usize>().ok()).is_some_and(|i| i >= gpt2.n_layer);
     all_used(dir, &store, past_the_last)?;
     Ok((c, store))
+}
+
+/// A COIN setting of a controller's config.json, `default` where it is absent.
+fn coin_setting<T: serde::de::DeserializeOwned>(dir: &Path, config: &serde_json::Value, key: &str, default: T) -> Result<T> {
+    match config.get(key) {
+        Some(v) => serde_json::from_value(v.clone()).map_err(|e| ModelError::Config {
+            path: dir.join("config.json"),
+            what: "controller config",
+            reason: format!("{key}: {v}: {e}"),
+        }),
+        None => Ok(default),
+    }
 }
 
 /// Refuses a module whose folder (`perception/SPACE`, `action_head/SPACE`) names another space
@@ -454,6 +455,7 @@ impl CoinModel {
                         coin_token_order: self.controller.token_order,
                         coin_prefix_attention: self.controller.prefix_attention,
                         coin_pointer: self.controller.pointer.is_some(),
+                        coin_pointer_read: self.controller.pointer.as_ref().map_or_else(Default::default, |p| p.read),
                     };
                     (run.module("controller", None), serde_json::to_value(c))
                 }

@@ -11,35 +11,77 @@
 //! completed 0.50 instead of 0.76; docs/results/learning). The first query's scores are the
 //! pointer's logits, which the pointer loss pulls onto the slots of the cell where the expert
 //! next picks, drops or says done.
+//!
+//! With [`PointerRead::Token`] the first query's read is not added to the outputs: it goes
+//! back into the transformer as one more observation token (layer-normed, as the adapter's
+//! pooled vectors are), and a second pass of the same weights gives the action embeddings.
+//! The queries then compute with the object the pointer found (its place against the
+//! agent's, whether it is under the agent) instead of receiving it after the last layer.
 
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
-use crate::nn::{Dense, softmax};
+use crate::nn::{Dense, LayerNorm, softmax};
+
+/// Where the pointer's read goes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PointerRead {
+    /// Every query's read, projected from zero, is added to its output.
+    #[default]
+    Output,
+    /// The first query's read enters a second pass of the transformer as an observation token.
+    Token,
+}
 
 #[derive(Debug, Clone)]
 pub struct Pointer {
+    pub read: PointerRead,
     query: Dense,
     key: Dense,
     value: Dense,
-    out: Dense,
+    /// `Output`: the projection of the read onto the output, from zero.
+    out: Option<Dense>,
+    /// `Token`: the read's normalisation.
+    ln: Option<LayerNorm>,
 }
 
 impl Pointer {
-    pub fn new(vb: VarBuilder, d: usize, std: f64) -> Result<Pointer> {
+    pub fn new(vb: VarBuilder, d: usize, std: f64, read: PointerRead) -> Result<Pointer> {
         Ok(Pointer {
+            read,
             query: Dense::new(vb.pp("query"), d, d, std)?,
             key: Dense::new(vb.pp("key"), d, d, std)?,
             value: Dense::new(vb.pp("value"), d, d, std)?,
-            out: Dense::new(vb.pp("out"), d, d, 0.0)?,
+            out: (read == PointerRead::Output).then(|| Dense::new(vb.pp("out"), d, d, 0.0)).transpose()?,
+            ln: (read == PointerRead::Token).then(|| LayerNorm::new(vb.pp("ln"), d, 1e-5)).transpose()?,
         })
     }
 
-    /// `emb` `[B, Q, d]`, `slots` `[B, S, d]` and their `mask` `[B, S]` to the action
+    /// `Output`: `emb` `[B, Q, d]`, `slots` `[B, S, d]` and their `mask` `[B, S]` to the action
     /// embeddings `[B, Q, d]` and the first query's logits over the slots `[B, S]` (empty
     /// slots at -1e9).
     pub fn forward(&self, emb: &Tensor, slots: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (read, logits) = self.attend(emb, slots, mask)?;
+        match &self.out {
+            Some(out) => Ok(((emb + out.forward(&read)?)?, logits)),
+            None => Ok((emb.clone(), logits)),
+        }
+    }
+
+    /// `Token`: the first query's read `[B, 1, d]`, normalised, and its logits `[B, S]`.
+    pub fn token(&self, emb: &Tensor, slots: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (read, logits) = self.attend(&emb.narrow(1, 0, 1)?, slots, mask)?;
+        match &self.ln {
+            Some(ln) => Ok((ln.forward(&read)?, logits)),
+            None => Ok((read, logits)),
+        }
+    }
+
+    /// What the queries `emb` `[B, Q, d]` read, `[B, Q, d]`, and the first one's scores `[B, S]`.
+    fn attend(&self, emb: &Tensor, slots: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
         let d = emb.dim(2)?;
         let q = self.query.forward(emb)?;
         let k = self.key.forward(slots)?;
@@ -49,8 +91,7 @@ impl Pointer {
         let hole = ((mask.ones_like()? - mask)? * -1e9)?.unsqueeze(1)?;
         let scores = scores.broadcast_add(&hole)?;
         let alpha = softmax(&scores, 2)?;
-        let read = self.out.forward(&alpha.matmul(&v)?)?;
-        Ok(((emb + read)?, scores.narrow(1, 0, 1)?.squeeze(1)?.contiguous()?))
+        Ok((alpha.matmul(&v)?, scores.narrow(1, 0, 1)?.squeeze(1)?.contiguous()?))
     }
 }
 

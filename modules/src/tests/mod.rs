@@ -12,6 +12,7 @@ use coin_env::{ActionSpace, Combination, Episode, ObservationSpace, Split, State
 use crate::batch::{Batch, BatchEncoder, Item};
 use crate::config::{Preset, RunConfig};
 use crate::model::{CoinModel, Learning, Source};
+use crate::pointer::PointerRead;
 use crate::tokenizer::CoinTokenizer;
 
 pub fn tokenizer() -> &'static CoinTokenizer {
@@ -90,9 +91,11 @@ fn every_variant() -> Vec<RunConfig> {
     m.action_query_std = Some(0.0);
     m.prefix_attention = true;
     (m.pointer, m.pointer_loss) = (true, 1.0);
+    let mut token = all_on.clone();
+    token.model.pointer_read = PointerRead::Token;
     let mut cnn = tiny_config();
     (cnn.model.image_encoder, cnn.model.image_subtract_background) = (crate::perception::image::ImageBackbone::Cnn, false);
-    vec![tiny_config(), all_on, cnn]
+    vec![tiny_config(), all_on, token, cnn]
 }
 
 #[test]
@@ -109,7 +112,7 @@ fn every_trainable_tensor_gets_a_nonzero_gradient() {
         for (name, var) in model.trainable() {
             // The pointer's output projection starts at zero, so its values learn from the
             // second step on.
-            if name.starts_with("controller/pointer.value.") {
+            if name.starts_with("controller/pointer.value.") && cfg.model.pointer_read == PointerRead::Output {
                 continue;
             }
             match grads.get(var.as_tensor()) {
@@ -213,7 +216,7 @@ fn save_then_load_is_bit_exact_and_modules_load_alone() {
 /// A fresh pointer's output projection is zero and its read changes nothing; this draws it
 /// (deterministically), so that what the pointer reads shows in the logits.
 fn with_live_pointer(model: CoinModel) -> CoinModel {
-    if model.controller.pointer.is_some() {
+    if model.controller.pointer.as_ref().is_some_and(|p| p.read == PointerRead::Output) {
         let d = model.config.d();
         let w = (Tensor::arange(0f32, (d * d) as f32, &Device::Cpu).unwrap().sin().unwrap() * 0.2).unwrap().reshape((d, d)).unwrap();
         model.stores[&crate::model::ModuleId::Controller].set("pointer.out.weight", &w).unwrap();
@@ -231,7 +234,8 @@ fn save_then_load(cfg: &RunConfig) {
     let model = CoinModel::build(cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
     let fresh = bits(&model);
     let model = with_live_pointer(model);
-    assert_eq!(fresh != bits(&model), cfg.model.pointer, "a live pointer's read reaches the logits");
+    let projected = cfg.model.pointer && cfg.model.pointer_read == PointerRead::Output;
+    assert_eq!(fresh != bits(&model), projected, "a live pointer's read reaches the logits");
     let dir = tempfile::tempdir().unwrap();
     let run = crate::checkpoint::ModuleDir(dir.path().to_path_buf());
     model.save(&run).unwrap();
@@ -245,7 +249,7 @@ fn save_then_load(cfg: &RunConfig) {
     let (c, _) = crate::model::load_controller(&run.module("controller", None), &Device::Cpu, true, &Preset::Tiny.config(0).model, 0).unwrap();
     assert_eq!(c.token_order, cfg.model.token_order);
     assert_eq!(c.prefix_attention, cfg.model.prefix_attention);
-    assert_eq!(c.pointer.is_some(), cfg.model.pointer);
+    assert_eq!(c.pointer.as_ref().map(|p| p.read), cfg.model.pointer.then_some(cfg.model.pointer_read));
 }
 
 #[test]
