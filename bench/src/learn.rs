@@ -133,7 +133,8 @@ pub fn table(a: TableArgs) -> anyhow::Result<()> {
         let per_combo = if per_combo.len() <= 4 { per_combo.join("; ") } else { format!("{} combinations", per_combo.len()) };
         let against = match base {
             Some(b) => match paired_change(r, b) {
-                Some((seen, unseen, n)) => format!(" {seen:+.3}, {unseen:+.3} ({n}) |"),
+                Some((seen, Some(unseen), n)) => format!(" {seen:+.3}, {unseen:+.3} ({n}) |"),
+                Some((seen, None, n)) => format!(" {seen:+.3}, – ({n}) |"),
                 None => " – |".into(),
             },
             None => String::new(),
@@ -159,22 +160,26 @@ pub fn table(a: TableArgs) -> anyhow::Result<()> {
 /// The mean change of seen and unseen completion from `base` to `r`, seed by seed, over the
 /// seeds both have, and how many those are; `None` for the base itself, another probe, or no
 /// shared seed.
-fn paired_change(r: &Value, base: &Value) -> Option<(f64, f64, usize)> {
+fn paired_change(r: &Value, base: &Value) -> Option<(f64, Option<f64>, usize)> {
     if r["probe"] != base["probe"] || r["variant"] == base["variant"] {
         return None;
     }
-    let by_seed = |v: &Value| -> BTreeMap<u64, (f64, f64)> {
+    // A probe that holds nothing out (goto3, pick3) has no unseen completion.
+    let by_seed = |v: &Value| -> BTreeMap<u64, (f64, Option<f64>)> {
         v["runs"]
             .as_array()
             .into_iter()
             .flatten()
-            .filter_map(|x| Some((x["seed"].as_u64()?, (x["completion"]["seen"].as_f64()?, x["completion"]["unseen"].as_f64()?))))
+            .filter_map(|x| Some((x["seed"].as_u64()?, (x["completion"]["seen"].as_f64()?, x["completion"]["unseen"].as_f64()))))
             .collect()
     };
     let base = by_seed(base);
-    let changes: Vec<(f64, f64)> = by_seed(r).into_iter().filter_map(|(seed, (s, u))| base.get(&seed).map(|&(bs, bu)| (s - bs, u - bu))).collect();
+    let changes: Vec<(f64, Option<f64>)> =
+        by_seed(r).into_iter().filter_map(|(seed, (s, u))| base.get(&seed).map(|&(bs, bu)| (s - bs, u.zip(bu).map(|(u, bu)| u - bu)))).collect();
     let n = changes.len();
-    (n > 0).then(|| (changes.iter().map(|c| c.0).sum::<f64>() / n as f64, changes.iter().map(|c| c.1).sum::<f64>() / n as f64, n))
+    let mean = |xs: Vec<f64>| xs.iter().sum::<f64>() / xs.len() as f64;
+    let unseen: Option<Vec<f64>> = changes.iter().map(|c| c.1).collect();
+    (n > 0).then(|| (mean(changes.iter().map(|c| c.0).collect()), unseen.map(mean), n))
 }
 
 /// The results in `files`, those of one probe and variant (seeds run apart, `--first-seed`)
@@ -938,10 +943,16 @@ mod tests {
         let (seen, unseen, n) = paired_change(&variant, &base).unwrap();
         assert_eq!(n, 2);
         assert!((seen - (0.02 - 0.04) / 2.0).abs() < 1e-12, "{seen}");
+        let unseen = unseen.expect("both hold combinations out");
         assert!((unseen - (-0.03 + 0.04) / 2.0).abs() < 1e-12, "{unseen}");
         assert_eq!(paired_change(&base, &base), None, "the base against itself");
         assert_eq!(paired_change(&result("goto3", "v", &[(0, 0.5, 0.5)]), &base), None, "another probe");
         assert_eq!(paired_change(&result("cpu", "w", &[(7, 0.5, 0.5)]), &base), None, "no shared seed");
+        // A probe that holds nothing out still compares its seen completion.
+        let all_seen = |variant: &str, seen: f64| json!({"probe": "pick3", "variant": variant, "runs": [{"seed": 0, "completion": {"seen": seen, "unseen": null}}]});
+        let (seen, unseen, n) = paired_change(&all_seen("v", 0.5), &all_seen("defaults", 0.2)).unwrap();
+        assert_eq!((unseen, n), (None, 1));
+        assert!((seen - 0.3).abs() < 1e-12, "{seen}");
     }
 
     /// `goto3` with the `tiny` preset's defaults, one seed, as `coin-bench learn --probe goto3

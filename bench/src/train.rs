@@ -62,7 +62,7 @@ fn export(batch: &Batch, path: &Path) -> anyhow::Result<()> {
     for (k, (space, input)) in batch.groups.iter().enumerate() {
         let p = format!("g{k}.{space}");
         match input {
-            ObsInput::Tokens { ids, mask, n, t: len } => {
+            ObsInput::Tokens { ids, mask, n, t: len, .. } => {
                 t.push((format!("{p}.ids"), Tensor::from_slice(ids, (*n, *len), &dev)?));
                 t.push((format!("{p}.mask"), Tensor::from_slice(mask, (*n, *len), &dev)?));
             }

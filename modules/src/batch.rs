@@ -92,7 +92,7 @@ impl BatchEncoder {
             descriptions.insert(a, tokenizer.encode(&a.description())?);
         }
         let pad = tokenizer.pad_id();
-        let period = tokenizer.encode(".")?.first().copied();
+        let period = tokenizer.period_id();
         Ok(BatchEncoder {
             tokenizer,
             observer,
@@ -120,29 +120,17 @@ impl BatchEncoder {
     /// The slots of `item`'s perception module that show its subgoal cell: the cell for Grid
     /// and the cell-wise images (49 cells row-major, then the inventory); for List the row of
     /// the object there (row 0 is the agent, then the floor objects row-major); for Text and
-    /// Symbol the tokens of that object's sentence (the agent's sentence first, then one per
-    /// floor object, row-major). Empty where no slot shows it: an empty cell in List, Text or
-    /// Symbol, any cell of the CNN's images.
-    pub fn pointer_slots(&self, item: &Item, layout: PointerLayout, tokens: Option<&[u32]>) -> Vec<u32> {
+    /// Symbol that object's sentence (the agent's sentence first, then one per floor object,
+    /// row-major). Empty where no slot shows it: an empty cell in List, Text or Symbol, any
+    /// cell of the CNN's images.
+    pub fn pointer_slots(&self, item: &Item, layout: PointerLayout) -> Vec<u32> {
         let Some(cell) = item.subgoal else { return Vec::new() };
         let object_rank = || item.state.floor_objects_row_major().into_iter().position(|(_, p)| p.cell() == cell as usize);
         match item.obs {
             ObservationSpace::Grid => vec![cell as u32],
             ObservationSpace::TopView | ObservationSpace::SideView if layout.image_cells => vec![cell as u32],
             ObservationSpace::TopView | ObservationSpace::SideView => Vec::new(),
-            ObservationSpace::List => object_rank().map(|k| vec![1 + k as u32]).unwrap_or_default(),
-            ObservationSpace::Text | ObservationSpace::Symbol => {
-                let (Some(k), Some(tokens), Some(period)) = (object_rank(), tokens, self.period) else { return Vec::new() };
-                let mut sentence = 0;
-                let mut out = Vec::new();
-                for (i, &t) in tokens.iter().enumerate() {
-                    if sentence == k + 1 {
-                        out.push(i as u32);
-                    }
-                    sentence += usize::from(t == period);
-                }
-                out
-            }
+            ObservationSpace::List | ObservationSpace::Text | ObservationSpace::Symbol => object_rank().map(|k| vec![1 + k as u32]).unwrap_or_default(),
         }
     }
 
@@ -197,17 +185,7 @@ impl BatchEncoder {
                 Some(layout) => {
                     let (mut rows, mut slots) = (Vec::new(), Vec::new());
                     for (r, &i) in order.iter().enumerate() {
-                        let it = &items[i];
-                        let made;
-                        let tokens = match (it.obs.is_text(), it.obs_tokens) {
-                            (true, Some(t)) => Some(t),
-                            (true, None) => {
-                                made = self.observation_tokens(it.obs, it.state)?;
-                                Some(&made[..])
-                            }
-                            (false, _) => None,
-                        };
-                        let s = self.pointer_slots(it, layout, tokens);
+                        let s = self.pointer_slots(&items[i], layout);
                         if !s.is_empty() {
                             rows.push(r);
                             slots.push(s);
@@ -260,7 +238,7 @@ impl BatchEncoder {
                         None => self.observation_tokens(space, it.state),
                     })
                     .collect::<Result<_>>()?;
-                ObsInput::tokens(&tokens, self.pad)
+                ObsInput::tokens(&tokens, self.pad, self.period)
             }
             ObservationSpace::Grid => {
                 let mut cells = vec![0.0; n * GRID_LEN];

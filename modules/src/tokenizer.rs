@@ -95,6 +95,15 @@ impl CoinTokenizer {
         self.inner.token_to_id(PAD).or_else(|| self.inner.token_to_id("<|endoftext|>")).unwrap_or(0)
     }
 
+    /// The id of ".", which ends every sentence of a Text or Symbol observation (`None` for a
+    /// tokenizer that splits it otherwise).
+    pub fn period_id(&self) -> Option<u32> {
+        match self.encode(".").ok()?.as_slice() {
+            [id] => Some(*id),
+            _ => None,
+        }
+    }
+
     pub fn encode(&self, text: &str) -> Result<Vec<u32>> {
         Ok(self.inner.encode_fast(text, false).map_err(tok_err)?.get_ids().to_vec())
     }

@@ -34,8 +34,9 @@ use crate::nn::Dense;
 /// A batch of observations of one space, as plain buffers.
 #[derive(Debug, Clone, PartialEq)]
 pub enum ObsInput {
-    /// Token ids `[n, t]` and a mask `[n, t]`.
-    Tokens { ids: Vec<u32>, mask: Vec<f32>, n: usize, t: usize },
+    /// Token ids `[n, t]`, a mask `[n, t]`, and the sentence each token belongs to `[n, t]`
+    /// (the agent's is 0, then one per floor object, then the inventory's).
+    Tokens { ids: Vec<u32>, mask: Vec<f32>, sentence: Vec<u32>, n: usize, t: usize },
     /// Cells `[n, 13, 7, 7]`.
     Grid { cells: Vec<f32>, inventory: InventoryInput },
     /// Rows `[n, 5, 28]`, mask `[n, 5]`.
@@ -62,17 +63,24 @@ impl InventoryInput {
 }
 
 impl ObsInput {
-    /// Token observations of different lengths, padded with `pad` to the longest and masked.
-    pub fn tokens(rows: &[Vec<u32>], pad: u32) -> ObsInput {
+    /// Token observations of different lengths, padded with `pad` to the longest and masked;
+    /// a sentence ends at each `period` (with none, a row is one sentence).
+    pub fn tokens(rows: &[Vec<u32>], pad: u32, period: Option<u32>) -> ObsInput {
         let n = rows.len();
         let t = rows.iter().map(|x| x.len()).max().unwrap_or(1).max(1);
         let mut ids = vec![pad; n * t];
         let mut mask = vec![0.0; n * t];
+        let mut sentence = vec![0; n * t];
         for (k, row) in rows.iter().enumerate() {
             ids[k * t..k * t + row.len()].copy_from_slice(row);
             mask[k * t..k * t + row.len()].fill(1.0);
+            let mut s = 0;
+            for (i, &id) in row.iter().enumerate() {
+                sentence[k * t + i] = s;
+                s += u32::from(Some(id) == period);
+            }
         }
-        ObsInput::Tokens { ids, mask, n, t }
+        ObsInput::Tokens { ids, mask, sentence, n, t }
     }
 
     /// Observations in the batch.
@@ -162,7 +170,7 @@ impl PerceptionModule {
 
     fn encode_raw(&self, input: &ObsInput, device: &Device) -> Result<(Tensor, Tensor)> {
         match (&self.encoder, input) {
-            (Encoder::Tokens(e), ObsInput::Tokens { ids, mask, n, t }) => e.forward(ids, mask, *n, *t, device),
+            (Encoder::Tokens(e), ObsInput::Tokens { ids, mask, n, t, .. }) => e.forward(ids, mask, *n, *t, device),
             (Encoder::Grid(e), ObsInput::Grid { cells, inventory }) => e.forward(cells, inventory, device),
             (Encoder::List(e), ObsInput::List { rows, mask, inventory }) => e.forward(rows, mask, inventory, device),
             (Encoder::Image(e), ObsInput::Image { pixels, size, inventory }) => e.forward(pixels, *size, inventory, device),
@@ -182,12 +190,33 @@ impl PerceptionModule {
         self.adapter.forward(&v, &mask)
     }
 
-    /// The observation embedding `[n, L, d]` and the slots the pointer reads: every
-    /// position's vector with the adapter's position bias `[n, Lo, d]` (zero where the
-    /// position holds nothing) and their mask `[n, Lo]`.
+    /// The observation embedding `[n, L, d]` and the slots the pointer reads `[n, S, d]` (zero
+    /// where a slot holds nothing) with their mask `[n, S]`: every position's vector with the
+    /// adapter's position bias, and for Text and Symbol the mean of those over each sentence,
+    /// so that one slot is one object with its colour, shape and place.
     pub fn forward_slots(&self, input: &ObsInput, device: &Device) -> Result<(Tensor, Tensor, Tensor)> {
         let (v, mask) = self.encode(input, device)?;
         let (pooled, values) = self.adapter.forward_with_values(&v, &mask)?;
-        Ok((pooled, values.broadcast_mul(&mask.unsqueeze(2)?)?, mask))
+        let values = values.broadcast_mul(&mask.unsqueeze(2)?)?;
+        let ObsInput::Tokens { mask: held, sentence, n, t, .. } = input else { return Ok((pooled, values, mask)) };
+        // [n, S, t] × [n, t, d]: each row of `mean` averages one sentence's tokens.
+        let s = sentence.iter().zip(held).filter(|&(_, &m)| m > 0.0).map(|(&k, _)| k as usize + 1).max().unwrap_or(1);
+        let mut mean = vec![0f32; n * s * t];
+        let mut count = vec![0f32; n * s];
+        for r in 0..*n {
+            for i in 0..*t {
+                if held[r * t + i] > 0.0 {
+                    let k = sentence[r * t + i] as usize;
+                    mean[(r * s + k) * t + i] = 1.0;
+                    count[r * s + k] += 1.0;
+                }
+            }
+        }
+        for (row, &c) in mean.chunks_mut(*t).zip(&count) {
+            row.iter_mut().for_each(|w| *w /= c.max(1.0));
+        }
+        let slots = Tensor::from_vec(mean, (*n, s, *t), device)?.matmul(&values)?;
+        let slot_mask: Vec<f32> = count.iter().map(|&c| f32::from(c > 0.0)).collect();
+        Ok((pooled, slots, Tensor::from_vec(slot_mask, (*n, s), device)?))
     }
 }

@@ -516,8 +516,8 @@ fn the_inspection_reports_attention_shares_that_sum_to_one_and_bounded_entropies
 }
 
 /// The pointer's targets are the slots that show the subgoal cell: Grid's and the cell-wise
-/// images' cell, List's row of the object there, Text's and Symbol's tokens of that object's
-/// sentence (which name its position).
+/// images' cell, List's row of the object there, Text's and Symbol's sentence of that object
+/// (the slot that averages the tokens naming its colour, shape and position).
 #[test]
 fn the_pointer_targets_the_slots_of_the_subgoal_cell_in_every_space() {
     let mut cfg = tiny_config();
@@ -528,8 +528,7 @@ fn the_pointer_targets_the_slots_of_the_subgoal_cell_in_every_space() {
     let (mut objects, mut checked) = (0, 0);
     for it in rows.items() {
         let Some(cell) = it.subgoal else { continue };
-        let tokens = enc.observation_tokens(it.obs, it.state).unwrap();
-        let slots = enc.pointer_slots(&it, layout, Some(&tokens));
+        let slots = enc.pointer_slots(&it, layout);
         let object = it.state.floor_objects_row_major().into_iter().position(|(_, p)| p.cell() == cell as usize);
         match it.obs {
             ObservationSpace::Grid | ObservationSpace::TopView | ObservationSpace::SideView => assert_eq!(slots, [cell as u32]),
@@ -539,12 +538,17 @@ fn the_pointer_targets_the_slots_of_the_subgoal_cell_in_every_space() {
                     assert!(slots.is_empty());
                     continue;
                 };
+                assert_eq!(slots, [1 + k as u32]);
                 let (o, p) = it.state.floor_objects_row_major()[k];
                 let sentence = match it.obs {
                     ObservationSpace::Text => format!("There is a {} at {p}.", o.words()),
                     _ => format!("{} {} @ x{}y{}.", o.color.symbol(), o.shape.symbol(), p.x, p.y),
                 };
-                let got: Vec<u32> = slots.iter().map(|&i| tokens[i as usize]).collect();
+                let tokens = enc.observation_tokens(it.obs, it.state).unwrap();
+                let crate::perception::ObsInput::Tokens { sentence: of, .. } = crate::perception::ObsInput::tokens(&[tokens.clone()], 0, tokenizer().period_id()) else {
+                    unreachable!()
+                };
+                let got: Vec<u32> = tokens.iter().zip(&of).filter(|&(_, &s)| s == slots[0]).map(|(&t, _)| t).collect();
                 assert_eq!(got, tokenizer().encode(&sentence).unwrap(), "the tokens of {sentence:?}");
                 objects += 1;
             }

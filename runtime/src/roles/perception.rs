@@ -52,6 +52,8 @@ struct Gather {
     size: usize,
     /// The tokenizer's padding id.
     pad: u32,
+    /// The tokenizer's id of ".", which ends a sentence.
+    period: Option<u32>,
 }
 
 fn check(v: &View, space: ObservationSpace, image_size: usize) -> Result<(), Invalid> {
@@ -171,7 +173,7 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
         if heard.elapsed() > CONTROLLER_SILENCE {
             anyhow::bail!("no word from the controller for {CONTROLLER_SILENCE:?}: the graph is gone");
         }
-        let mut g = Gather { size: image_size, pad: tokenizer.pad_id(), ..Default::default() };
+        let mut g = Gather { size: image_size, pad: tokenizer.pad_id(), period: tokenizer.period_id(), ..Default::default() };
         while let Some(s) = inbox.receive()? {
             let v = match view(&s, ports.graph, Kind::Observation, Some(cfg.space.index() as u32)).and_then(|v| check(&v, cfg.space, image_size).map(|_| v)) {
                 Ok(v) => v,
@@ -253,7 +255,7 @@ impl Gather {
     fn input(&mut self, space: ObservationSpace) -> ObsInput {
         let inventory = std::mem::take(&mut self.inventory);
         match space {
-            ObservationSpace::Text | ObservationSpace::Symbol => ObsInput::tokens(&self.tokens, self.pad),
+            ObservationSpace::Text | ObservationSpace::Symbol => ObsInput::tokens(&self.tokens, self.pad, self.period),
             ObservationSpace::List => ObsInput::List { rows: std::mem::take(&mut self.data_f32), mask: std::mem::take(&mut self.list_mask), inventory },
             ObservationSpace::Grid => ObsInput::Grid { cells: std::mem::take(&mut self.data_f32), inventory },
             ObservationSpace::TopView | ObservationSpace::SideView => ObsInput::Image { pixels: std::mem::take(&mut self.data_u8), size: self.size, inventory },
