@@ -949,7 +949,8 @@ mod tests {
         assert_eq!(paired_change(&result("goto3", "v", &[(0, 0.5, 0.5)]), &base), None, "another probe");
         assert_eq!(paired_change(&result("cpu", "w", &[(7, 0.5, 0.5)]), &base), None, "no shared seed");
         // A probe that holds nothing out still compares its seen completion.
-        let all_seen = |variant: &str, seen: f64| json!({"probe": "pick3", "variant": variant, "runs": [{"seed": 0, "completion": {"seen": seen, "unseen": null}}]});
+        let all_seen =
+            |variant: &str, seen: f64| json!({"probe": "pick3", "variant": variant, "runs": [{"seed": 0, "completion": {"seen": seen, "unseen": null}}]});
         let (seen, unseen, n) = paired_change(&all_seen("v", 0.5), &all_seen("defaults", 0.2)).unwrap();
         assert_eq!((unseen, n), (None, 1));
         assert!((seen - 0.3).abs() < 1e-12, "{seen}");

@@ -12,6 +12,7 @@ use coin_env::{ActionSpace, Combination, Episode, ObservationSpace, Split, State
 use crate::batch::{Batch, BatchEncoder, Item};
 use crate::config::{Preset, RunConfig};
 use crate::model::{CoinModel, Learning, Source};
+use crate::perception::ObsInput;
 use crate::pointer::PointerRead;
 use crate::tokenizer::CoinTokenizer;
 
@@ -545,10 +546,10 @@ fn the_pointer_targets_the_slots_of_the_subgoal_cell_in_every_space() {
                     _ => format!("{} {} @ x{}y{}.", o.color.symbol(), o.shape.symbol(), p.x, p.y),
                 };
                 let tokens = enc.observation_tokens(it.obs, it.state).unwrap();
-                let crate::perception::ObsInput::Tokens { sentence: of, .. } = crate::perception::ObsInput::tokens(&[tokens.clone()], 0, tokenizer().period_id()) else {
+                let ObsInput::Tokens { sentence: of_token, .. } = ObsInput::tokens(std::slice::from_ref(&tokens), 0, tokenizer().period_id()) else {
                     unreachable!()
                 };
-                let got: Vec<u32> = tokens.iter().zip(&of).filter(|&(_, &s)| s == slots[0]).map(|(&t, _)| t).collect();
+                let got: Vec<u32> = tokens.iter().zip(&of_token).filter(|&(_, &s)| s == slots[0]).map(|(&t, _)| t).collect();
                 assert_eq!(got, tokenizer().encode(&sentence).unwrap(), "the tokens of {sentence:?}");
                 objects += 1;
             }
@@ -556,4 +557,34 @@ fn the_pointer_targets_the_slots_of_the_subgoal_cell_in_every_space() {
         checked += 1;
     }
     assert!(checked > 100 && objects > 20, "{checked} rows, {objects} object sentences");
+}
+
+/// Text's and Symbol's slots are one per sentence: the agent's, one per floor object, the
+/// inventory's; in a batch a row with fewer sentences has its last slots empty and zero.
+#[test]
+fn text_and_symbol_read_one_slot_per_sentence() {
+    let mut cfg = tiny_config();
+    cfg.model.pointer = true;
+    let (obs, act) = all_spaces();
+    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::none(), &Device::Cpu).unwrap();
+    let enc = encoder();
+    let rows = Rows::new(1);
+    let mut checked = 0;
+    let texts: Vec<Item> = rows.items().into_iter().filter(|it| it.obs.is_text()).collect();
+    for pair in texts.windows(2).filter(|p| p[0].obs == p[1].obs).take(40) {
+        let tokens: Vec<Vec<u32>> = pair.iter().map(|it| enc.observation_tokens(it.obs, it.state).unwrap()).collect();
+        let sentences: Vec<usize> = pair.iter().map(|it| 2 + it.state.floor_objects_row_major().len()).collect();
+        let input = ObsInput::tokens(&tokens, 0, tokenizer().period_id());
+        let (_, slots, mask) = model.perception[&pair[0].obs].forward_slots(&input, &Device::Cpu).unwrap();
+        let most = sentences[0].max(sentences[1]);
+        assert_eq!(mask.dims(), [2, most]);
+        for (r, &n) in sentences.iter().enumerate() {
+            let held = mask.get(r).unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(held, (0..most).map(|k| f32::from(k < n)).collect::<Vec<_>>(), "{:?}", tokens[r]);
+            let norms = slots.get(r).unwrap().sqr().unwrap().sum(1).unwrap().to_vec1::<f32>().unwrap();
+            assert!(norms.iter().enumerate().all(|(k, &x)| (k < n) == (x > 0.0)), "{norms:?} with {n} sentences");
+        }
+        checked += 1;
+    }
+    assert!(checked >= 20, "{checked} pairs of Text and Symbol rows");
 }
