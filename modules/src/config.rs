@@ -161,7 +161,7 @@ pub struct ModelConfig {
     #[serde(default)]
     pub head_prior_bias: bool,
     /// The controller's action queries, once they have read the instruction, also attend
-    /// over the perception module's un-pooled vectors (its slots: cells, list rows, tokens)
+    /// over the perception module's un-pooled vectors (its slots: cells, list rows, sentences)
     /// and add what they read to the action embedding ([`crate::pointer`]), so an object can
     /// be picked out by what the instruction names, not found in a pooled blur. `false`, the
     /// paper's, reads the adapter's pooled vectors only.

@@ -1,8 +1,8 @@
 //! The pointer: after the transformer, each action query, which has read the instruction and
 //! the pooled observation, attends over the perception module's un-pooled vectors (its
-//! slots: Grid's and the images' cells, List's rows, Text's and Symbol's tokens, and the
-//! inventory) and adds what it reads to its output. Pooling blurs the objects into a few
-//! vectors; here the instruction picks one out by its content and its place.
+//! slots: Grid's and the images' cells, List's rows, one per sentence of Text and Symbol,
+//! and the inventory) and adds what it reads to its output. Pooling blurs the objects into a
+//! few vectors; here the instruction picks one out by its content and its place.
 //!
 //! `read_k = Σ_i α_ki (s_i W_v)`, `α_k = softmax_i((e_k W_q) · (s_i W_k) / √d)` over the slots
 //! that hold something, and the query's output becomes `e_k + read_k W_o`. `W_o` starts at
