@@ -474,7 +474,7 @@ impl RunConfig {
             return Err(format!("pointer_loss {} needs pointer = true", m.pointer_loss));
         }
         if m.pointer_read != crate::pointer::PointerRead::Output && !m.pointer {
-            return Err(format!("pointer_read {:?} needs pointer = true", m.pointer_read));
+            return Err(format!("pointer_read {} needs pointer = true", m.pointer_read.name()));
         }
         if m.obs_tokens == 0 || m.action_tokens == 0 {
             return Err("obs_tokens and action_tokens must be positive".into());
@@ -534,5 +534,12 @@ mod tests {
         assert!(Preset::Tiny.config(50).with_overrides(&p).unwrap_err().to_string().contains("batch_size 0"));
         std::fs::write(&p, r#"{"model": {"align_loss": -1.0}}"#).unwrap();
         assert!(Preset::Tiny.config(50).with_overrides(&p).unwrap_err().to_string().contains("align_loss -1"));
+        // The pointer's settings name what they need, and a read that does not exist.
+        let patch = |json: &str| Preset::Tiny.config(50).patched(&serde_json::from_str(json).unwrap());
+        assert!(patch(r#"{"model": {"pointer_read": "token"}}"#).unwrap_err().contains("pointer_read token needs pointer = true"));
+        assert!(patch(r#"{"model": {"pointer_loss": 1.0}}"#).unwrap_err().contains("pointer_loss 1 needs pointer = true"));
+        assert!(patch(r#"{"model": {"pointer": true, "pointer_read": "side"}}"#).unwrap_err().contains("unknown variant `side`"));
+        let cfg = patch(r#"{"model": {"pointer": true, "pointer_read": "token", "pointer_loss": 0.3}}"#).unwrap();
+        assert_eq!(cfg.model.pointer_read, crate::pointer::PointerRead::Token);
     }
 }

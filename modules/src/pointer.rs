@@ -36,6 +36,16 @@ pub enum PointerRead {
     Token,
 }
 
+impl PointerRead {
+    /// The name in configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            PointerRead::Output => "output",
+            PointerRead::Token => "token",
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct Pointer {
     pub read: PointerRead,
