@@ -520,6 +520,21 @@ mod tests {
         assert!(cfg.check().is_ok());
     }
 
+    /// The configs the docs name (`configs/*.json`) patch every preset.
+    #[test]
+    fn the_shipped_configs_patch_every_preset() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
+        assert!(files.iter().any(|f| f.ends_with("pointer.json")), "{files:?}");
+        for f in &files {
+            for preset in [Preset::Tiny, Preset::Cpu, Preset::Paper] {
+                preset.config(50).with_overrides(f).unwrap_or_else(|e| panic!("{} on {preset}: {e}", f.display()));
+            }
+        }
+        let pointer = Preset::Cpu.config(50).with_overrides(&dir.join("pointer.json")).unwrap();
+        assert!(pointer.model.pointer && pointer.model.pointer_loss == 1.0);
+    }
+
     #[test]
     fn overrides_patch_known_fields_and_refuse_unknown_ones() {
         let dir = tempfile::tempdir().unwrap();
