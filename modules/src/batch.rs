@@ -143,6 +143,12 @@ impl BatchEncoder {
         }
     }
 
+    /// Text or Symbol observations' tokens as a perception module's input, padded and split
+    /// into sentences by this encoder's tokenizer.
+    pub fn tokens_input(&self, rows: &[Vec<u32>]) -> ObsInput {
+        ObsInput::tokens(rows, self.pad, self.period)
+    }
+
     pub fn encode(&self, items: &[Item]) -> Result<Batch> {
         let mut order: Vec<usize> = (0..items.len()).collect();
         order.sort_by_key(|&i| items[i].obs);
@@ -238,7 +244,7 @@ impl BatchEncoder {
                         None => self.observation_tokens(space, it.state),
                     })
                     .collect::<Result<_>>()?;
-                ObsInput::tokens(&tokens, self.pad, self.period)
+                self.tokens_input(&tokens)
             }
             ObservationSpace::Grid => {
                 let mut cells = vec![0.0; n * GRID_LEN];

@@ -101,7 +101,7 @@ impl Agent {
             ObservationSpace::Text | ObservationSpace::Symbol => {
                 let texts = strings(observations, "observation")?;
                 rows_match("observation", texts.len(), n)?;
-                ObsInput::tokens(&tokens(&texts)?, self.encoder.tokenizer.pad_id(), self.encoder.tokenizer.period_id())
+                self.encoder.tokens_input(&tokens(&texts)?)
             }
             ObservationSpace::List => ObsInput::List {
                 rows: floats(observations, "rows", &[n, LIST_ROWS, LIST_LEN / LIST_ROWS])?,

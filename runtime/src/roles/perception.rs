@@ -105,6 +105,8 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
     let tokenizer = CoinTokenizer::from_file(&run.tokenizer())?;
     let descriptions: Vec<Vec<u32>> = ActionSpace::ALL.iter().map(|a| tokenizer.encode(&a.description())).collect::<Result<_, _>>()?;
     let image_size = manifest.config.model.image_size;
+    // Looked up once: `period_id` runs the tokenizer.
+    let (pad, period) = (tokenizer.pad_id(), tokenizer.period_id());
     let d = manifest.config.d();
     let l = manifest.config.model.obs_tokens;
 
@@ -173,7 +175,7 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
         if heard.elapsed() > CONTROLLER_SILENCE {
             anyhow::bail!("no word from the controller for {CONTROLLER_SILENCE:?}: the graph is gone");
         }
-        let mut g = Gather { size: image_size, pad: tokenizer.pad_id(), period: tokenizer.period_id(), ..Default::default() };
+        let mut g = Gather { size: image_size, pad, period, ..Default::default() };
         while let Some(s) = inbox.receive()? {
             let v = match view(&s, ports.graph, Kind::Observation, Some(cfg.space.index() as u32)).and_then(|v| check(&v, cfg.space, image_size).map(|_| v)) {
                 Ok(v) => v,
