@@ -226,7 +226,7 @@ impl Controller {
     pub fn forward_pointed(&self, obs: &Tensor, prompts: &Prompts, slots: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
         let pointer = self.pointer.as_ref().ok_or_else(|| ModelError::Invalid("this controller has no pointer".into()))?;
         let emb = self.forward(obs, prompts)?;
-        match pointer.read {
+        match pointer.read() {
             PointerRead::Output => pointer.forward(&emb, slots, mask),
             PointerRead::Token => {
                 let (token, logits) = pointer.token(&emb, slots, mask)?;

@@ -455,7 +455,7 @@ impl CoinModel {
                         coin_token_order: self.controller.token_order,
                         coin_prefix_attention: self.controller.prefix_attention,
                         coin_pointer: self.controller.pointer.is_some(),
-                        coin_pointer_read: self.controller.pointer.as_ref().map_or_else(Default::default, |p| p.read),
+                        coin_pointer_read: self.controller.pointer.as_ref().map_or_else(Default::default, |p| p.read()),
                     };
                     (run.module("controller", None), serde_json::to_value(c))
                 }

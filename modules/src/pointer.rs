@@ -48,26 +48,39 @@ impl PointerRead {
 
 #[derive(Debug, Clone)]
 pub struct Pointer {
-    pub read: PointerRead,
     query: Dense,
     key: Dense,
     value: Dense,
-    /// `Output`: the projection of the read onto the output, from zero.
-    out: Option<Dense>,
-    /// `Token`: the read's normalisation.
-    ln: Option<LayerNorm>,
+    into: Into,
+}
+
+/// What carries the read where [`PointerRead`] says.
+#[derive(Debug, Clone)]
+enum Into {
+    /// The projection of the read onto the output, from zero.
+    Output(Dense),
+    /// The read's normalisation, as a token.
+    Token(LayerNorm),
 }
 
 impl Pointer {
     pub fn new(vb: VarBuilder, d: usize, std: f64, read: PointerRead) -> Result<Pointer> {
         Ok(Pointer {
-            read,
             query: Dense::new(vb.pp("query"), d, d, std)?,
             key: Dense::new(vb.pp("key"), d, d, std)?,
             value: Dense::new(vb.pp("value"), d, d, std)?,
-            out: (read == PointerRead::Output).then(|| Dense::new(vb.pp("out"), d, d, 0.0)).transpose()?,
-            ln: (read == PointerRead::Token).then(|| LayerNorm::new(vb.pp("ln"), d, 1e-5)).transpose()?,
+            into: match read {
+                PointerRead::Output => Into::Output(Dense::new(vb.pp("out"), d, d, 0.0)?),
+                PointerRead::Token => Into::Token(LayerNorm::new(vb.pp("ln"), d, 1e-5)?),
+            },
         })
+    }
+
+    pub fn read(&self) -> PointerRead {
+        match self.into {
+            Into::Output(_) => PointerRead::Output,
+            Into::Token(_) => PointerRead::Token,
+        }
     }
 
     /// `Output`: `emb` `[B, Q, d]`, `slots` `[B, S, d]` and their `mask` `[B, S]` to the action
@@ -75,18 +88,18 @@ impl Pointer {
     /// slots at -1e9).
     pub fn forward(&self, emb: &Tensor, slots: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
         let (read, logits) = self.attend(emb, slots, mask)?;
-        match &self.out {
-            Some(out) => Ok(((emb + out.forward(&read)?)?, logits)),
-            None => Ok((emb.clone(), logits)),
+        match &self.into {
+            Into::Output(out) => Ok(((emb + out.forward(&read)?)?, logits)),
+            Into::Token(_) => Err(crate::error::ModelError::Invalid("a token pointer has no output projection".into())),
         }
     }
 
     /// `Token`: the first query's read `[B, 1, d]`, normalised, and its logits `[B, S]`.
     pub fn token(&self, emb: &Tensor, slots: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
         let (read, logits) = self.attend(&emb.narrow(1, 0, 1)?, slots, mask)?;
-        match &self.ln {
-            Some(ln) => Ok((ln.forward(&read)?, logits)),
-            None => Ok((read, logits)),
+        match &self.into {
+            Into::Token(ln) => Ok((ln.forward(&read)?, logits)),
+            Into::Output(_) => Err(crate::error::ModelError::Invalid("an output pointer makes no token".into())),
         }
     }
 

@@ -217,7 +217,7 @@ fn save_then_load_is_bit_exact_and_modules_load_alone() {
 /// A fresh pointer's output projection is zero and its read changes nothing; this draws it
 /// (deterministically), so that what the pointer reads shows in the logits.
 fn with_live_pointer(model: CoinModel) -> CoinModel {
-    if model.controller.pointer.as_ref().is_some_and(|p| p.read == PointerRead::Output) {
+    if model.controller.pointer.as_ref().is_some_and(|p| p.read() == PointerRead::Output) {
         let d = model.config.d();
         let w = (Tensor::arange(0f32, (d * d) as f32, &Device::Cpu).unwrap().sin().unwrap() * 0.2).unwrap().reshape((d, d)).unwrap();
         model.stores[&crate::model::ModuleId::Controller].set("pointer.out.weight", &w).unwrap();
@@ -250,7 +250,7 @@ fn save_then_load(cfg: &RunConfig) {
     let (c, _) = crate::model::load_controller(&run.module("controller", None), &Device::Cpu, true, &Preset::Tiny.config(0).model, 0).unwrap();
     assert_eq!(c.token_order, cfg.model.token_order);
     assert_eq!(c.prefix_attention, cfg.model.prefix_attention);
-    assert_eq!(c.pointer.as_ref().map(|p| p.read), cfg.model.pointer.then_some(cfg.model.pointer_read));
+    assert_eq!(c.pointer.as_ref().map(|p| p.read()), cfg.model.pointer.then_some(cfg.model.pointer_read));
 }
 
 #[test]
