@@ -165,14 +165,14 @@ fn measure(a: &HotplugArgs, coin: &Path, run: &Path, dir: &Path, graph: &str) ->
     for &b in &a.batch {
         let items: Vec<_> = (0..b).map(|i| set.item(i % set.samples.len())).collect();
         let batch = encoder.encode(&items)?;
-        let obs = module.forward(&batch.groups[0].1, &Device::Cpu)?;
+        let obs = module.observe(&batch.groups[0].1, &Device::Cpu, mc.pointer)?;
         let mut local = LocalRest { controller: &controller, heads: &heads };
         let time = |rest: &mut dyn coin_modules::plug::FrozenRest| -> anyhow::Result<f64> {
-            loss_grad(rest, &obs, &batch)?;
+            loss_grad(rest, &obs, &batch, mc.pointer_loss)?;
             let mut t = Vec::new();
             for _ in 0..a.trips {
                 let t0 = Instant::now();
-                loss_grad(rest, &obs, &batch)?;
+                loss_grad(rest, &obs, &batch, mc.pointer_loss)?;
                 t.push(t0.elapsed().as_secs_f64() * 1e3);
             }
             Ok(median(t))

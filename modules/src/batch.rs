@@ -111,7 +111,14 @@ impl BatchEncoder {
     pub fn for_losses_of(mut self, m: &crate::config::ModelConfig) -> BatchEncoder {
         // With a pointer the targets come along even unweighed: the learning benchmark reports
         // where it points.
-        (self.state_targets, self.grid_anchor, self.subgoal_targets) = (m.state_loss > 0.0, m.align_loss > 0.0, m.subgoal_loss > 0.0 || m.pointer);
+        (self.state_targets, self.grid_anchor, self.subgoal_targets) = (m.state_loss > 0.0, m.align_loss > 0.0, m.subgoal_loss > 0.0);
+        self.for_pointer_of(m)
+    }
+
+    /// Batches that carry the pointer's targets, for a model with a pointer (a module trained
+    /// against a frozen one learns from them too).
+    pub fn for_pointer_of(mut self, m: &crate::config::ModelConfig) -> BatchEncoder {
+        self.subgoal_targets |= m.pointer;
         self.pointer_targets =
             m.pointer.then_some(PointerLayout { image_cells: m.image_encoder == crate::perception::image::ImageBackbone::Cells && !m.resnet18() });
         self

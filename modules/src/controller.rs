@@ -16,6 +16,7 @@ use crate::config::Gpt2Config;
 use crate::error::{ModelError, Result};
 use crate::fused::Gpt2Block;
 use crate::nn::{Dense, LayerNorm};
+use crate::perception::Observation;
 use crate::pointer::{Pointer, PointerRead};
 
 #[derive(Debug, Clone)]
@@ -221,18 +222,25 @@ impl Controller {
         Ok(hidden.index_select(&Tensor::from_vec(gather, b * q, obs.device())?, 0)?.reshape((b, q, d))?)
     }
 
-    /// With the pointer: the action embeddings `[B, action_tokens, d]` after the queries have
-    /// read `slots` `[B, S, d]` (`mask` `[B, S]`), and the pointer's logits `[B, S]`.
-    pub fn forward_pointed(&self, obs: &Tensor, prompts: &Prompts, slots: &Tensor, mask: &Tensor) -> Result<(Tensor, Tensor)> {
-        let pointer = self.pointer.as_ref().ok_or_else(|| ModelError::Invalid("this controller has no pointer".into()))?;
-        let emb = self.forward(obs, prompts)?;
-        match pointer.read() {
-            PointerRead::Output => pointer.forward(&emb, slots, mask),
+    /// The action embeddings `[B, action_tokens, d]` of what perception sends, and with the
+    /// pointer its logits over the slots `[B, S]`: its queries read the slots, which a
+    /// controller with a pointer needs and one without refuses.
+    pub fn forward_observed(&self, o: &Observation, prompts: &Prompts) -> Result<(Tensor, Option<Tensor>)> {
+        let (pointer, (slots, mask)) = match (&self.pointer, &o.slots) {
+            (None, None) => return Ok((self.forward(&o.pooled, prompts)?, None)),
+            (Some(p), Some(s)) => (p, s),
+            (Some(_), None) => return Err(ModelError::Invalid("this controller has a pointer (model.pointer) and reads slots; the observation has none".into())),
+            (None, Some(_)) => return Err(ModelError::Invalid("this controller has no pointer (model.pointer) to read the observation's slots".into())),
+        };
+        let emb = self.forward(&o.pooled, prompts)?;
+        let (emb, logits) = match pointer.read() {
+            PointerRead::Output => pointer.forward(&emb, slots, mask)?,
             PointerRead::Token => {
                 let (token, logits) = pointer.token(&emb, slots, mask)?;
-                Ok((self.forward_with(&Tensor::cat(&[obs, &token], 1)?, prompts, 1)?, logits))
+                (self.forward_with(&Tensor::cat(&[&o.pooled, &token], 1)?, prompts, 1)?, logits)
             }
-        }
+        };
+        Ok((emb, Some(logits)))
     }
 
     /// Each row's positions that attend to each other in full: its observation and prompt, or

@@ -3,9 +3,11 @@
 //! A trainer that holds nothing but its own module chains them:
 //!
 //! 1. its module embeds the observations: `obs = P(x)`;
-//! 2. the controller gives the action embeddings `emb = C(obs, prompts)`;
+//! 2. the controller gives the action embeddings `emb = C(obs, prompts)` (with a pointer, its
+//!    queries read the module's slots too: `obs` is then the pooled vectors and the slots);
 //! 3. each action head gives its rows' losses and `∂loss/∂emb` ([`head_loss_grad`]);
-//! 4. the controller turns `∂loss/∂emb` into `∂loss/∂obs` ([`controller_vjp`]);
+//! 4. the controller turns `∂loss/∂emb` (and, with a pointer, `∂loss/∂` its logits, from the
+//!    pointer loss the trainer computes on them) into `∂loss/∂obs` ([`controller_vjp`]);
 //! 5. the trainer back-propagates `∂loss/∂obs` through its own module only.
 //!
 //! The frozen modules' weights are plain tensors, not variables: nothing of them enters the
@@ -16,6 +18,7 @@ use candle_core::{Tensor, Var};
 use crate::action_head::ActionHead;
 use crate::controller::{Controller, Prompts};
 use crate::error::{ModelError, Result};
+use crate::perception::Observation;
 use crate::plug::HeadAnswer;
 
 /// The cross-entropy of each of `targets` under `head` at action embeddings `emb` `[n, q, d]`,
@@ -37,14 +40,24 @@ pub fn head_loss_grad(head: &ActionHead, emb: &Tensor, targets: &[u32]) -> Resul
     Ok(HeadAnswer { losses: losses.to_vec1::<f32>()?, greedy: logits.argmax(1)?.to_vec1::<u32>()?, grad })
 }
 
-/// The gradient with respect to the observation embeddings `obs` `[n, L, d]` of
-/// `⟨C(obs, prompts), upstream⟩`: the vector–Jacobian product of the controller at `obs`.
-pub fn controller_vjp(controller: &Controller, obs: &Tensor, prompts: &Prompts, upstream: &Tensor) -> Result<Tensor> {
-    let x = Var::from_tensor(&obs.detach())?;
-    let out = controller.forward(x.as_tensor(), prompts)?;
+/// The gradient with respect to what perception sends, `o.joined()` `[n, L + S, d]`, of
+/// `⟨C(o, prompts), upstream⟩` plus, with a pointer, `⟨its logits, pointer_upstream⟩`: the
+/// vector–Jacobian product of the controller at `o` (the slots' part is zero-length without
+/// a pointer).
+pub fn controller_vjp(controller: &Controller, o: &Observation, prompts: &Prompts, upstream: &Tensor, pointer_upstream: Option<&Tensor>) -> Result<Tensor> {
+    let x = Var::from_tensor(&o.joined()?.detach())?;
+    let at = Observation::split(x.as_tensor(), o.pooled.dim(1)?, o.slots.as_ref().map(|(_, m)| m.clone()))?;
+    let (out, logits) = controller.forward_observed(&at, prompts)?;
     if out.dims() != upstream.dims() {
         return Err(ModelError::Invalid(format!("an upstream gradient of shape {:?} for outputs {:?}", upstream.dims(), out.dims())));
     }
-    let grads = (out * upstream.detach())?.sum_all()?.backward()?;
+    let mut product = (out * upstream.detach())?.sum_all()?;
+    if let (Some(logits), Some(up)) = (logits, pointer_upstream) {
+        if logits.dims() != up.dims() {
+            return Err(ModelError::Invalid(format!("a pointer gradient of shape {:?} for logits {:?}", up.dims(), logits.dims())));
+        }
+        product = (product + (logits * up.detach())?.sum_all()?)?;
+    }
+    let grads = product.backward()?;
     Ok(grads.get(x.as_tensor()).cloned().unwrap_or(x.zeros_like()?))
 }

@@ -17,7 +17,7 @@ use crate::config::{Gpt2Config, ModelConfig, RunConfig};
 use crate::controller::{Controller, ControllerInit, TokenOrder};
 use crate::error::{ModelError, Result};
 use crate::params::ParamStore;
-use crate::perception::PerceptionModule;
+use crate::perception::{Observation, PerceptionModule};
 use crate::state_decoder::StateDecoder;
 use crate::subgoal::SubgoalDecoder;
 
@@ -487,46 +487,24 @@ impl CoinModel {
         Ok(())
     }
 
-    /// The observation embeddings `[rows, L, d]` of the batch's rows.
-    fn observe(&self, batch: &Batch) -> Result<Tensor> {
+    /// What the controller reads of the batch's rows (in row order): the observation
+    /// embeddings, and with a pointer the slots.
+    fn observe(&self, batch: &Batch) -> Result<Observation> {
+        let slots = self.controller.pointer.is_some();
         let mut parts = Vec::with_capacity(batch.groups.len());
         for (space, input) in &batch.groups {
             let m = self.perception.get(space).ok_or_else(|| ModelError::Invalid(format!("this agent has no perception module for {space}")))?;
-            parts.push(m.forward(input, &self.device)?);
+            parts.push(m.observe(input, &self.device, slots)?);
         }
-        Ok(Tensor::cat(&parts, 0)?)
+        Observation::cat(&parts)
     }
 
-    /// The observation embeddings `[rows, L, d]`, and with them the slots `[rows, S, d]` and
-    /// their mask `[rows, S]`, each group's padded with empty slots to the batch's longest.
-    fn observe_slots(&self, batch: &Batch) -> Result<(Tensor, Tensor, Tensor)> {
-        let mut parts = Vec::with_capacity(batch.groups.len());
-        for (space, input) in &batch.groups {
-            let m = self.perception.get(space).ok_or_else(|| ModelError::Invalid(format!("this agent has no perception module for {space}")))?;
-            parts.push(m.forward_slots(input, &self.device)?);
-        }
-        let longest = parts.iter().map(|(_, s, _)| s.dim(1)).collect::<candle_core::Result<Vec<_>>>()?.into_iter().max().unwrap_or(0);
-        let (mut pooled, mut slots, mut masks) = (Vec::new(), Vec::new(), Vec::new());
-        for (p, s, m) in parts {
-            let short = longest - s.dim(1)?;
-            pooled.push(p);
-            slots.push(s.pad_with_zeros(1, 0, short)?);
-            masks.push(m.pad_with_zeros(1, 0, short)?);
-        }
-        Ok((Tensor::cat(&pooled, 0)?, Tensor::cat(&slots, 0)?, Tensor::cat(&masks, 0)?))
-    }
-
-    /// The observation embeddings, the action embeddings `[rows, action_tokens, d]` and, with
-    /// a pointer, its logits over the slots `[rows, S]`.
+    /// The observation embeddings `[rows, L, d]`, the action embeddings `[rows, action_tokens,
+    /// d]` and, with a pointer, its logits over the slots `[rows, S]`.
     pub fn embed(&self, batch: &Batch) -> Result<(Tensor, Tensor, Option<Tensor>)> {
-        if self.controller.pointer.is_none() {
-            let obs = self.observe(batch)?;
-            let emb = self.controller.forward(&obs, &batch.prompts)?;
-            return Ok((obs, emb, None));
-        }
-        let (obs, slots, mask) = self.observe_slots(batch)?;
-        let (emb, logits) = self.controller.forward_pointed(&obs, &batch.prompts, &slots, &mask)?;
-        Ok((obs, emb, Some(logits)))
+        let o = self.observe(batch)?;
+        let (emb, logits) = self.controller.forward_observed(&o, &batch.prompts)?;
+        Ok((o.pooled, emb, logits))
     }
 
     /// The pointer's probabilities over the slots `[rows, S]` (no gradient), for looking into
@@ -565,7 +543,7 @@ impl CoinModel {
                 adapter_entropy.insert(space.to_string(), sum / count as f64);
             }
         }
-        Ok(Inspection { controller: self.controller.inspect(&self.observe(batch)?, &batch.prompts)?, adapter_entropy })
+        Ok(Inspection { controller: self.controller.inspect(&self.observe(batch)?.pooled, &batch.prompts)?, adapter_entropy })
     }
 
     /// Logits per action space for the batch's rows: `(space, rows, [rows, actions])`.
@@ -615,21 +593,8 @@ impl CoinModel {
             let share = rows.len() as f64 / batch.rows() as f64;
             terms.push((decoder.loss(&emb.index_select(&idx, 0)?, &t)? * (self.config.model.subgoal_loss * share))?);
         }
-        if let (Some(logits), Some((rows, slots))) = (&pointer, &batch.pointer_targets)
-            && self.config.model.pointer_loss > 0.0
-            && !rows.is_empty()
-        {
-            let width = logits.dim(1)?;
-            let mut t = vec![0f32; rows.len() * width];
-            for (k, row_slots) in slots.iter().enumerate() {
-                for &i in row_slots {
-                    t[k * width + i as usize] = 1.0;
-                }
-            }
-            let idx = Tensor::from_vec(rows.iter().map(|&r| r as u32).collect::<Vec<_>>(), rows.len(), &self.device)?;
-            let t = Tensor::from_vec(t, (rows.len(), width), &self.device)?;
-            let share = rows.len() as f64 / batch.rows() as f64;
-            terms.push((crate::pointer::loss(&logits.index_select(&idx, 0)?, &t)? * (self.config.model.pointer_loss * share))?);
+        if let Some(logits) = &pointer {
+            terms.extend(crate::pointer::batch_loss(logits, batch, self.config.model.pointer_loss)?);
         }
         for (_, rows, logits) in self.logits_of(batch, &emb)? {
             let targets: Vec<u32> = rows.iter().map(|&r| batch.targets[r]).collect();

@@ -26,7 +26,7 @@ use crate::gradients::{controller_vjp, head_loss_grad};
 use crate::model::{ModuleId, PerceptionConfig};
 use crate::optim::AdamW;
 use crate::params::ParamStore;
-use crate::perception::PerceptionModule;
+use crate::perception::{Observation, PerceptionModule};
 use crate::tokenizer::CoinTokenizer;
 use crate::train::{DatasetRef, Event, RUN_FORMAT_VERSION, RunManifest, Trainee, fit};
 
@@ -39,13 +39,14 @@ pub struct HeadAnswer {
 
 /// The frozen controller and action heads, as questions a trainer may ask.
 pub trait FrozenRest {
-    /// The action embeddings `[n, q, d]` of observation embeddings `obs` `[n, L, d]`, for rows
-    /// acting in `spaces` (one per row).
-    fn forward(&mut self, obs: &Tensor, prompts: &Prompts, spaces: &[ActionSpace]) -> Result<Tensor>;
+    /// The action embeddings `[n, q, d]` of what the module sends, `obs`, for rows acting in
+    /// `spaces` (one per row), and with a pointer its logits over the slots `[n, S]`.
+    fn forward(&mut self, obs: &Observation, prompts: &Prompts, spaces: &[ActionSpace]) -> Result<(Tensor, Option<Tensor>)>;
     /// The head of `space` on action embeddings `emb` `[n, q, d]` with the expert's `targets`.
     fn head(&mut self, space: ActionSpace, emb: &Tensor, targets: &[u32]) -> Result<HeadAnswer>;
-    /// `∂⟨C(obs, prompts), upstream⟩/∂obs`, `[n, L, d]`.
-    fn vjp(&mut self, obs: &Tensor, prompts: &Prompts, spaces: &[ActionSpace], upstream: &Tensor) -> Result<Tensor>;
+    /// `∂(⟨C(obs, prompts), upstream⟩ + ⟨pointer logits, pointer_upstream⟩)/∂obs`, with
+    /// respect to `obs.joined()` `[n, L + S, d]`.
+    fn vjp(&mut self, obs: &Observation, prompts: &Prompts, spaces: &[ActionSpace], upstream: &Tensor, pointer_upstream: Option<&Tensor>) -> Result<Tensor>;
 }
 
 /// The controller and heads in this process.
@@ -55,11 +56,8 @@ pub struct LocalRest<'a> {
 }
 
 impl FrozenRest for LocalRest<'_> {
-    fn forward(&mut self, obs: &Tensor, prompts: &Prompts, _: &[ActionSpace]) -> Result<Tensor> {
-        if self.controller.pointer.is_some() {
-            return Err(ModelError::Invalid("a controller with a pointer (model.pointer) reads slots that plugged training does not send yet".into()));
-        }
-        self.controller.forward(obs, prompts)
+    fn forward(&mut self, obs: &Observation, prompts: &Prompts, _: &[ActionSpace]) -> Result<(Tensor, Option<Tensor>)> {
+        self.controller.forward_observed(obs, prompts)
     }
 
     fn head(&mut self, space: ActionSpace, emb: &Tensor, targets: &[u32]) -> Result<HeadAnswer> {
@@ -67,24 +65,25 @@ impl FrozenRest for LocalRest<'_> {
         head_loss_grad(head, emb, targets)
     }
 
-    fn vjp(&mut self, obs: &Tensor, prompts: &Prompts, _: &[ActionSpace], upstream: &Tensor) -> Result<Tensor> {
-        controller_vjp(self.controller, obs, prompts, upstream)
+    fn vjp(&mut self, obs: &Observation, prompts: &Prompts, _: &[ActionSpace], upstream: &Tensor, pointer_upstream: Option<&Tensor>) -> Result<Tensor> {
+        controller_vjp(self.controller, obs, prompts, upstream, pointer_upstream)
     }
 }
 
-/// For observation embeddings `obs` `[n, L, d]` of `batch`'s rows (in row order): the summed
-/// cross-entropy of the expert's actions, the rows whose greedy action is right, and
-/// `∂(summed loss)/∂obs`.
-pub fn loss_grad(rest: &mut dyn FrozenRest, obs: &Tensor, batch: &Batch) -> Result<(f64, usize, Tensor)> {
+/// For what the module sends, `obs`, of `batch`'s rows (in row order): the summed
+/// cross-entropy of the expert's actions (plus, with a pointer, `pointer_loss` × its loss
+/// times the rows, as in-process training weighs it), the rows whose greedy action is right,
+/// and `∂(summed loss)/∂obs.joined()`.
+pub fn loss_grad(rest: &mut dyn FrozenRest, obs: &Observation, batch: &Batch, pointer_loss: f64) -> Result<(f64, usize, Tensor)> {
     let n = batch.rows();
-    let emb = rest.forward(obs, &batch.prompts, &batch.action_spaces)?;
+    let (emb, logits) = rest.forward(obs, &batch.prompts, &batch.action_spaces)?;
     let per = emb.elem_count() / n.max(1);
     let mut upstream = vec![0f32; emb.elem_count()];
     let (mut total, mut correct) = (0f64, 0usize);
     let spaces: BTreeSet<ActionSpace> = batch.action_spaces.iter().copied().collect();
     for space in spaces {
         let mine: Vec<usize> = (0..n).filter(|&r| batch.action_spaces[r] == space).collect();
-        let idx = Tensor::from_vec(mine.iter().map(|&r| r as u32).collect::<Vec<_>>(), mine.len(), obs.device())?;
+        let idx = Tensor::from_vec(mine.iter().map(|&r| r as u32).collect::<Vec<_>>(), mine.len(), emb.device())?;
         let targets: Vec<u32> = mine.iter().map(|&r| batch.targets[r]).collect();
         let a = rest.head(space, &emb.index_select(&idx, 0)?, &targets)?;
         total += a.losses.iter().map(|&l| l as f64).sum::<f64>();
@@ -94,8 +93,20 @@ pub fn loss_grad(rest: &mut dyn FrozenRest, obs: &Tensor, batch: &Batch) -> Resu
             upstream[r * per..(r + 1) * per].copy_from_slice(&g[k * per..(k + 1) * per]);
         }
     }
-    let upstream = Tensor::from_vec(upstream, emb.dims(), obs.device())?;
-    Ok((total, correct, rest.vjp(obs, &batch.prompts, &batch.action_spaces, &upstream)?))
+    let upstream = Tensor::from_vec(upstream, emb.dims(), emb.device())?;
+    // The pointer's term, on the logits the controller answered: its gradient goes back with
+    // the heads'.
+    let mut pointer_upstream = None;
+    if let Some(logits) = logits {
+        let x = candle_core::Var::from_tensor(&logits.detach())?;
+        if let Some(term) = crate::pointer::batch_loss(x.as_tensor(), batch, pointer_loss)? {
+            let summed = (term * n as f64)?;
+            total += summed.to_scalar::<f32>()? as f64;
+            pointer_upstream = summed.backward()?.get(x.as_tensor()).cloned();
+        }
+        pointer_upstream = Some(pointer_upstream.map_or_else(|| x.zeros_like(), Ok)?);
+    }
+    Ok((total, correct, rest.vjp(obs, &batch.prompts, &batch.action_spaces, &upstream, pointer_upstream.as_ref())?))
 }
 
 /// A new perception module learning against a [`FrozenRest`].
@@ -115,11 +126,12 @@ impl Trainee for PluggedModule<'_> {
             return Err(ModelError::Invalid(format!("a batch of {space} for the {} module", self.config.space)));
         }
         let dev = self.store.var_builder().device().clone();
-        let obs = self.module.forward(input, &dev)?;
+        // What a graph's perception process sends: the slots too for a controller with a pointer.
+        let obs = self.module.observe(input, &dev, self.config.model.pointer)?;
         let n = batch.rows() as f64;
-        let (total, correct, d_obs) = loss_grad(self.rest, &obs.detach(), batch)?;
+        let (total, correct, d_obs) = loss_grad(self.rest, &obs.detach(), batch, self.config.model.pointer_loss)?;
         // A scalar whose value is the mean loss and whose gradient is the chained one.
-        let surrogate = (obs * (d_obs / n)?)?.sum_all()?;
+        let surrogate = (obs.joined()? * (d_obs / n)?)?.sum_all()?;
         let loss = ((&surrogate - surrogate.detach())? + total / n)?;
         Ok((loss, correct))
     }
@@ -222,7 +234,7 @@ pub fn train_plugged(spec: &PlugSpec, rest: &mut dyn FrozenRest, on_event: &mut 
         store.set("encoder.wte.weight", &table.to_device(&spec.device)?)?;
     }
 
-    let encoder = BatchEncoder::new(tokenizer.clone(), cfg.model.image_size)?;
+    let encoder = BatchEncoder::new(tokenizer.clone(), cfg.model.image_size)?.for_pointer_of(&cfg.model);
     let mut set = SampleSet::load_first(&data, &spec.combos, &encoder, spec.episodes)?;
     let (mut train_idx, val_idx) = set.split(cfg.train.validation, cfg.train.seed);
     if train_idx.is_empty() {

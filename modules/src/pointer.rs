@@ -126,3 +126,24 @@ pub fn loss(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
     let on_target = (p * targets)?.sum(1)?;
     Ok(on_target.clamp(1e-9, 1.0)?.log()?.mean_all()?.neg()?)
 }
+
+/// The pointer's term of a batch's loss: `weight` × the share of rows that have a target ×
+/// [`loss`] over those rows, for the pointer's `logits` `[rows, S]` of all the batch's rows.
+/// `None` where nothing is weighed.
+pub fn batch_loss(logits: &Tensor, batch: &crate::batch::Batch, weight: f64) -> Result<Option<Tensor>> {
+    let Some((rows, slots)) = &batch.pointer_targets else { return Ok(None) };
+    if weight <= 0.0 || rows.is_empty() {
+        return Ok(None);
+    }
+    let width = logits.dim(1)?;
+    let mut t = vec![0f32; rows.len() * width];
+    for (k, row_slots) in slots.iter().enumerate() {
+        for &i in row_slots {
+            t[k * width + i as usize] = 1.0;
+        }
+    }
+    let idx = Tensor::from_vec(rows.iter().map(|&r| r as u32).collect::<Vec<_>>(), rows.len(), logits.device())?;
+    let t = Tensor::from_vec(t, (rows.len(), width), logits.device())?;
+    let share = rows.len() as f64 / batch.rows() as f64;
+    Ok(Some((loss(&logits.index_select(&idx, 0)?, &t)? * (weight * share))?))
+}

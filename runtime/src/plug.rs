@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use candle_core::Tensor;
 use coin_env::{ActionSpace, ObservationSpace};
 use coin_modules::controller::Prompts;
+use coin_modules::perception::Observation;
 use coin_modules::plug::{FrozenRest, HeadAnswer};
 use coin_modules::{ModelError, Result as ModelResult};
 
@@ -150,18 +151,29 @@ fn spawn_perception(coin: &Path, graph: &str, space: ObservationSpace, run: &Pat
         .map_err(|e| anyhow::anyhow!("starting {} serve perception: {e}", coin.display()))
 }
 
-/// The header of an embedding-shaped request: `[L, d]` f32 rows with token prompts.
-fn embedding_request(kind: Kind, ports: &Ports, obs: &Tensor, prompts: &Prompts, aux: usize) -> ModelResult<(Header, Vec<f32>)> {
-    let (n, l, d) = obs.dims3()?;
+/// An embedding-shaped request of what a module sends, `obs`: f32 `[L + S, d]` rows with
+/// token prompts, aux the slots' mask `[S]` and then each of `extra` (`[n, ...]`) row by row.
+/// Its header, data, aux and rows.
+fn embedding_request(kind: Kind, ports: &Ports, obs: &Observation, prompts: &Prompts, spaces: &[ActionSpace], extra: &[&Tensor]) -> ModelResult<(Header, Vec<f32>, Vec<f32>, Vec<Row>)> {
+    let joined = obs.joined()?;
+    let (n, ls, d) = joined.dims3()?;
+    let mut parts = Vec::new();
+    if let Some((_, m)) = &obs.slots {
+        parts.push(m.to_vec2::<f32>()?);
+    }
+    for t in extra {
+        parts.push(t.flatten_from(1)?.to_vec2::<f32>()?);
+    }
+    let aux: Vec<f32> = (0..n).flat_map(|r| parts.iter().flat_map(move |p| p[r].iter().copied())).collect();
     let mut h = Header::new(kind, ports.graph, ports.sender, 0);
     h.rows = n as u32;
     h.prompt_width = prompts.width as u32;
     h.prompt_dtype = DType::U32 as u32;
     h.dtype = DType::F32 as u32;
     h.rank = 2;
-    h.shape[..2].copy_from_slice(&[l as u32, d as u32]);
-    h.aux_len = aux as u32;
-    Ok((h, obs.flatten_all()?.to_vec1::<f32>()?))
+    h.shape[..2].copy_from_slice(&[ls as u32, d as u32]);
+    h.aux_len = (aux.len() / n.max(1)) as u32;
+    Ok((h, joined.flatten_all()?.to_vec1::<f32>()?, aux, rows_for(spaces, prompts, ls * d)))
 }
 
 fn rows_for(spaces: &[ActionSpace], prompts: &Prompts, data_len: usize) -> Vec<Row> {
@@ -190,14 +202,19 @@ fn reply_data(reply: &Reply, graph: u64, kind: Kind, rows: usize, shape: &[u32])
 }
 
 impl FrozenRest for Remote {
-    fn forward(&mut self, obs: &Tensor, prompts: &Prompts, spaces: &[ActionSpace]) -> ModelResult<Tensor> {
-        let (n, l, d) = obs.dims3()?;
-        let (h, data) = embedding_request(Kind::GradForward, &self.ports, obs, prompts, 0)?;
-        let rows = rows_for(spaces, prompts, l * d);
-        let reply = self.call(&self.controller, h, |w| fill_embedding(w, &rows, prompts, &data, &[]))?;
+    fn forward(&mut self, obs: &Observation, prompts: &Prompts, spaces: &[ActionSpace]) -> ModelResult<(Tensor, Option<Tensor>)> {
+        let (n, _, d) = obs.pooled.dims3()?;
+        let (h, data, aux, rows) = embedding_request(Kind::GradForward, &self.ports, obs, prompts, spaces, &[])?;
+        let reply = self.call(&self.controller, h, |w| fill_embedding(w, &rows, prompts, &data, &aux))?;
         let q = reply.user_header().shape[0];
-        let (emb, _) = reply_data(&reply, self.ports.graph, Kind::GradForwardReply, n, &[q, d as u32])?;
-        Ok(Tensor::from_vec(emb, (n, q as usize, d), obs.device())?)
+        let (emb, logits) = reply_data(&reply, self.ports.graph, Kind::GradForwardReply, n, &[q, d as u32])?;
+        let dev = obs.pooled.device();
+        let logits = match &obs.slots {
+            Some((_, m)) if logits.len() == m.elem_count() => Some(Tensor::from_vec(logits, m.dims(), dev)?),
+            Some(_) => return Err(ModelError::Service(format!("{} pointer logits for {n} rows of {} slots", logits.len(), obs.slots.as_ref().map_or(0, |(_, m)| m.elem_count() / n.max(1))))),
+            None => None,
+        };
+        Ok((Tensor::from_vec(emb, (n, q as usize, d), dev)?, logits))
     }
 
     fn head(&mut self, space: ActionSpace, emb: &Tensor, targets: &[u32]) -> ModelResult<HeadAnswer> {
@@ -229,15 +246,22 @@ impl FrozenRest for Remote {
         })
     }
 
-    fn vjp(&mut self, obs: &Tensor, prompts: &Prompts, spaces: &[ActionSpace], upstream: &Tensor) -> ModelResult<Tensor> {
-        let (n, l, d) = obs.dims3()?;
-        let per = upstream.elem_count() / n.max(1);
-        let (h, data) = embedding_request(Kind::GradVjp, &self.ports, obs, prompts, per)?;
-        let up = upstream.flatten_all()?.to_vec1::<f32>()?;
-        let rows = rows_for(spaces, prompts, l * d);
-        let reply = self.call(&self.controller, h, |w| fill_embedding(w, &rows, prompts, &data, &up))?;
-        let (g, _) = reply_data(&reply, self.ports.graph, Kind::GradVjpReply, n, &[l as u32, d as u32])?;
-        Ok(Tensor::from_vec(g, (n, l, d), obs.device())?)
+    fn vjp(&mut self, obs: &Observation, prompts: &Prompts, spaces: &[ActionSpace], upstream: &Tensor, pointer_upstream: Option<&Tensor>) -> ModelResult<Tensor> {
+        let zeros;
+        let pointer_upstream = match (&obs.slots, pointer_upstream) {
+            (Some(_), Some(p)) => Some(p),
+            (Some((_, m)), None) => {
+                zeros = m.zeros_like()?;
+                Some(&zeros)
+            }
+            (None, _) => None,
+        };
+        let extra: Vec<&Tensor> = std::iter::once(upstream).chain(pointer_upstream).collect();
+        let (h, data, aux, rows) = embedding_request(Kind::GradVjp, &self.ports, obs, prompts, spaces, &extra)?;
+        let (n, ls, d) = (h.rows as usize, h.shape[0], h.shape[1]);
+        let reply = self.call(&self.controller, h, |w| fill_embedding(w, &rows, prompts, &data, &aux))?;
+        let (g, _) = reply_data(&reply, self.ports.graph, Kind::GradVjpReply, n, &[ls, d])?;
+        Ok(Tensor::from_vec(g, (n, ls as usize, d as usize), obs.pooled.device())?)
     }
 }
 

@@ -15,7 +15,7 @@
 //! | stream | from → to | data per row |
 //! |---|---|---|
 //! | `obs/<obs space>` | env worker → perception | the observation (text bytes, f32 tensors, RGB u8), inventory in aux |
-//! | `emb/<obs space>` | perception → controller | f32 `[L, d]`; prompt: token ids |
+//! | `emb/<obs space>` | perception → controller | f32 `[L, d]`, or `[L + S, d]` with the S slots' mask in aux for a controller with a pointer; prompt: token ids |
 //! | `actemb/<action space>` | controller → action head | f32 `[q, d]` |
 //! | `action/<action space>` | action head → env worker | u32 `[1]`, the action id |
 //! | `control/down` | launcher → every process | none: kind says it (start, stop) |
@@ -36,7 +36,7 @@
 //! | service | server | request → response |
 //! |---|---|---|
 //! | `register/controller` | controller | a [`Registration`] as JSON → a [`RegistrationReply`] as JSON (u8 data) |
-//! | `grad/controller` | controller | [`Kind::GradForward`]: f32 `[L, d]` + prompt tokens → f32 `[q, d]`; [`Kind::GradVjp`]: the same, with the upstream gradient `[q, d]` in aux → ∂/∂obs f32 `[L, d]` |
+//! | `grad/controller` | controller | [`Kind::GradForward`]: f32 `[L (+ S), d]` as on `emb`, + prompt tokens → f32 `[q, d]`; [`Kind::GradVjp`]: the same, with the upstream gradient `[q, d]` in aux after the slots' mask → ∂/∂obs f32 `[L (+ S), d]` |
 //! | `grad/controller` | controller | [`Kind::TokenTable`]: no rows → its token embeddings, one row of f32 `[d]` per token |
 //! | `grad/head/<action space>` | action head | [`Kind::GradHead`]: f32 `[q, d]`, the expert action as the one-token u32 prompt → ∂loss/∂emb f32 `[q, d]`, aux `[loss, greedy action]` |
 //!
@@ -383,9 +383,12 @@ pub enum Registration {
     /// space's module if one is plugged.
     Plug {
         space: String,
-        /// Its output, `[obs_tokens, d]` per row; the controller refuses any other.
+        /// Its output, `[obs_tokens + slots, d]` per row; the controller refuses any other.
         obs_tokens: usize,
         d: usize,
+        /// The pointer's slots a row, which a controller with a pointer reads (0: none sent).
+        #[serde(default)]
+        slots: usize,
         /// The header `sender` its embedding messages carry.
         sender: u64,
         /// Its iceoryx2 node's id (hex), watched for death.

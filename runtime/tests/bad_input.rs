@@ -337,7 +337,7 @@ proptest! {
         let _ = serde_json::from_slice::<Registration>(&bytes);
         let _ = serde_json::from_slice::<RegistrationReply>(&bytes);
         // Valid JSON cut short or with a byte changed: an error, never a panic.
-        let plug = serde_json::to_vec(&Registration::Plug { space: "grid".into(), obs_tokens: 10, d: 32, sender: 7, node: "ab".into(), checkpoint_sha256: "00".into() }).unwrap();
+        let plug = serde_json::to_vec(&Registration::Plug { space: "grid".into(), obs_tokens: 10, d: 32, slots: 0, sender: 7, node: "ab".into(), checkpoint_sha256: "00".into() }).unwrap();
         let cut = cut % (plug.len() + 1);
         prop_assert!(serde_json::from_slice::<Registration>(&plug[..cut]).is_err() || cut == plug.len());
         let mut flipped = plug.clone();

@@ -79,6 +79,42 @@ pub fn tiny_run() -> &'static Path {
     })
 }
 
+/// A `tiny` agent with the pointer and its loss (`configs/pointer.json`), made as [`tiny_run`]
+/// is from its datasets: the [`TRAINED`] GoTo combinations (200 episodes each, 4 epochs), then
+/// modules for every other space, trained with the rest frozen. Its pointer has learned to
+/// point at the cell a GoTo names (Grid's slots are cells).
+pub fn pointer_run() -> &'static Path {
+    static RUN: OnceLock<PathBuf> = OnceLock::new();
+    RUN.get_or_init(|| {
+        let data = tiny_run().parent().expect("the tiny run's folder").to_path_buf();
+        made_once("pointer-run", |dir| {
+            let ok = |c: &mut Command| {
+                let out = c.output().expect("coin runs");
+                assert!(out.status.success(), "{c:?}: {}", String::from_utf8_lossy(&out.stderr));
+            };
+            let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/pointer.json");
+            let train = |c: &mut Command| {
+                c.args(["train", "--preset", "tiny", "--config"]).arg(&config);
+            };
+            let mut goto = coin();
+            train(&mut goto);
+            ok(goto.args(["--combos", TRAINED, "--episodes", "200", "--epochs", "4", "--data"]).arg(data.join("goto")).arg("--out").arg(dir.join("goto-run")));
+            let mut all = coin();
+            train(&mut all);
+            ok(all
+                .args(["--combos", &every_space(), "--epochs", "1"])
+                .args(["--freeze", "controller,perception:grid,perception:text,perception:list,adapter:grid,adapter:text,adapter:list,action_head:cardinals"])
+                .arg("--init")
+                .arg(dir.join("goto-run"))
+                .arg("--data")
+                .arg(data.join("all"))
+                .arg("--out")
+                .arg(dir.join("run")));
+        })
+        .join("run")
+    })
+}
+
 /// The folder `make` fills, made once per build of the `coin` binary and kept beside it
 /// (`target/<profile>/testkit/NAME-KEY`, the key being the binary's size and modification
 /// time): test binaries run one after another, and each would otherwise make it again. It is
@@ -252,10 +288,15 @@ impl Drop for KillOnDrop {
 
 /// The episodes `coin eval` plays with the [`tiny_run`] agent, one JSON line each.
 pub fn eval_episodes(combos: &str, episodes: usize, out: &Path) -> String {
+    eval_episodes_of(tiny_run(), combos, episodes, out)
+}
+
+/// The episodes `coin eval` plays with the agent of `run`, one JSON line each.
+pub fn eval_episodes_of(run: &Path, combos: &str, episodes: usize, out: &Path) -> String {
     let status = coin()
         .args(["eval", "--combos", combos, "--episodes", &episodes.to_string()])
         .arg("--run")
-        .arg(tiny_run())
+        .arg(run)
         .arg("--episodes-out")
         .arg(out)
         .stdout(Stdio::null())

@@ -17,13 +17,17 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use coin_testkit::{TRAINED, assert_graph_gone, coin, eval_episodes, every_space, graph_name, graph_process, signal, spawn_logged, tiny_run};
+use coin_testkit::{TRAINED, assert_graph_gone, coin, eval_episodes, eval_episodes_of, every_space, graph_name, graph_process, pointer_run, signal, spawn_logged, tiny_run};
 
 fn launch(graph: &str, combos: &str, episodes: usize, envs: usize, episodes_out: &Path) -> Command {
+    launch_run(tiny_run(), graph, combos, episodes, envs, episodes_out)
+}
+
+fn launch_run(run: &Path, graph: &str, combos: &str, episodes: usize, envs: usize, episodes_out: &Path) -> Command {
     let mut c = coin();
     c.args(["launch", "--graph", graph, "--combos", combos, "--episodes", &episodes.to_string(), "--envs", &envs.to_string()])
         .arg("--run")
-        .arg(tiny_run())
+        .arg(run)
         .arg("--episodes-out")
         .arg(episodes_out);
     c
@@ -59,12 +63,23 @@ fn the_tiny_agent_learns_its_go_to_combinations_and_completes_their_episodes() {
 
 #[test]
 fn the_graph_plays_exactly_the_episodes_of_the_in_process_evaluator_across_every_space() {
+    same_episodes_as_the_evaluator(tiny_run(), "same");
+}
+
+/// With a pointer the perception processes send their slots and the controller's queries
+/// read them: the same episodes again.
+#[test]
+fn a_graph_whose_controller_points_at_the_slots_plays_the_evaluator_s_episodes() {
+    same_episodes_as_the_evaluator(pointer_run(), "pointed");
+}
+
+fn same_episodes_as_the_evaluator(run: &Path, name: &str) {
     let dir = tempfile::tempdir().unwrap();
     let combos = format!("{},{TRAINED}", every_space());
-    let expected = eval_episodes(&combos, 3, &dir.path().join("eval.jsonl"));
-    let graph = graph_name("same");
+    let expected = eval_episodes_of(run, &combos, 3, &dir.path().join("eval.jsonl"));
+    let graph = graph_name(name);
     // 16 environments at once where the evaluator plays all 96: other batches, same actions.
-    let out = launch(&graph, &combos, 3, 16, &dir.path().join("graph.jsonl")).stdout(Stdio::null()).output().unwrap();
+    let out = launch_run(run, &graph, &combos, 3, 16, &dir.path().join("graph.jsonl")).stdout(Stdio::null()).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let got = std::fs::read_to_string(dir.path().join("graph.jsonl")).unwrap();
     assert_eq!(got.lines().count(), 3 * 32, "3 episodes of each of the 32 distinct combinations");

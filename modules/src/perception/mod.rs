@@ -83,6 +83,12 @@ impl ObsInput {
         ObsInput::Tokens { ids, mask, sentence, n, t }
     }
 
+    /// How many sentences [`ObsInput::tokens`] finds in one row's tokens.
+    pub fn sentences(row: &[u32], period: Option<u32>) -> usize {
+        let ended = row.split_last().map_or(0, |(_, head)| head.iter().filter(|&&id| Some(id) == period).count());
+        ended + 1
+    }
+
     /// Observations in the batch.
     pub fn len(&self) -> usize {
         match self {
@@ -134,6 +140,8 @@ pub struct PerceptionModule {
     /// The optional norm of the encoder's vectors (`ModelConfig::encoder_norm`).
     norm: Option<crate::nn::LayerNorm>,
     adapter: Adapter,
+    /// The pointer's slots a row.
+    slots: usize,
 }
 
 impl PerceptionModule {
@@ -155,7 +163,8 @@ impl PerceptionModule {
         };
         let adapter = Adapter::new(vb.pp("adapter"), length, cfg.obs_tokens, d, cfg.adapter_bias_std)?;
         let norm = (cfg.encoder_norm && !space.is_text()).then(|| crate::nn::LayerNorm::new(vb.pp("encoder").pp("out_ln"), d, 1e-5)).transpose()?;
-        Ok(PerceptionModule { space, encoder, norm, adapter })
+        let slots = if space.is_text() { SENTENCE_SLOTS } else { length };
+        Ok(PerceptionModule { space, encoder, norm, adapter, slots })
     }
 
     /// The encoder's vectors `[n, Lo, d]` and mask `[n, Lo]`, before the adapter.
@@ -190,23 +199,38 @@ impl PerceptionModule {
         self.adapter.forward(&v, &mask)
     }
 
-    /// The observation embedding `[n, L, d]` and the slots the pointer reads `[n, S, d]` (zero
-    /// where a slot holds nothing) with their mask `[n, S]`: every position's vector with the
-    /// adapter's position bias, and for Text and Symbol the mean of those over each sentence,
-    /// so that one slot is one object with its colour, shape and place.
-    pub fn forward_slots(&self, input: &ObsInput, device: &Device) -> Result<(Tensor, Tensor, Tensor)> {
+    /// How many slots the pointer reads in each row ([`PerceptionModule::observe`]): the
+    /// encoder's positions, or for Text and Symbol [`SENTENCE_SLOTS`].
+    pub fn slot_count(&self) -> usize {
+        self.slots
+    }
+
+    /// What the controller reads of `input`: the observation embedding `[n, L, d]` and, with
+    /// `slots`, the slots the pointer reads `[n, S, d]` (S = [`PerceptionModule::slot_count`];
+    /// zero where a slot holds nothing) with their mask `[n, S]`. A slot is a position's vector
+    /// with the adapter's position bias, and for Text and Symbol the mean of those over one
+    /// sentence, so that one slot is one object with its colour, shape and place.
+    pub fn observe(&self, input: &ObsInput, device: &Device, slots: bool) -> Result<Observation> {
         let (v, mask) = self.encode(input, device)?;
+        if !slots {
+            return Ok(Observation { pooled: self.adapter.forward(&v, &mask)?, slots: None });
+        }
         let (pooled, values) = self.adapter.forward_with_values(&v, &mask)?;
         let values = values.broadcast_mul(&mask.unsqueeze(2)?)?;
-        let ObsInput::Tokens { mask: held, sentence, n, t, .. } = input else { return Ok((pooled, values, mask)) };
+        let ObsInput::Tokens { mask: held, sentence, n, t, .. } = input else {
+            return Ok(Observation { pooled, slots: Some((values, mask)) });
+        };
         // [n, S, t] × [n, t, d]: each row of `mean` averages one sentence's tokens.
-        let s = sentence.iter().zip(held).filter(|&(_, &m)| m > 0.0).map(|(&k, _)| k as usize + 1).max().unwrap_or(1);
+        let s = self.slots;
         let mut mean = vec![0f32; n * s * t];
         let mut count = vec![0f32; n * s];
         for r in 0..*n {
             for i in 0..*t {
                 if held[r * t + i] > 0.0 {
                     let k = sentence[r * t + i] as usize;
+                    if k >= s {
+                        return Err(ModelError::Invalid(format!("a {} observation of {} sentences; it has at most {s}", self.space, k + 1)));
+                    }
                     mean[(r * s + k) * t + i] = 1.0;
                     count[r * s + k] += 1.0;
                 }
@@ -215,8 +239,70 @@ impl PerceptionModule {
         for (row, &c) in mean.chunks_mut(*t).zip(&count) {
             row.iter_mut().for_each(|w| *w /= c.max(1.0));
         }
-        let slots = Tensor::from_vec(mean, (*n, s, *t), device)?.matmul(&values)?;
+        let values = Tensor::from_vec(mean, (*n, s, *t), device)?.matmul(&values)?;
         let slot_mask: Vec<f32> = count.iter().map(|&c| f32::from(c > 0.0)).collect();
-        Ok((pooled, slots, Tensor::from_vec(slot_mask, (*n, s), device)?))
+        Ok(Observation { pooled, slots: Some((values, Tensor::from_vec(slot_mask, (*n, s), device)?)) })
+    }
+}
+
+/// The most sentences a Text or Symbol observation has: the agent's, one per floor object
+/// and the inventory's. Each is one pointer slot.
+pub const SENTENCE_SLOTS: usize = coin_env::state::MAX_OBJECTS + 2;
+
+/// What a perception module hands the controller for a batch of rows.
+#[derive(Debug, Clone)]
+pub struct Observation {
+    /// The adapter's pooled vectors `[n, L, d]`.
+    pub pooled: Tensor,
+    /// For a controller with a pointer: the slots it reads `[n, S, d]` and their mask `[n, S]`.
+    pub slots: Option<(Tensor, Tensor)>,
+}
+
+impl Observation {
+    /// The rows as the process graph carries them: the pooled vectors, then the slots,
+    /// `[n, L + S, d]`.
+    pub fn joined(&self) -> Result<Tensor> {
+        match &self.slots {
+            Some((values, _)) => Ok(Tensor::cat(&[&self.pooled, values], 1)?),
+            None => Ok(self.pooled.clone()),
+        }
+    }
+
+    /// The same values outside the autograd graph.
+    pub fn detach(&self) -> Observation {
+        Observation { pooled: self.pooled.detach(), slots: self.slots.as_ref().map(|(v, m)| (v.detach(), m.detach())) }
+    }
+
+    /// The inverse of [`Observation::joined`]: the first `l` vectors of each row pooled, the
+    /// rest slots with `mask` `[n, S]` (none without a mask).
+    pub fn split(joined: &Tensor, l: usize, mask: Option<Tensor>) -> Result<Observation> {
+        let total = joined.dim(1)?;
+        let s = mask.as_ref().map_or(Ok(0), |m| m.dim(1))?;
+        if l + s != total {
+            return Err(ModelError::Invalid(format!("{total} vectors a row are not {l} pooled and {s} slots")));
+        }
+        let pooled = joined.narrow(1, 0, l)?;
+        Ok(Observation { slots: mask.map(|m| joined.narrow(1, l, s).map(|v| (v, m))).transpose()?, pooled })
+    }
+
+    /// The rows of every part in order, each part's slots padded with empty ones to the
+    /// longest (an empty slot is never read, so the padding changes nothing).
+    pub fn cat(parts: &[Observation]) -> Result<Observation> {
+        let pooled = Tensor::cat(&parts.iter().map(|p| &p.pooled).collect::<Vec<_>>(), 0)?;
+        let slotted: Vec<&(Tensor, Tensor)> = parts.iter().filter_map(|p| p.slots.as_ref()).collect();
+        if slotted.is_empty() {
+            return Ok(Observation { pooled, slots: None });
+        }
+        if slotted.len() != parts.len() {
+            return Err(ModelError::Invalid("observations with slots and without in one batch".into()));
+        }
+        let longest = slotted.iter().map(|(v, _)| v.dim(1)).collect::<candle_core::Result<Vec<_>>>()?.into_iter().max().unwrap_or(0);
+        let (mut values, mut masks) = (Vec::new(), Vec::new());
+        for (v, m) in slotted {
+            let short = longest - v.dim(1)?;
+            values.push(v.pad_with_zeros(1, 0, short)?);
+            masks.push(m.pad_with_zeros(1, 0, short)?);
+        }
+        Ok(Observation { pooled, slots: Some((Tensor::cat(&values, 0)?, Tensor::cat(&masks, 0)?)) })
     }
 }

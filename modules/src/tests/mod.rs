@@ -350,39 +350,47 @@ fn image_modules_take_a_frozen_resnet18_trunk_from_torchvision_weights() {
     assert!(store.vars().keys().any(|k| k == "encoder.backbone.layer3.1.bn2.running_var"));
 }
 
+/// With and without a pointer: a plugged module's gradients, chained from the frozen
+/// modules' answers over what it sends (the slots too), are the in-process ones.
 #[test]
 fn gradients_through_the_frozen_controller_and_heads_equal_in_process_autograd() {
+    use crate::perception::Observation;
     use crate::plug::{LocalRest, loss_grad};
-    let cfg = tiny_config();
-    let (obs, act) = all_spaces();
-    let learning = Learning { train: None, freeze: vec!["controller".parse().unwrap(), "action_heads".parse().unwrap()] };
-    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &learning, &Device::Cpu).unwrap();
-    let rows = Rows::new(1);
-    let b = batch(&rows);
-    let (loss, _) = model.loss(&b).unwrap();
-    let reference = loss.backward().unwrap();
+    for pointer in [false, true] {
+        let mut cfg = tiny_config();
+        (cfg.model.pointer, cfg.model.pointer_loss) = (pointer, if pointer { 0.7 } else { 0.0 });
+        let (obs, act) = all_spaces();
+        let learning = Learning { train: None, freeze: vec!["controller".parse().unwrap(), "action_heads".parse().unwrap()] };
+        let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &learning, &Device::Cpu).unwrap();
+        let rows = Rows::new(1);
+        let b = encoder().for_pointer_of(&cfg.model).encode(&rows.items()).unwrap();
+        assert_eq!(b.pointer_targets.as_ref().is_some_and(|(r, _)| !r.is_empty()), pointer, "the pointer's term is in the loss");
+        let (loss, _) = model.loss(&b).unwrap();
+        let reference = loss.backward().unwrap();
 
-    // The same loss, assembled from the frozen modules' answers.
-    let parts: Vec<Tensor> = b.groups.iter().map(|(s, input)| model.perception[s].forward(input, &Device::Cpu).unwrap()).collect();
-    let obs_emb = Tensor::cat(&parts, 0).unwrap();
-    let n = b.rows();
-    let mut rest = LocalRest { controller: &model.controller, heads: &model.heads };
-    let (total, _, d_obs) = loss_grad(&mut rest, &obs_emb.detach(), &b).unwrap();
-    let loss_ref = loss.to_scalar::<f32>().unwrap() as f64;
-    assert!((total / n as f64 - loss_ref).abs() <= 1e-5 * loss_ref.abs(), "{} vs {loss_ref}", total / n as f64);
-    let d_obs = (d_obs / n as f64).unwrap();
-    let chained = (obs_emb * d_obs).unwrap().sum_all().unwrap().backward().unwrap();
+        // The same loss, assembled from the frozen modules' answers.
+        let parts: Vec<Observation> = b.groups.iter().map(|(s, input)| model.perception[s].observe(input, &Device::Cpu, pointer).unwrap()).collect();
+        let sent = Observation::cat(&parts).unwrap();
+        assert_eq!(sent.slots.is_some(), pointer);
+        let n = b.rows();
+        let mut rest = LocalRest { controller: &model.controller, heads: &model.heads };
+        let (total, _, d_obs) = loss_grad(&mut rest, &sent.detach(), &b, cfg.model.pointer_loss).unwrap();
+        let loss_ref = loss.to_scalar::<f32>().unwrap() as f64;
+        assert!((total / n as f64 - loss_ref).abs() <= 1e-5 * loss_ref.abs(), "pointer {pointer}: {} vs {loss_ref}", total / n as f64);
+        let d_obs = (d_obs / n as f64).unwrap();
+        let chained = (sent.joined().unwrap() * d_obs).unwrap().sum_all().unwrap().backward().unwrap();
 
-    let mut compared = 0;
-    for (name, var) in model.trainable() {
-        let want = reference.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let got = chained.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let diff: f32 = want.iter().zip(&got).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
-        let norm: f32 = want.iter().map(|a| a * a).sum::<f32>().sqrt();
-        assert!(diff <= 1e-5 * norm.max(1e-12), "{name}: relative error {}", diff / norm);
-        compared += 1;
+        let mut compared = 0;
+        for (name, var) in model.trainable() {
+            let want = reference.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let got = chained.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let diff: f32 = want.iter().zip(&got).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
+            let norm: f32 = want.iter().map(|a| a * a).sum::<f32>().sqrt();
+            assert!(diff <= 1e-5 * norm.max(1e-12), "pointer {pointer}, {name}: relative error {}", diff / norm);
+            compared += 1;
+        }
+        assert!(compared > 30, "{compared} tensors");
     }
-    assert!(compared > 30, "{compared} tensors");
 }
 
 /// A fresh `tiny` model over every space, and a GoTo and an object task to play.
@@ -560,7 +568,7 @@ fn the_pointer_targets_the_slots_of_the_subgoal_cell_in_every_space() {
 }
 
 /// Text's and Symbol's slots are one per sentence: the agent's, one per floor object, the
-/// inventory's; in a batch a row with fewer sentences has its last slots empty and zero.
+/// inventory's, and empty (zero) ones to the fixed count.
 #[test]
 fn text_and_symbol_read_one_slot_per_sentence() {
     let mut cfg = tiny_config();
@@ -575,8 +583,9 @@ fn text_and_symbol_read_one_slot_per_sentence() {
         let tokens: Vec<Vec<u32>> = pair.iter().map(|it| enc.observation_tokens(it.obs, it.state).unwrap()).collect();
         let sentences: Vec<usize> = pair.iter().map(|it| 2 + it.state.floor_objects_row_major().len()).collect();
         let input = ObsInput::tokens(&tokens, 0, tokenizer().period_id());
-        let (_, slots, mask) = model.perception[&pair[0].obs].forward_slots(&input, &Device::Cpu).unwrap();
-        let most = sentences[0].max(sentences[1]);
+        let o = model.perception[&pair[0].obs].observe(&input, &Device::Cpu, true).unwrap();
+        let (slots, mask) = o.slots.unwrap();
+        let most = crate::perception::SENTENCE_SLOTS;
         assert_eq!(mask.dims(), [2, most]);
         for (r, &n) in sentences.iter().enumerate() {
             let held = mask.get(r).unwrap().to_vec1::<f32>().unwrap();

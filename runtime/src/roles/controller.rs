@@ -20,6 +20,7 @@ use candle_core::{Device, Tensor};
 use coin_env::{ActionSpace, ObservationSpace};
 use coin_modules::checkpoint::RunDir;
 use coin_modules::controller::{Controller, Prompts};
+use coin_modules::perception::Observation;
 use coin_modules::train::RunManifest;
 use iceoryx2::prelude::*;
 
@@ -40,6 +41,8 @@ pub struct ControllerConfig {
 #[derive(Debug, Clone)]
 struct Plugged {
     sender: u64,
+    /// The pointer's slots its rows carry.
+    slots: usize,
     node: String,
     checkpoint: String,
     /// When it registered: a module on another host is seen alive there a little later.
@@ -58,9 +61,20 @@ struct Model {
 }
 
 impl Model {
-    /// Checks an embedding-shaped message: `[L, d]` f32 rows with token prompts that fit.
-    fn check(&self, v: &View) -> Result<(), Invalid> {
-        v.expect_data(DType::F32, &[self.l as u32, self.d as u32])?;
+    /// Checks an embedding-shaped message of `slots` slots a row: `[L + slots, d]` f32 rows
+    /// with the slots' mask and `extra` more f32 in aux, and token prompts that fit.
+    fn check(&self, v: &View, slots: usize, extra: usize) -> Result<(), Invalid> {
+        let pointer = self.controller.pointer.is_some();
+        if pointer != (slots > 0) {
+            return Err(Invalid::Shape(match pointer {
+                true => "this controller has a pointer and reads each row's slots after its embeddings; the message has none".into(),
+                false => format!("{slots} slots a row for a controller without a pointer"),
+            }));
+        }
+        v.expect_data(DType::F32, &[(self.l + slots) as u32, self.d as u32])?;
+        if v.header.aux_len as usize != slots + extra {
+            return Err(Invalid::Shape(format!("aux of {} f32 per row, expected {slots} slots' mask and {extra} more", v.header.aux_len)));
+        }
         if v.header.prompt_dtype != DType::U32 as u32 {
             return Err(Invalid::Shape("embedding prompts are token ids".into()));
         }
@@ -75,14 +89,33 @@ impl Model {
             if self.l + p.len() + self.q > self.controller.cfg.n_positions {
                 return Err(Invalid::Row { row: r, what: format!("a prompt of {} tokens is too long", p.len()) });
             }
+            let mask = &v.aux_f32()[r * (slots + extra)..r * (slots + extra) + slots];
+            if let Some(m) = mask.iter().find(|&&m| m != 0.0 && m != 1.0) {
+                return Err(Invalid::Row { row: r, what: format!("a slot mask of {m}, not 0 or 1") });
+            }
         }
         v.expect_finite()
     }
 
-    fn inputs(&self, v: &View) -> candle_core::Result<(Tensor, Prompts)> {
+    /// The slots a checked message's rows carry.
+    fn slots_of(&self, v: &View) -> usize {
+        (v.header.shape[0] as usize).saturating_sub(self.l)
+    }
+
+    /// What a checked message's rows send, and their prompts.
+    fn inputs(&self, v: &View) -> candle_core::Result<(Observation, Vec<Vec<u32>>)> {
         let n = v.rows().len();
+        let (slots, aux) = (self.slots_of(v), v.header.aux_len as usize);
         let prompts: Vec<Vec<u32>> = (0..n).map(|r| v.prompt_tokens(r).to_vec()).collect();
-        Ok((Tensor::from_slice(v.data_f32(), (n, self.l, self.d), &self.device)?, Prompts::new(&prompts)))
+        let joined = Tensor::from_slice(v.data_f32(), (n, self.l + slots, self.d), &self.device)?;
+        let mask = (slots > 0)
+            .then(|| {
+                let m: Vec<f32> = (0..n).flat_map(|r| v.aux_f32()[r * aux..r * aux + slots].iter().copied()).collect();
+                Tensor::from_vec(m, (n, slots), &self.device)
+            })
+            .transpose()?;
+        let o = Observation::split(&joined, self.l, mask).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        Ok((o, prompts))
     }
 }
 
@@ -94,13 +127,6 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
     let modules = manifest.modules(&run)?;
     let m = &manifest.config.model;
     let (controller, store) = coin_modules::model::load_controller(&modules.module("controller", None), &cfg.device, true, m, 0)?;
-    if controller.pointer.is_some() {
-        // Without the slots its queries would read nothing and it would act as another agent.
-        anyhow::bail!(
-            "the run {} has a controller with a pointer (model.pointer), whose slots the process graph does not carry; play it with `coin eval`",
-            cfg.run.display()
-        );
-    }
     let vocab = controller.cfg.vocab_size as u32;
     let model = Model {
         controller,
@@ -205,7 +231,7 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
         // Every embedding that has arrived from a plugged module, up to a batch.
         let mut rows: Vec<Row> = Vec::new();
         let mut prompts: Vec<Vec<u32>> = Vec::new();
-        let mut obs: Vec<f32> = Vec::new();
+        let mut obs: Vec<Observation> = Vec::new();
         for (space, inbox, errors) in &inputs {
             while rows.len() < cfg.max_batch {
                 let Some(s) = inbox.receive()? else { break };
@@ -214,18 +240,18 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
                     continue;
                 }
                 let checked = view(&s, ports.graph, Kind::Embedding, Some(space.index() as u32)).and_then(|v| {
-                    if plugged[space.index()].as_ref().is_none_or(|p| p.sender != sender) {
-                        return Err(Invalid::Shape(format!("sender {sender:#x} is not the registered {space} module; register first")));
-                    }
-                    model.check(&v).map(|_| v)
+                    let slots = match &plugged[space.index()] {
+                        Some(p) if p.sender == sender => p.slots,
+                        _ => return Err(Invalid::Shape(format!("sender {sender:#x} is not the registered {space} module; register first"))),
+                    };
+                    model.check(&v, slots, 0).map(|_| v)
                 });
                 match checked {
                     Ok(v) => {
-                        for (r, row) in v.rows().iter().enumerate() {
-                            rows.push(*row);
-                            prompts.push(v.prompt_tokens(r).to_vec());
-                        }
-                        obs.extend_from_slice(v.data_f32());
+                        let (o, p) = model.inputs(&v)?;
+                        rows.extend_from_slice(v.rows());
+                        prompts.extend(p);
+                        obs.push(o);
                     }
                     Err(why) => reject(errors, &ports, role, &s, &why)?,
                 }
@@ -234,8 +260,8 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
         if !rows.is_empty() {
             let b = rows.len();
             let (q, d) = (model.q, model.d);
-            let x = Tensor::from_vec(obs, (b, model.l, d), &cfg.device)?;
-            let emb = model.controller.forward(&x, &Prompts::new(&prompts))?.flatten_all()?.to_vec1::<f32>()?;
+            let (emb, _) = model.controller.forward_observed(&Observation::cat(&obs)?, &Prompts::new(&prompts))?;
+            let emb = emb.flatten_all()?.to_vec1::<f32>()?;
             for (&space, (out, _)) in &outputs {
                 let mine: Vec<usize> = (0..b).filter(|&r| rows[r].action_space as usize == space.index()).collect();
                 if mine.is_empty() {
@@ -358,15 +384,20 @@ fn registration(
                 eprintln!("[controller] unplugged the {s} module ({:#x})", old.sender);
                 Ok(format!("unplugged the {s} module"))
             }
-            Registration::Plug { space, obs_tokens, d, sender, node, checkpoint_sha256 } => {
+            Registration::Plug { space, obs_tokens, d, slots, sender, node, checkpoint_sha256 } => {
                 let s = space_of(&space)?;
                 if (obs_tokens, d) != (model.l, model.d) {
                     return Err(format!("a module giving [{obs_tokens}, {d}] per row; this controller reads [{}, {}]", model.l, model.d));
                 }
+                match (model.controller.pointer.is_some(), slots > 0) {
+                    (true, false) => return Err("a module sending no slots; this controller has a pointer (model.pointer) and reads them".into()),
+                    (false, true) => return Err(format!("a module sending {slots} slots a row; this controller has no pointer to read them")),
+                    _ => {}
+                }
                 if sender == 0 || retired.contains(&sender) {
                     return Err(format!("sender id {sender:#x} is not usable"));
                 }
-                let old = plugged[s.index()].replace(Plugged { sender, node, checkpoint: checkpoint_sha256.clone(), since: Instant::now() });
+                let old = plugged[s.index()].replace(Plugged { sender, slots, node, checkpoint: checkpoint_sha256.clone(), since: Instant::now() });
                 *changed = true;
                 match old {
                     Some(o) if o.sender != sender => {
@@ -403,56 +434,79 @@ fn short(sha: &str) -> &str {
     &sha[..sha.len().min(12)]
 }
 
+/// A gradient service's answer: its kind, rows, f32 data of `per` a row, and f32 aux.
+struct Answer {
+    kind: Kind,
+    rows: Vec<Row>,
+    data: Vec<f32>,
+    per: usize,
+    aux: Vec<f32>,
+}
+
 /// Answers a forward, vector–Jacobian or token-table request on the frozen weights, or
-/// refuses it.
+/// refuses it. With a pointer, a forward answers its logits over the slots in aux, and a
+/// vector–Jacobian product takes their upstream gradient in aux after the heads'.
 fn serve_gradient(server: &Server, req: &Request, ports: &Ports, model: &Model) -> anyhow::Result<()> {
     let kind = Kind::from_u32(req.user_header().kind);
-    let (q, l, d) = (model.q, model.l, model.d);
-    let answer = (|| -> anyhow::Result<(Kind, Vec<f32>, usize, Vec<Row>)> {
+    let (q, d) = (model.q, model.d);
+    let answer = (|| -> anyhow::Result<Answer> {
         let want = match kind {
             Some(Kind::TokenTable) => {
                 View::new(req.user_header(), req.payload(), ports.graph, Kind::TokenTable, None)?;
                 let table = model.controller.token_embeddings();
                 let rows = vec![Row::default(); table.dim(0)?];
-                return Ok((Kind::TokenTableReply, table.flatten_all()?.to_vec1()?, d, rows));
+                return Ok(Answer { kind: Kind::TokenTableReply, rows, data: table.flatten_all()?.to_vec1()?, per: d, aux: vec![] });
             }
             Some(k @ (Kind::GradForward | Kind::GradVjp)) => k,
             _ => return Err(Invalid::Shape(format!("message kind {} on the controller's gradient service", req.user_header().kind)).into()),
         };
         let v = View::new(req.user_header(), req.payload(), ports.graph, want, None)?;
-        model.check(&v)?;
+        let slots = model.slots_of(&v);
+        let upstream_len = if want == Kind::GradVjp { q * d + slots } else { 0 };
+        if want == Kind::GradVjp && v.header.aux_len as usize != slots + upstream_len {
+            return Err(Invalid::Shape(format!(
+                "an upstream gradient of {} f32 per row, expected the slots' mask [{slots}], then [{q}, {d}] and the pointer's [{slots}]",
+                v.header.aux_len
+            ))
+            .into());
+        }
+        model.check(&v, slots, upstream_len)?;
         let (obs, prompts) = model.inputs(&v)?;
-        let n = v.rows().len();
+        let prompts = Prompts::new(&prompts);
+        let (n, rows) = (v.rows().len(), v.rows().to_vec());
         if want == Kind::GradForward {
-            let emb = model.controller.forward(&obs, &prompts)?;
-            return Ok((Kind::GradForwardReply, emb.flatten_all()?.to_vec1()?, q * d, v.rows().to_vec()));
+            let (emb, logits) = model.controller.forward_observed(&obs, &prompts)?;
+            let aux = logits.map_or(Ok(vec![]), |l| l.flatten_all()?.to_vec1())?;
+            return Ok(Answer { kind: Kind::GradForwardReply, rows, data: emb.flatten_all()?.to_vec1()?, per: q * d, aux });
         }
-        if v.header.aux_len as usize != q * d {
-            return Err(Invalid::Shape(format!("an upstream gradient of {} f32 per row, expected [{q}, {d}]", v.header.aux_len)).into());
-        }
-        let upstream = Tensor::from_slice(v.aux_f32(), (n, q, d), &model.device)?;
-        let g = coin_modules::gradients::controller_vjp(&model.controller, &obs, &prompts, &upstream)?;
-        Ok((Kind::GradVjpReply, g.flatten_all()?.to_vec1()?, l * d, v.rows().to_vec()))
+        // aux: the slots' mask, the heads' upstream [q, d], the pointer's upstream [slots].
+        let aux = slots + q * d + slots;
+        let part = |from: usize, len: usize| -> Vec<f32> { (0..n).flat_map(|r| v.aux_f32()[r * aux + from..r * aux + from + len].iter().copied()).collect() };
+        let upstream = Tensor::from_vec(part(slots, q * d), (n, q, d), &model.device)?;
+        let pointer_upstream = (slots > 0).then(|| Tensor::from_vec(part(slots + q * d, slots), (n, slots), &model.device)).transpose()?;
+        let g = coin_modules::gradients::controller_vjp(&model.controller, &obs, &prompts, &upstream, pointer_upstream.as_ref())?;
+        Ok(Answer { kind: Kind::GradVjpReply, rows, data: g.flatten_all()?.to_vec1()?, per: (model.l + slots) * d, aux: vec![] })
     })();
     match answer {
-        Ok((kind, data, per, rows)) => {
-            let mut h = Header::new(kind, ports.graph, ports.sender, 0);
-            h.rows = rows.len() as u32;
+        Ok(a) => {
+            let mut h = Header::new(a.kind, ports.graph, ports.sender, 0);
+            h.rows = a.rows.len() as u32;
             h.dtype = DType::F32 as u32;
             h.rank = 2;
-            match kind {
-                Kind::GradForwardReply => h.shape[..2].copy_from_slice(&[q as u32, d as u32]),
-                Kind::GradVjpReply => h.shape[..2].copy_from_slice(&[l as u32, d as u32]),
-                _ => {
+            h.aux_len = (a.aux.len() / a.rows.len().max(1)) as u32;
+            match a.kind {
+                Kind::TokenTableReply => {
                     h.rank = 1;
                     h.shape[0] = d as u32;
                 }
+                _ => h.shape[..2].copy_from_slice(&[(a.per / d) as u32, d as u32]),
             }
             server.respond(req, h, |w| {
-                for (k, r) in rows.iter().enumerate() {
-                    w.rows_mut()[k] = Row { prompt_len: 0, data_len: per as u16, ..*r };
+                for (k, r) in a.rows.iter().enumerate() {
+                    w.rows_mut()[k] = Row { prompt_len: 0, data_len: a.per as u16, ..*r };
                 }
-                w.data_f32_mut().copy_from_slice(&data);
+                w.data_f32_mut().copy_from_slice(&a.data);
+                w.aux_f32_mut().copy_from_slice(&a.aux);
             })
         }
         Err(e) => {

@@ -1,7 +1,8 @@
 //! A perception process: one observation space's module (with its adapter), loaded alone from
 //! a run. It registers with the controller (which checks its output shape), batches every
 //! observation message waiting, embeds them in one forward, and publishes the embeddings with
-//! each row's prompt turned into token ids for the controller. It ends when the graph stops,
+//! each row's prompt turned into token ids for the controller (and, for a controller with a
+//! pointer, the module's slots after the embeddings). It ends when the graph stops,
 //! or when the controller no longer takes its embeddings (replaced by another module of its
 //! space, or unplugged).
 
@@ -12,7 +13,7 @@ use coin_env::observation::{INVENTORY_LEN, INVENTORY_ROWS, LIST_ROWS};
 use coin_env::{ActionSpace, ObservationSpace};
 use coin_modules::CoinTokenizer;
 use coin_modules::checkpoint::RunDir;
-use coin_modules::perception::{InventoryInput, ObsInput};
+use coin_modules::perception::{InventoryInput, ObsInput, SENTENCE_SLOTS};
 use coin_modules::train::RunManifest;
 use iceoryx2::prelude::*;
 
@@ -109,12 +110,14 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
     let (pad, period) = (tokenizer.pad_id(), tokenizer.period_id());
     let d = manifest.config.d();
     let l = manifest.config.model.obs_tokens;
+    // A controller with a pointer reads this module's slots too, after the pooled vectors.
+    let slots = if manifest.config.model.pointer { module.slot_count() } else { 0 };
 
     let patience = Duration::from_secs(30);
     let control = Control::open(&ports)?;
     let inbox = ports.inbox(&ports.open("obs", cfg.space.name(), patience)?)?;
     let errors = ports.outbox(&ports.open("error", &format!("obs-{}", cfg.space.name()), patience)?, 4096)?;
-    let out = ports.outbox(&ports.open("emb", cfg.space.name(), patience)?, 256 * (l * d * 4 + 512))?;
+    let out = ports.outbox(&ports.open("emb", cfg.space.name(), patience)?, 256 * ((l + slots) * d * 4 + slots * 4 + 512))?;
     let emb_errors = ports.inbox(&ports.open("error", &format!("emb-{}", cfg.space.name()), patience)?)?;
     let served = ports.inbox(&ports.open("served", "all", patience)?)?;
     let register = ports.client(&ports.open_service("register", "controller", patience)?)?;
@@ -126,6 +129,7 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
         space: cfg.space.name().into(),
         obs_tokens: l,
         d,
+        slots,
         sender: ports.sender,
         node: ports.node.id().to_string(),
         checkpoint_sha256: coin_modules::checkpoint::sha256_file(&checkpoint)?,
@@ -186,6 +190,19 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
             };
             let per = v.header.row_elems();
             let aux = v.header.aux_len as usize;
+            let mut texts = Vec::new();
+            if cfg.space.is_text() {
+                for (r, row) in v.rows().iter().enumerate() {
+                    let bytes = &v.data_u8()[r * per..r * per + row.data_len as usize];
+                    texts.push(tokenizer.encode(std::str::from_utf8(bytes).unwrap_or(""))?);
+                }
+                // One slot a sentence: a text of more sentences than a world's has no slot for some.
+                if let Some((r, n)) = texts.iter().map(|t| ObsInput::sentences(t, period)).enumerate().find(|&(_, n)| slots > 0 && n > SENTENCE_SLOTS) {
+                    let why = Invalid::Row { row: r, what: format!("an observation of {n} sentences; the world's have at most {SENTENCE_SLOTS}") };
+                    reject(&errors, &ports, &role, &s, &why)?;
+                    continue;
+                }
+            }
             let mut prompts = Vec::new();
             for (r, row) in v.rows().iter().enumerate() {
                 let text = std::str::from_utf8(v.prompt_bytes(r)).expect("checked");
@@ -194,12 +211,7 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
                 prompts.push(p);
             }
             match cfg.space {
-                ObservationSpace::Text | ObservationSpace::Symbol => {
-                    for (r, row) in v.rows().iter().enumerate() {
-                        let bytes = &v.data_u8()[r * per..r * per + row.data_len as usize];
-                        g.tokens.push(tokenizer.encode(std::str::from_utf8(bytes).unwrap_or(""))?);
-                    }
-                }
+                ObservationSpace::Text | ObservationSpace::Symbol => g.tokens.extend(texts),
                 ObservationSpace::List => {
                     g.data_f32.extend_from_slice(v.data_f32());
                     for r in 0..v.rows().len() {
@@ -228,21 +240,28 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
         }
         if !g.rows.is_empty() {
             let input = g.input(cfg.space);
-            let emb = module.forward(&input, &cfg.device)?.flatten_all()?.to_vec1::<f32>()?;
+            let o = module.observe(&input, &cfg.device, slots > 0)?;
+            let emb = o.joined()?.flatten_all()?.to_vec1::<f32>()?;
+            let mask = match &o.slots {
+                Some((_, m)) => m.flatten_all()?.to_vec1::<f32>()?,
+                None => Vec::new(),
+            };
             let mut h = Header::new(Kind::Embedding, ports.graph, ports.sender, cfg.space.index() as u32);
             h.rows = g.rows.len() as u32;
             h.prompt_width = g.rows.iter().map(|p| p.prompt.len()).max().unwrap_or(0) as u32;
             h.prompt_dtype = DType::U32 as u32;
             h.dtype = DType::F32 as u32;
             h.rank = 2;
-            h.shape[..2].copy_from_slice(&[l as u32, d as u32]);
+            h.shape[..2].copy_from_slice(&[(l + slots) as u32, d as u32]);
+            h.aux_len = slots as u32;
             out.send(h, |w| {
                 let pw = h.prompt_width as usize;
                 for (r, p) in g.rows.iter().enumerate() {
-                    w.rows_mut()[r] = Row { prompt_len: p.prompt.len() as u16, data_len: (l * d) as u16, ..p.row };
+                    w.rows_mut()[r] = Row { prompt_len: p.prompt.len() as u16, data_len: ((l + slots) * d) as u16, ..p.row };
                     w.prompt_u32_mut()[r * pw..r * pw + p.prompt.len()].copy_from_slice(&p.prompt);
                 }
                 w.data_f32_mut().copy_from_slice(&emb);
+                w.aux_f32_mut().copy_from_slice(&mask);
             })?;
         }
         read_errors(&emb_errors, &ports, &role)?;

@@ -18,26 +18,30 @@ use coin_modules::plug::loss_grad;
 use coin_modules::train::RunManifest;
 use coin_runtime::plug::Remote;
 use coin_runtime::schema::Progress;
-use coin_testkit::{KillOnDrop, Log, assert_graph_gone, coin, eval_episodes, graph_name, graph_process, signal, spawn_logged, tiny_run};
+use coin_testkit::{KillOnDrop, Log, assert_graph_gone, coin, eval_episodes, graph_name, graph_process, pointer_run, signal, spawn_logged, tiny_run};
 
 /// The GoTo dataset the tiny agent learned from (grid, text and list with cardinals).
 fn goto_data() -> PathBuf {
     tiny_run().parent().unwrap().join("goto")
 }
 
-fn launch(graph: &str, combos: &str, episodes: usize, extra: &[&str], episodes_out: &Path) -> Command {
+fn launch(run: &Path, graph: &str, combos: &str, episodes: usize, extra: &[&str], episodes_out: &Path) -> Command {
     let mut c = coin();
     c.args(["launch", "--graph", graph, "--combos", combos, "--episodes", &episodes.to_string(), "--envs", "32"])
         .args(extra)
         .arg("--run")
-        .arg(tiny_run())
+        .arg(run)
         .arg("--episodes-out")
         .arg(episodes_out);
     c
 }
 
 fn started(graph: &str, combos: &str, episodes: usize, extra: &[&str], out: &Path) -> (KillOnDrop, Log, Remote) {
-    let (child, mut log) = spawn_logged(&mut launch(graph, combos, episodes, extra, out));
+    started_run(tiny_run(), graph, combos, episodes, extra, out)
+}
+
+fn started_run(run: &Path, graph: &str, combos: &str, episodes: usize, extra: &[&str], out: &Path) -> (KillOnDrop, Log, Remote) {
+    let (child, mut log) = spawn_logged(&mut launch(run, graph, combos, episodes, extra, out));
     let child = KillOnDrop(child);
     log.wait_for("steps/s", Duration::from_secs(120));
     let remote = Remote::connect(graph, Duration::from_secs(10)).unwrap();
@@ -85,55 +89,84 @@ fn relative_error(want: &[f32], got: &[f32]) -> f32 {
 
 #[test]
 fn the_gradient_services_equal_in_process_autograd_through_the_same_frozen_modules() {
+    gradients_equal_in_process_autograd(tiny_run(), "grad");
+}
+
+/// With a pointer, what a module sends holds its slots, and the loss has the pointer's term.
+#[test]
+fn the_gradient_services_carry_the_slots_and_the_pointer_s_loss() {
+    gradients_equal_in_process_autograd(pointer_run(), "gradptr");
+}
+
+fn gradients_equal_in_process_autograd(run_dir: &Path, name: &str) {
+    use coin_modules::perception::Observation;
     let dir = tempfile::tempdir().unwrap();
-    let graph = graph_name("grad");
+    let graph = graph_name(name);
     // Untrained combinations play all their steps: the graph serves inference meanwhile.
-    let (mut child, log, mut remote) = started(&graph, "grid:cardinals:bring_shape,grid:rotations:pickup_n", 400, &[], &dir.path().join("e.jsonl"));
+    let (mut child, log, mut remote) = started_run(run_dir, &graph, "text:cardinals:bring_shape,list:rotations:pickup_n", 400, &[], &dir.path().join("e.jsonl"));
 
     // The same frozen modules, in this process.
-    let run = RunDir(tiny_run().to_path_buf());
+    let run = RunDir(run_dir.to_path_buf());
     let manifest = RunManifest::read(&run).unwrap();
     let modules = manifest.modules(&run).unwrap();
     let m = &manifest.config.model;
     let (controller, store) = coin_modules::model::load_controller(&modules.module("controller", None), &Device::Cpu, true, m, 0).unwrap();
     let (head, _) = coin_modules::model::load_action_head(&modules.module("action_head", Some("cardinals")), &Device::Cpu, true).unwrap();
-    let (list, _) = coin_modules::model::load_perception(&modules.module("perception", Some("list")), &Device::Cpu, true).unwrap();
+    let (grid, _) = coin_modules::model::load_perception(&modules.module("perception", Some("grid")), &Device::Cpu, true).unwrap();
     assert_eq!(remote.describe().unwrap().weights_sha256, store.digest(), "the controller serves the weights of its checkpoint");
 
-    let encoder = BatchEncoder::new(coin_modules::CoinTokenizer::from_file(&run.tokenizer()).unwrap(), m.image_size).unwrap();
-    let combo: Combination = "list:cardinals:go_to".parse().unwrap();
+    let encoder = BatchEncoder::new(coin_modules::CoinTokenizer::from_file(&run.tokenizer()).unwrap(), m.image_size).unwrap().for_pointer_of(m);
+    let combo: Combination = "grid:cardinals:go_to".parse().unwrap();
     let set = SampleSet::load_first(&Dataset::open(&goto_data()).unwrap(), &[combo], &encoder, Some(8)).unwrap();
     let items: Vec<_> = (0..set.samples.len().min(24)).map(|i| set.item(i)).collect();
     let batch = encoder.encode(&items).unwrap();
-    let obs = list.forward(&batch.groups[0].1, &Device::Cpu).unwrap();
+    let obs = grid.observe(&batch.groups[0].1, &Device::Cpu, m.pointer).unwrap();
+    assert_eq!(obs.slots.is_some(), m.pointer);
 
     // Autograd through the frozen controller and head.
-    let x = Var::from_tensor(&obs).unwrap();
-    let logits = head.forward(&controller.forward(x.as_tensor(), &batch.prompts).unwrap()).unwrap();
+    let x = Var::from_tensor(&obs.joined().unwrap()).unwrap();
+    let at = Observation::split(x.as_tensor(), m.obs_tokens, obs.slots.as_ref().map(|(_, mask)| mask.clone())).unwrap();
+    let (emb, pointer) = controller.forward_observed(&at, &batch.prompts).unwrap();
+    let logits = head.forward(&emb).unwrap();
     let targets = Tensor::from_slice(&batch.targets, batch.rows(), &Device::Cpu).unwrap();
-    let loss = (candle_nn::loss::cross_entropy(&logits, &targets).unwrap() * batch.rows() as f64).unwrap();
+    let mut loss = (candle_nn::loss::cross_entropy(&logits, &targets).unwrap() * batch.rows() as f64).unwrap();
+    if let Some(p) = &pointer {
+        let term = coin_modules::pointer::batch_loss(p, &batch, m.pointer_loss).unwrap().expect("a GoTo names a cell of Grid");
+        loss = (loss + (term * batch.rows() as f64).unwrap()).unwrap();
+    }
     let want = loss.backward().unwrap().get(x.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let want_loss = loss.to_scalar::<f32>().unwrap() as f64;
 
     // The same through the graph's services: forward, head, vector–Jacobian product.
-    let (total, _, got) = loss_grad(&mut remote, &obs, &batch).unwrap();
+    let (total, _, got) = loss_grad(&mut remote, &obs, &batch, m.pointer_loss).unwrap();
     let got = got.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert!((total - want_loss).abs() <= 1e-5 * want_loss.abs(), "loss {total} vs {want_loss}");
     let err = relative_error(&want, &got);
     assert!(err <= 1e-5, "∂loss/∂obs: relative error {err}");
     assert!(want.iter().any(|v| v.abs() > 1e-6), "the gradient is not trivially zero");
+    if m.pointer {
+        let slots = &want[batch.rows() * m.obs_tokens * manifest.config.d()..];
+        assert!(slots.iter().any(|v| v.abs() > 1e-6), "the slots get a gradient");
+    }
 
     // Bad requests are answered with the reason, and the services go on.
     use coin_modules::plug::FrozenRest;
-    let emb = remote.forward(&obs, &batch.prompts, &batch.action_spaces).unwrap();
+    let (emb, _) = remote.forward(&obs, &batch.prompts, &batch.action_spaces).unwrap();
     let e = remote.head(ActionSpace::Cardinals, &emb, &vec![99; batch.rows()]).err().unwrap().to_string();
     assert!(e.contains("action 99"), "{e}");
     let e = remote.head(ActionSpace::MoveNw, &emb, &batch.targets).err().unwrap().to_string();
     assert!(e.contains("no action head for move_nw"), "{e}");
     let wrong = Tensor::zeros((batch.rows(), 1, 1), candle_core::DType::F32, &Device::Cpu).unwrap();
-    let e = remote.vjp(&obs, &batch.prompts, &batch.action_spaces, &wrong).err().unwrap().to_string();
+    let e = remote.vjp(&obs, &batch.prompts, &batch.action_spaces, &wrong, None).err().unwrap().to_string();
     assert!(e.contains("upstream gradient"), "{e}");
-    assert!(loss_grad(&mut remote, &obs, &batch).is_ok());
+    // What a controller with a pointer needs, or one without refuses: the other kind of rows.
+    let other = match &obs.slots {
+        Some(_) => Observation { pooled: obs.pooled.clone(), slots: None },
+        None => grid.observe(&batch.groups[0].1, &Device::Cpu, true).unwrap(),
+    };
+    let e = remote.forward(&other, &batch.prompts, &batch.action_spaces).err().unwrap().to_string();
+    assert!(e.contains("pointer"), "{e}");
+    assert!(loss_grad(&mut remote, &obs, &batch, m.pointer_loss).is_ok());
     // The token table a new Text or Symbol module starts from is the controller's own.
     let table = remote.token_embeddings().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert_eq!(table, controller.token_embeddings().flatten_all().unwrap().to_vec1::<f32>().unwrap());
@@ -248,7 +281,7 @@ fn replacing_removing_and_killing_a_module_under_load_lose_no_episode() {
 fn a_space_without_a_module_ends_its_episodes_as_unserved_not_in_a_hang() {
     let dir = tempfile::tempdir().unwrap();
     let graph = graph_name("unserved");
-    let out = launch(&graph, "grid:cardinals:go_to,text:cardinals:go_to", 20, &["--unplugged", "text", "--unserved-timeout", "3"], &dir.path().join("e.jsonl"))
+    let out = launch(tiny_run(), &graph, "grid:cardinals:go_to,text:cardinals:go_to", 20, &["--unplugged", "text", "--unserved-timeout", "3"], &dir.path().join("e.jsonl"))
         .stdout(Stdio::null())
         .output()
         .unwrap();
