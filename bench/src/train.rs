@@ -136,7 +136,10 @@ fn peer(dir: &Path, config: &Value, batches: &[usize], steps: usize) -> anyhow::
 
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let tokenizer = CoinTokenizer::train_world()?;
-    let cfg = args.preset.config(tokenizer.vocab_size());
+    let mut cfg = args.preset.config(tokenizer.vocab_size());
+    // The PyTorch model is the paper's: no pointer (nor the training-only decoders, whose
+    // targets these batches do not carry).
+    (cfg.model.pointer, cfg.model.pointer_loss) = (false, 0.0);
     let encoder = BatchEncoder::new(tokenizer, cfg.model.image_size)?;
     // Mixed batches: two expert episodes of each of the 240 combinations.
     let records: Vec<_> = Combination::all().flat_map(|c| (0..2).map(move |i| expert_episode(c, Split::Train, i))).collect();

@@ -352,9 +352,13 @@ impl Preset {
             zero_residual_branches: false,
             prefix_attention: false,
             head_prior_bias: false,
-            pointer: false,
+            // The controller's queries read the perception module's slots, pulled onto the
+            // expert's next pick, drop or stop: on the `cpu` probe (3 seeds) seen 0.65 -> 0.92,
+            // unseen 0.51 -> 0.92; on `goto3` it cost 0.76 -> 0.54 (5 seeds), so `tiny` goes
+            // without (docs/results/learning, `ptr1zs`).
+            pointer: self == Preset::Cpu,
             pointer_read: crate::pointer::PointerRead::Output,
-            pointer_loss: 0.0,
+            pointer_loss: if self == Preset::Cpu { 1.0 } else { 0.0 },
         };
         let train = match self {
             Preset::Tiny => TrainConfig {

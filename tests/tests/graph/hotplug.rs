@@ -1,7 +1,7 @@
 //! Hot-plug end to end, with the real `coin` processes: the gradient services of a running
 //! graph's frozen controller and heads equal in-process autograd; a module trained against the
 //! live graph plugs in while the other spaces keep stepping, and no weight of the controller
-//! changes; replacing, removing and killing a module under load lose no episode; a space left
+//! changes; one trained against a controller with a pointer learns to be pointed at; replacing, removing and killing a module under load lose no episode; a space left
 //! without a module ends its episodes with an explicit status, not a hang.
 
 use std::path::{Path, PathBuf};
@@ -227,6 +227,57 @@ fn a_module_trained_against_the_live_graph_plugs_in_while_the_other_spaces_keep_
     let played: String = got.lines().filter(|l| !l.contains("list:")).map(|l| format!("{l}\n")).collect();
     assert_eq!(played, expected, "the training changed the other spaces' episodes ({last})");
     assert_eq!(got.lines().filter(|l| l.contains("list:")).count(), 150, "every list episode was played");
+    drop(remote);
+    assert_graph_gone(&graph);
+}
+
+/// The share of `batch`'s rows with a target whose pointer, reading `module`'s slots, points
+/// at a target slot.
+fn pointed_at(controller: &coin_modules::controller::Controller, module: &coin_modules::perception::PerceptionModule, batch: &coin_modules::batch::Batch) -> f64 {
+    let obs = module.observe(&batch.groups[0].1, &Device::Cpu, true).unwrap();
+    let (_, logits) = controller.forward_observed(&obs, &batch.prompts).unwrap();
+    let best = logits.unwrap().argmax(1).unwrap().to_vec1::<u32>().unwrap();
+    let (rows, slots) = batch.pointer_targets.as_ref().unwrap();
+    rows.iter().zip(slots).filter(|&(&r, s)| s.contains(&best[r])).count() as f64 / rows.len().max(1) as f64
+}
+
+/// A Grid module trained against a live graph whose controller points (the pointer's loss
+/// coming back through the gradient services) learns to be pointed at: on GoTo episodes it
+/// did not learn from, the frozen pointer finds the named cell among its slots.
+#[test]
+fn a_module_trained_against_a_pointing_graph_learns_to_be_pointed_at() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = graph_name("pointed");
+    let extra = ["--unplugged", "grid", "--unserved-timeout", "600"];
+    let (mut child, log, remote) = started_run(pointer_run(), &graph, "text:cardinals:go_to,grid:cardinals:go_to", 100, &extra, &dir.path().join("graph.jsonl"));
+    let out = dir.path().join("plug-grid");
+    plug(&["train", "--space", "grid", "--graph", &graph, "--epochs", "3", "--episodes", "100", "--watch", "0", "--data", &goto_data().display().to_string(), "--out", &out.display().to_string()]);
+
+    let run = RunDir(pointer_run().to_path_buf());
+    let manifest = RunManifest::read(&run).unwrap();
+    let m = &manifest.config.model;
+    let modules = manifest.modules(&run).unwrap();
+    let (controller, _) = coin_modules::model::load_controller(&modules.module("controller", None), &Device::Cpu, true, m, 0).unwrap();
+    let plugged_run = RunDir(out);
+    let plugged_manifest = RunManifest::read(&plugged_run).unwrap();
+    let (plugged, _) = coin_modules::model::load_perception(&plugged_manifest.modules(&plugged_run).unwrap().module("perception", Some("grid")), &Device::Cpu, true).unwrap();
+    let (own, _) = coin_modules::model::load_perception(&modules.module("perception", Some("grid")), &Device::Cpu, true).unwrap();
+    let fresh = {
+        let store = coin_modules::params::ParamStore::seeded("perception.grid", 7, &Device::Cpu);
+        coin_modules::perception::PerceptionModule::new(store.var_builder(), ObservationSpace::Grid, manifest.config.d(), manifest.config.controller.vocab_size, m).unwrap()
+    };
+
+    // Episodes 200..240 of the GoTo data: neither module learned from them.
+    let encoder = BatchEncoder::new(coin_modules::CoinTokenizer::from_file(&run.tokenizer()).unwrap(), m.image_size).unwrap().for_pointer_of(m);
+    let set = SampleSet::load_first(&Dataset::open(&goto_data()).unwrap(), &["grid:cardinals:go_to".parse().unwrap()], &encoder, Some(240)).unwrap();
+    let held: Vec<_> = (0..set.samples.len()).filter(|&i| set.samples[i].episode >= 200).map(|i| set.item(i)).collect();
+    let batch = encoder.encode(&held).unwrap();
+    let (plugged, own, fresh) = (pointed_at(&controller, &plugged, &batch), pointed_at(&controller, &own, &batch), pointed_at(&controller, &fresh, &batch));
+    // Measured: 0.46 plugged, 0.44 the graph's own module (a short training), 0 fresh.
+    assert!(own >= 0.25, "the pointer run's own Grid module is pointed at the named cell: {own}");
+    assert!(plugged >= 0.8 * own && plugged >= fresh + 0.2, "the plugged module {plugged}, a fresh one {fresh}, the graph's own {own}");
+
+    assert!(child.wait().unwrap().success(), "{}", log.rest());
     drop(remote);
     assert_graph_gone(&graph);
 }
