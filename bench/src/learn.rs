@@ -287,7 +287,8 @@ impl Probe {
 
     fn config(&self, overrides: &Value, seed: u64) -> anyhow::Result<RunConfig> {
         let mut cfg = self.preset.config(0);
-        cfg.train.epochs = self.epochs;
+        // The probe's budget is its epochs.
+        (cfg.train.epochs, cfg.train.min_steps) = (self.epochs, 0);
         let mut cfg = cfg.patched(overrides).map_err(|e| anyhow::anyhow!("the overrides: {e}"))?;
         cfg.train.seed = seed;
         Ok(cfg)
@@ -413,7 +414,7 @@ fn run_one(probe: &Probe, data: &Path, cfg: RunConfig, out: &Path, swap_rows: us
             Event::Dagger { epoch, episodes, samples, seconds } => {
                 eprintln!("  DAgger before epoch {epoch}: {episodes} learner episodes, {samples} states ({seconds:.0} s)")
             }
-            Event::Epoch(_) => {}
+            Event::Epoch(_) | Event::Budget(_) => {}
         };
         let trained = train(&spec, &mut on_event, stop());
         coin_modules::checkpoint::write_atomically(&curve, serde_json::to_string(&steps)?.as_bytes())?;

@@ -126,7 +126,7 @@ fn plug_train(a: PlugTrainArgs) -> anyhow::Result<()> {
     let base = RunDir(PathBuf::from(&desc.run));
     let mut config = RunManifest::read(&base).with_context(|| format!("the controller's run {}", desc.run))?.config;
     if let Some(e) = a.epochs {
-        config.train.epochs = e;
+        (config.train.epochs, config.train.min_steps) = (e, 0);
     }
     let data = Dataset::open(&a.data)?;
     let heads = remote.action_spaces();

@@ -142,7 +142,8 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         config = config.with_overrides(path).map_err(|e| UsageError(e.to_string()))?;
     }
     if let Some(e) = a.epochs {
-        config.train.epochs = e;
+        // The epochs asked for, however many steps they make.
+        (config.train.epochs, config.train.min_steps) = (e, 0);
     }
     if let Some(b) = a.batch_size {
         config.train.batch_size = b;
@@ -207,6 +208,7 @@ impl TrainProgress {
     pub fn on(&mut self, e: Event) {
         let bar = &self.bar;
         match e {
+            Event::Budget(b) => eprintln!("budget: {} epochs of {} steps ({} steps): {}", b.epochs, b.steps_per_epoch, b.epochs * b.steps_per_epoch, b.why),
             Event::Started { epochs, steps_per_epoch, first_epoch, samples, parameters, trainable } => {
                 eprintln!(
                     "{samples} training samples, {parameters} parameters ({trainable} learning), epochs {first_epoch}..={epochs} of {steps_per_epoch} steps"

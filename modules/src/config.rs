@@ -235,9 +235,50 @@ pub struct TrainConfig {
     /// same share (temperature `1 / exponent` over the step counts).
     #[serde(default = "one")]
     pub combo_sampling_exponent: f64,
+    /// The fewest optimizer steps a run takes (0: `epochs` alone decide): a mix too small for
+    /// them in `epochs` epochs gets more epochs, up to [`MAX_SCALED_EPOCHS`]. Set when a run
+    /// starts ([`TrainConfig::budget`]); `--epochs` fixes the epochs instead.
+    #[serde(default)]
+    pub min_steps: usize,
+}
+
+/// The most epochs [`TrainConfig::min_steps`] scales a run to: past them a mix is so small
+/// that more passes over it only learn it by heart.
+pub const MAX_SCALED_EPOCHS: usize = 40;
+
+/// How long a run trains, and why.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Budget {
+    pub epochs: usize,
+    pub steps_per_epoch: usize,
+    /// One sentence: where the epochs come from.
+    pub why: String,
 }
 
 impl TrainConfig {
+    /// The epochs for `steps_per_epoch` steps an epoch: `epochs`, or more to reach
+    /// `min_steps`.
+    pub fn budget(&self, steps_per_epoch: usize) -> Budget {
+        let at = |epochs: usize| epochs * steps_per_epoch;
+        let (epochs, why) = if self.min_steps == 0 {
+            (self.epochs, format!("{} epochs, as configured", self.epochs))
+        } else if at(self.epochs) >= self.min_steps {
+            (self.epochs, format!("{} epochs reach the {} steps the preset asks for at least", self.epochs, self.min_steps))
+        } else {
+            let wanted = self.min_steps.div_ceil(steps_per_epoch.max(1));
+            let epochs = wanted.min(MAX_SCALED_EPOCHS).max(self.epochs);
+            let so = if wanted > MAX_SCALED_EPOCHS { format!("the most it scales to, {epochs}") } else { epochs.to_string() };
+            let why = format!(
+                "{} epochs would be {} steps on this data, fewer than the {} the preset asks for, so it trains {so} epochs (--epochs N fixes them)",
+                self.epochs,
+                at(self.epochs),
+                self.min_steps
+            );
+            (epochs, why)
+        };
+        Budget { epochs, steps_per_epoch, why }
+    }
+
     /// Whether epoch `epoch` starts with a DAgger round.
     pub fn dagger_round(&self, epoch: usize) -> bool {
         self.dagger_from > 0 && epoch >= self.dagger_from
@@ -376,6 +417,7 @@ impl Preset {
                 warm_epochs: 0,
                 warm_spaces: Vec::new(),
                 combo_sampling_exponent: 1.0,
+                min_steps: 0,
             },
             Preset::Cpu => TrainConfig {
                 learning_rate: 2e-3,
@@ -392,6 +434,9 @@ impl Preset {
                 warm_epochs: 0,
                 warm_spaces: Vec::new(),
                 combo_sampling_exponent: 1.0,
+                // What the 75 % split gets in its 4 epochs (33,900 steps) and the learning
+                // benchmark's `cpu` probe in its 6 (39,800): a smaller mix trains as long.
+                min_steps: 30_000,
             },
             // The paper's: AdamW 3e-4 with a linear schedule, batch 8, 80 epochs.
             Preset::Paper => TrainConfig {
@@ -409,6 +454,7 @@ impl Preset {
                 warm_epochs: 0,
                 warm_spaces: Vec::new(),
                 combo_sampling_exponent: 1.0,
+                min_steps: 0,
             },
         };
         RunConfig { preset: self, controller, model, train }
@@ -537,6 +583,23 @@ mod tests {
         }
         let pointer = Preset::Cpu.config(50).with_overrides(&dir.join("pointer.json")).unwrap();
         assert!(pointer.model.pointer && pointer.model.pointer_loss == 1.0);
+    }
+
+    /// `cpu` trains a small mix as long as the 75 % split, within bounds, and says why;
+    /// `tiny` keeps its epochs.
+    #[test]
+    fn the_budget_scales_the_epochs_of_a_small_mix_to_the_preset_s_steps() {
+        let cpu = Preset::Cpu.config(0).train;
+        let full = cpu.budget(8_474);
+        assert_eq!(full.epochs, 4, "the 75 % split keeps its 4 epochs: {}", full.why);
+        let small = cpu.budget(1_700);
+        assert_eq!(small.epochs, 18, "{}", small.why);
+        assert!(small.why.contains("6800 steps") && small.why.contains("30000"), "{}", small.why);
+        let tiny_mix = cpu.budget(7);
+        assert_eq!(tiny_mix.epochs, MAX_SCALED_EPOCHS);
+        assert!(tiny_mix.why.contains("the most it scales to"), "{}", tiny_mix.why);
+        let tiny = Preset::Tiny.config(0).train;
+        assert_eq!(tiny.budget(7).epochs, tiny.epochs);
     }
 
     #[test]

@@ -240,6 +240,12 @@ pub fn train_plugged(spec: &PlugSpec, rest: &mut dyn FrozenRest, on_event: &mut 
     if train_idx.is_empty() {
         return Err(ModelError::Invalid("no training samples: every episode went to validation".into()));
     }
+    if !spec.resume {
+        // As a run of the whole agent: the preset's least steps, from the data.
+        let budget = cfg.train.budget(train_idx.len().div_ceil(cfg.train.batch_size));
+        manifest.config.train.epochs = budget.epochs;
+        on_event(Event::Budget(budget));
+    }
     let mut opt = AdamW::new(store.trainable(), cfg.train.weight_decay)?;
     if let Some(c) = &manifest.checkpoint {
         opt.load(&run.0.join(c).join("optimizer.safetensors"))?;

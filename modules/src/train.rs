@@ -158,6 +158,8 @@ impl TrainSpec {
 /// What training reports as it goes.
 #[derive(Debug, Clone)]
 pub enum Event {
+    /// A new run's epochs and why ([`crate::config::TrainConfig::budget`]).
+    Budget(crate::config::Budget),
     Started {
         epochs: usize,
         steps_per_epoch: usize,
@@ -653,6 +655,12 @@ pub fn train(spec: &TrainSpec, on_event: &mut dyn FnMut(Event), stop: &AtomicBoo
     }
     if cfg.model.head_prior_bias && source_dir.is_none() {
         model.start_heads_at(&log_action_priors(train_idx.iter().map(|&i| (set.samples[i].combo.action, set.samples[i].action))))?;
+    }
+    if !spec.resume {
+        // Decided once, from the data: a resumed run keeps its epochs.
+        let budget = cfg.train.budget(train_idx.len().div_ceil(cfg.train.batch_size));
+        manifest.config.train.epochs = budget.epochs;
+        on_event(Event::Budget(budget));
     }
     let trainable = model.trainable();
     let trainable_count: usize = trainable.iter().map(|(_, v)| v.elem_count()).sum();
