@@ -155,6 +155,12 @@ pub struct ModelConfig {
     /// order too; the action queries still see only what comes before them.
     #[serde(default)]
     pub prefix_attention: bool,
+    /// Position ids by role, not by place in the sequence: the observation vectors 0..L, the
+    /// action queries next, the prompt after them. With the prompt first, the observation's
+    /// and the queries' places move with the prompt's length, so a position embedding would
+    /// be a word in one row and an observation vector in another.
+    #[serde(default)]
+    pub fixed_positions: bool,
     /// Start each action head's output bias at the log of its space's action frequencies in
     /// the training samples, so the first steps start from the prior instead of learning it.
     /// `false` keeps PyTorch's uniform draw.
@@ -392,6 +398,7 @@ impl Preset {
             action_query_std: None,
             zero_residual_branches: false,
             prefix_attention: false,
+            fixed_positions: false,
             head_prior_bias: false,
             // The controller's queries read the perception module's slots, pulled onto the
             // expert's next pick, drop or stop: on the `cpu` probe (3 seeds) seen 0.65 -> 0.92,

@@ -146,6 +146,8 @@ pub struct Controller {
     /// The observation vectors and the prompt attend to each other in full (a prefix LM's
     /// mask), so the observation sees the whole prompt in either order; the queries stay causal.
     pub prefix_attention: bool,
+    /// Position ids by role (`ModelConfig::fixed_positions`).
+    pub fixed_positions: bool,
     wte: Tensor,
     wpe: Tensor,
     blocks: Vec<Block>,
@@ -165,6 +167,7 @@ impl Controller {
             cfg: cfg.clone(),
             token_order,
             prefix_attention: false,
+            fixed_positions: false,
             wte: vb.pp("wte").get_with_hints((cfg.vocab_size, d), "weight", normal)?,
             wpe: vb.pp("wpe").get_with_hints((cfg.n_positions, d), "weight", Init::Randn { mean: 0.0, stdev: cfg.initializer_range / 2.0 })?,
             blocks,
@@ -192,12 +195,25 @@ impl Controller {
     /// the final hidden states after `ln_f`; each row's first `prefix[r]` positions attend to
     /// each other in full (empty: GPT-2's causal mask).
     pub fn transform(&self, x: &Tensor, prefix: &[usize]) -> candle_core::Result<Tensor> {
-        let (_, t, _) = x.dims3()?;
-        let mut h = x.broadcast_add(&self.wpe.narrow(0, 0, t)?)?;
+        self.transform_at(x, prefix, None)
+    }
+
+    /// [`Controller::transform`] with each row's position ids (`[B · T]`), or GPT-2's 0..T.
+    fn transform_at(&self, x: &Tensor, prefix: &[usize], positions: Option<&[u32]>) -> candle_core::Result<Tensor> {
+        let mut h = self.embed_positions(x, positions)?;
         for b in &self.blocks {
             h = b.forward(&h, prefix)?;
         }
         self.ln_f.forward(&h)
+    }
+
+    /// `x` `[B, T, d]` plus the position embeddings of `positions` (`[B · T]`), or of 0..T.
+    fn embed_positions(&self, x: &Tensor, positions: Option<&[u32]>) -> candle_core::Result<Tensor> {
+        let (b, t, d) = x.dims3()?;
+        match positions {
+            None => x.broadcast_add(&self.wpe.narrow(0, 0, t)?),
+            Some(ids) => x + self.wpe.index_select(&Tensor::from_slice(ids, b * t, x.device())?, 0)?.reshape((b, t, d))?,
+        }
     }
 
     /// GPT-2 on token ids `[B, T]`: the hidden states after `ln_f` (for checking against other
@@ -217,8 +233,8 @@ impl Controller {
     fn forward_with(&self, obs: &Tensor, prompts: &Prompts, extra: usize) -> Result<Tensor> {
         let (b, l, d) = obs.dims3()?;
         let q = self.action_tokens();
-        let (x, gather) = self.inputs(obs, prompts, extra)?;
-        let hidden = self.transform(&x, &self.prefix(prompts, l))?.reshape((b * x.dim(1)?, d))?;
+        let (x, gather, positions) = self.inputs(obs, prompts, extra)?;
+        let hidden = self.transform_at(&x, &self.prefix(prompts, l), positions.as_deref())?.reshape((b * x.dim(1)?, d))?;
         Ok(hidden.index_select(&Tensor::from_vec(gather, b * q, obs.device())?, 0)?.reshape((b, q, d))?)
     }
 
@@ -252,9 +268,10 @@ impl Controller {
         }
     }
 
-    /// The input sequences `[B, T, d]` of observations and prompts, checked, and the flat
-    /// indices of their query positions in `[B · T]`.
-    fn inputs(&self, obs: &Tensor, prompts: &Prompts, extra: usize) -> Result<(Tensor, Vec<u32>)> {
+    /// The input sequences `[B, T, d]` of observations and prompts, checked, the flat
+    /// indices of their query positions in `[B · T]`, and with fixed positions each place's
+    /// position id (`[B · T]`).
+    fn inputs(&self, obs: &Tensor, prompts: &Prompts, extra: usize) -> Result<(Tensor, Vec<u32>, Option<Vec<u32>>)> {
         let (b, l, d) = obs.dims3()?;
         if l != self.obs_tokens + extra || d != self.cfg.n_embd || prompts.lens.len() != b {
             return Err(ModelError::Invalid(format!(
@@ -278,6 +295,8 @@ impl Controller {
         let source = Tensor::cat(&[&obs.reshape((b * l, d))?, &tokens, &self.queries, &Tensor::zeros((1, d), obs.dtype(), dev)?], 0)?;
         let mut index = vec![pad_row; b * t];
         let mut gather = Vec::with_capacity(b * q);
+        // By role: observation 0..l, queries l..l + q, prompt from l + q (padding at 0).
+        let mut positions = self.fixed_positions.then(|| vec![0u32; b * t]);
         for r in 0..b {
             let row = &mut index[r * t..(r + 1) * t];
             let n = prompts.lens[r];
@@ -295,20 +314,26 @@ impl Controller {
                 row[l + n + k] = (b * l + prompts.ids.len() + k) as u32;
                 gather.push((r * t + l + n + k) as u32);
             }
+            if let Some(p) = &mut positions {
+                let p = &mut p[r * t..(r + 1) * t];
+                (0..l).for_each(|k| p[obs_at + k] = k as u32);
+                (0..n).for_each(|k| p[prompt_at + k] = (l + q + k) as u32);
+                (0..q).for_each(|k| p[l + n + k] = (l + k) as u32);
+            }
         }
         let x = source.index_select(&Tensor::from_vec(index, b * t, dev)?, 0)?.reshape((b, t, d))?;
-        Ok((x, gather))
+        Ok((x, gather, positions))
     }
 
     /// What each layer does with a batch: where the action queries look and how widely, and
     /// how many MLP units never open (the diagnostics of seeds that land apart).
     pub fn inspect(&self, obs: &Tensor, prompts: &Prompts) -> Result<Vec<LayerReport>> {
-        let (x, _) = self.inputs(obs, prompts, 0)?;
+        let (x, _, positions) = self.inputs(obs, prompts, 0)?;
         let prefix = self.prefix(prompts, self.obs_tokens);
         let (b, l, _) = obs.dims3()?;
         let q = self.action_tokens();
         let t = x.dim(1)?;
-        let mut h = x.broadcast_add(&self.wpe.narrow(0, 0, t)?)?;
+        let mut h = self.embed_positions(&x, positions.as_deref())?;
         let mut layers = Vec::with_capacity(self.blocks.len());
         for blk in &self.blocks {
             let qkv = blk.attn.c_attn.forward(&blk.ln_1.forward(&h)?)?;

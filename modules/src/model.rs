@@ -143,6 +143,8 @@ pub struct ControllerConfig {
     #[serde(default)]
     pub coin_prefix_attention: bool,
     #[serde(default)]
+    pub coin_fixed_positions: bool,
+    #[serde(default)]
     pub coin_pointer: bool,
     #[serde(default)]
     pub coin_pointer_read: crate::pointer::PointerRead,
@@ -185,13 +187,14 @@ pub fn load_controller(dir: &Path, device: &Device, frozen: bool, defaults: &Mod
     let read = coin_setting(dir, &value, "coin_pointer_read", defaults.pointer_read)?;
     let pointer = coin_setting(dir, &value, "coin_pointer", defaults.pointer)?.then_some(read);
     let prefix_attention = coin_setting(dir, &value, "coin_prefix_attention", defaults.prefix_attention)?;
+    let fixed_positions = coin_setting(dir, &value, "coin_fixed_positions", defaults.fixed_positions)?;
     // A Hugging Face GPT-2 has neither action queries nor a pointer: they are drawn fresh.
     let fresh: &[&str] = if value.get("coin_pointer").is_none() { &["action_queries", "pointer."] } else { &["action_queries"] };
     let store = ParamStore::from_safetensors("controller", &dir.join("model.safetensors"), &["transformer."], device)?.drawing_missing(seed, fresh);
     let store = if frozen { store.freezing(&[""]) } else { store };
     let init = ControllerInit { pointer, ..ControllerInit::of(defaults) };
     let mut c = Controller::new(store.var_builder(), &gpt2, obs, act, order, init).map_err(|e| at(dir, e))?;
-    c.prefix_attention = prefix_attention;
+    (c.prefix_attention, c.fixed_positions) = (prefix_attention, fixed_positions);
     // Only whole layers past n_layer: a Hugging Face checkpoint also holds its tied head and,
     // in each layer, the attention's mask buffers.
     let past_the_last =
@@ -315,7 +318,7 @@ impl CoinModel {
                     config.model.token_order,
                     ControllerInit::of(&config.model),
                 )?;
-                c.prefix_attention = config.model.prefix_attention;
+                (c.prefix_attention, c.fixed_positions) = (config.model.prefix_attention, config.model.fixed_positions);
                 (c, store)
             }
         };
@@ -454,6 +457,7 @@ impl CoinModel {
                         coin_action_tokens: self.config.model.action_tokens,
                         coin_token_order: self.controller.token_order,
                         coin_prefix_attention: self.controller.prefix_attention,
+                        coin_fixed_positions: self.controller.fixed_positions,
                         coin_pointer: self.controller.pointer.is_some(),
                         coin_pointer_read: self.controller.pointer.as_ref().map_or_else(Default::default, |p| p.read()),
                     };

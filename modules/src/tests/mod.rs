@@ -91,6 +91,7 @@ fn every_variant() -> Vec<RunConfig> {
     (m.zero_encoder_biases, m.encoder_norm, m.token_embedding_scale, m.state_loss, m.align_loss, m.subgoal_loss) = (true, true, 50.0, 1.0, 1.0, 1.0);
     m.action_query_std = Some(0.0);
     m.prefix_attention = true;
+    m.fixed_positions = true;
     (m.pointer, m.pointer_loss) = (true, 1.0);
     let mut token = all_on.clone();
     token.model.pointer_read = PointerRead::Token;
