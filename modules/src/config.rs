@@ -441,8 +441,8 @@ impl Preset {
                 warm_epochs: 0,
                 warm_spaces: Vec::new(),
                 combo_sampling_exponent: 1.0,
-                // What the 75 % split gets in its 4 epochs (33,900 steps) and the learning
-                // benchmark's `cpu` probe in its 6 (39,800): a smaller mix trains as long.
+                // About what the learning benchmark's `cpu` probe trains in its 6 epochs (39,800
+                // steps; the 75 % split takes 135,500 in its 4): a smaller mix trains as long.
                 min_steps: 30_000,
             },
             // The paper's: AdamW 3e-4 with a linear schedule, batch 8, 80 epochs.
@@ -597,7 +597,7 @@ mod tests {
     #[test]
     fn the_budget_scales_the_epochs_of_a_small_mix_to_the_preset_s_steps() {
         let cpu = Preset::Cpu.config(0).train;
-        let full = cpu.budget(8_474);
+        let full = cpu.budget(33_886);
         assert_eq!(full.epochs, 4, "the 75 % split keeps its 4 epochs: {}", full.why);
         let small = cpu.budget(1_700);
         assert_eq!(small.epochs, 18, "{}", small.why);
