@@ -25,14 +25,17 @@ pub struct Adapter {
     /// `[Lo, d]`
     bias: Tensor,
     ln: crate::nn::LayerNorm,
+    /// The outputs compete for the positions (`ModelConfig::adapter_competition`).
+    competition: bool,
 }
 
 impl Adapter {
-    pub fn new(vb: VarBuilder, inputs: usize, outputs: usize, d: usize, bias_std: f64) -> Result<Adapter> {
+    pub fn new(vb: VarBuilder, inputs: usize, outputs: usize, d: usize, bias_std: f64, competition: bool) -> Result<Adapter> {
         Ok(Adapter {
             queries: vb.get_with_hints((outputs, d), "queries", Init::Randn { mean: 0.0, stdev: 1.0 })?,
             bias: vb.get_with_hints((inputs, d), "position_bias", Init::Randn { mean: 0.0, stdev: bias_std })?,
             ln: crate::nn::LayerNorm::new(vb.pp("ln"), d, 1e-5)?,
+            competition,
         })
     }
 
@@ -63,8 +66,15 @@ impl Adapter {
         let scores = values.reshape((n * lo, d))?.matmul(&self.queries.t()?)?.reshape((n, lo, ()))?;
         let scores = (scores / (d as f64).sqrt())?;
         // Empty positions get -1e9: exp underflows to exactly 0, and no NaN arises.
-        let hole = ((mask.ones_like()? - mask)? * -1e9)?.unsqueeze(2)?;
-        let alpha = softmax(&scores.broadcast_add(&hole)?, 1)?;
-        Ok((values, alpha))
+        if !self.competition {
+            let hole = ((mask.ones_like()? - mask)? * -1e9)?.unsqueeze(2)?;
+            let alpha = softmax(&scores.broadcast_add(&hole)?, 1)?;
+            return Ok((values, alpha));
+        }
+        // Each held position shares itself among the outputs; each output then averages
+        // its shares (an output that won nothing averages nothing and gives zeros).
+        let share = softmax(&scores, 2)?.broadcast_mul(&mask.unsqueeze(2)?)?;
+        let won = (share.sum_keepdim(1)? + 1e-6)?;
+        Ok((values, share.broadcast_div(&won)?))
     }
 }

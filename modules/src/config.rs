@@ -113,6 +113,12 @@ pub struct ModelConfig {
     /// Standard deviation of the adapter's initial position biases.
     #[serde(default = "default_adapter_bias_std")]
     pub adapter_bias_std: f64,
+    /// The adapter's pooled vectors compete for the positions (slot attention's
+    /// normalisation): each position's weights are a softmax over the `L` outputs, then each
+    /// output averages what it won. Without it each output's softmax over the positions is
+    /// its own, and the outputs blur the same objects.
+    #[serde(default)]
+    pub adapter_competition: bool,
     /// Start the encoders' biases (every layer before the adapter) at 0 instead of PyTorch's
     /// uniform draw, so an empty cell, slot or padding encodes to nothing.
     #[serde(default)]
@@ -385,6 +391,7 @@ impl Preset {
             resnet18_weights: None,
             token_order: if small { crate::controller::TokenOrder::PromptFirst } else { crate::controller::TokenOrder::ObsFirst },
             adapter_bias_std: default_adapter_bias_std(),
+            adapter_competition: false,
             zero_encoder_biases: small,
             token_embedding_scale: if small { 50.0 } else { 1.0 },
             // Decoding the state from every space's adapter output: on the `cpu` probe's mix

@@ -161,7 +161,7 @@ impl PerceptionModule {
                 (Encoder::Image(e), len)
             }
         };
-        let adapter = Adapter::new(vb.pp("adapter"), length, cfg.obs_tokens, d, cfg.adapter_bias_std)?;
+        let adapter = Adapter::new(vb.pp("adapter"), length, cfg.obs_tokens, d, cfg.adapter_bias_std, cfg.adapter_competition)?;
         let norm = (cfg.encoder_norm && !space.is_text()).then(|| crate::nn::LayerNorm::new(vb.pp("encoder").pp("out_ln"), d, 1e-5)).transpose()?;
         let slots = if space.is_text() { SENTENCE_SLOTS } else { length };
         Ok(PerceptionModule { space, encoder, norm, adapter, slots })

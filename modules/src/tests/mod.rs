@@ -94,7 +94,7 @@ fn every_variant() -> Vec<RunConfig> {
     m.fixed_positions = true;
     (m.pointer, m.pointer_loss) = (true, 1.0);
     let mut token = all_on.clone();
-    token.model.pointer_read = PointerRead::Token;
+    (token.model.pointer_read, token.model.adapter_competition) = (PointerRead::Token, true);
     let mut cnn = tiny_config();
     (cnn.model.image_encoder, cnn.model.image_subtract_background) = (crate::perception::image::ImageBackbone::Cnn, false);
     vec![tiny_config(), all_on, token, cnn]
