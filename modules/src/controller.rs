@@ -245,7 +245,9 @@ impl Controller {
         let (pointer, (slots, mask)) = match (&self.pointer, &o.slots) {
             (None, None) => return Ok((self.forward(&o.pooled, prompts)?, None)),
             (Some(p), Some(s)) => (p, s),
-            (Some(_), None) => return Err(ModelError::Invalid("this controller has a pointer (model.pointer) and reads slots; the observation has none".into())),
+            (Some(_), None) => {
+                return Err(ModelError::Invalid("this controller has a pointer (model.pointer) and reads slots; the observation has none".into()));
+            }
             (None, Some(_)) => return Err(ModelError::Invalid("this controller has no pointer (model.pointer) to read the observation's slots".into())),
         };
         let emb = self.forward(&o.pooled, prompts)?;

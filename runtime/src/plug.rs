@@ -154,7 +154,14 @@ fn spawn_perception(coin: &Path, graph: &str, space: ObservationSpace, run: &Pat
 /// An embedding-shaped request of what a module sends, `obs`: f32 `[L + S, d]` rows with
 /// token prompts, aux the slots' mask `[S]` and then each of `extra` (`[n, ...]`) row by row.
 /// Its header, data, aux and rows.
-fn embedding_request(kind: Kind, ports: &Ports, obs: &Observation, prompts: &Prompts, spaces: &[ActionSpace], extra: &[&Tensor]) -> ModelResult<(Header, Vec<f32>, Vec<f32>, Vec<Row>)> {
+fn embedding_request(
+    kind: Kind,
+    ports: &Ports,
+    obs: &Observation,
+    prompts: &Prompts,
+    spaces: &[ActionSpace],
+    extra: &[&Tensor],
+) -> ModelResult<(Header, Vec<f32>, Vec<f32>, Vec<Row>)> {
     let joined = obs.joined()?;
     let (n, ls, d) = joined.dims3()?;
     let mut parts = Vec::new();
@@ -211,7 +218,13 @@ impl FrozenRest for Remote {
         let dev = obs.pooled.device();
         let logits = match &obs.slots {
             Some((_, m)) if logits.len() == m.elem_count() => Some(Tensor::from_vec(logits, m.dims(), dev)?),
-            Some(_) => return Err(ModelError::Service(format!("{} pointer logits for {n} rows of {} slots", logits.len(), obs.slots.as_ref().map_or(0, |(_, m)| m.elem_count() / n.max(1))))),
+            Some(_) => {
+                return Err(ModelError::Service(format!(
+                    "{} pointer logits for {n} rows of {} slots",
+                    logits.len(),
+                    obs.slots.as_ref().map_or(0, |(_, m)| m.elem_count() / n.max(1))
+                )));
+            }
             None => None,
         };
         Ok((Tensor::from_vec(emb, (n, q as usize, d), dev)?, logits))
@@ -246,7 +259,14 @@ impl FrozenRest for Remote {
         })
     }
 
-    fn vjp(&mut self, obs: &Observation, prompts: &Prompts, spaces: &[ActionSpace], upstream: &Tensor, pointer_upstream: Option<&Tensor>) -> ModelResult<Tensor> {
+    fn vjp(
+        &mut self,
+        obs: &Observation,
+        prompts: &Prompts,
+        spaces: &[ActionSpace],
+        upstream: &Tensor,
+        pointer_upstream: Option<&Tensor>,
+    ) -> ModelResult<Tensor> {
         let zeros;
         let pointer_upstream = match (&obs.slots, pointer_upstream) {
             (Some(_), Some(p)) => Some(p),

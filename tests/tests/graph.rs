@@ -17,7 +17,9 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use coin_testkit::{TRAINED, assert_graph_gone, coin, eval_episodes, eval_episodes_of, every_space, graph_name, graph_process, pointer_run, signal, spawn_logged, tiny_run};
+use coin_testkit::{
+    TRAINED, assert_graph_gone, coin, eval_episodes, eval_episodes_of, every_space, graph_name, graph_process, pointer_run, signal, spawn_logged, tiny_run,
+};
 
 fn launch(graph: &str, combos: &str, episodes: usize, envs: usize, episodes_out: &Path) -> Command {
     launch_run(tiny_run(), graph, combos, episodes, envs, episodes_out)

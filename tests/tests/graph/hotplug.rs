@@ -103,7 +103,8 @@ fn gradients_equal_in_process_autograd(run_dir: &Path, name: &str) {
     let dir = tempfile::tempdir().unwrap();
     let graph = graph_name(name);
     // Untrained combinations play all their steps: the graph serves inference meanwhile.
-    let (mut child, log, mut remote) = started_run(run_dir, &graph, "text:cardinals:bring_shape,list:rotations:pickup_n", 400, &[], &dir.path().join("e.jsonl"));
+    let (mut child, log, mut remote) =
+        started_run(run_dir, &graph, "text:cardinals:bring_shape,list:rotations:pickup_n", 400, &[], &dir.path().join("e.jsonl"));
 
     // The same frozen modules, in this process.
     let run = RunDir(run_dir.to_path_buf());
@@ -233,7 +234,11 @@ fn a_module_trained_against_the_live_graph_plugs_in_while_the_other_spaces_keep_
 
 /// The share of `batch`'s rows with a target whose pointer, reading `module`'s slots, points
 /// at a target slot.
-fn pointed_at(controller: &coin_modules::controller::Controller, module: &coin_modules::perception::PerceptionModule, batch: &coin_modules::batch::Batch) -> f64 {
+fn pointed_at(
+    controller: &coin_modules::controller::Controller,
+    module: &coin_modules::perception::PerceptionModule,
+    batch: &coin_modules::batch::Batch,
+) -> f64 {
     let obs = module.observe(&batch.groups[0].1, &Device::Cpu, true).unwrap();
     let (_, logits) = controller.forward_observed(&obs, &batch.prompts).unwrap();
     let best = logits.unwrap().argmax(1).unwrap().to_vec1::<u32>().unwrap();
@@ -249,9 +254,26 @@ fn a_module_trained_against_a_pointing_graph_learns_to_be_pointed_at() {
     let dir = tempfile::tempdir().unwrap();
     let graph = graph_name("pointed");
     let extra = ["--unplugged", "grid", "--unserved-timeout", "600"];
-    let (mut child, log, remote) = started_run(pointer_run(), &graph, "text:cardinals:go_to,grid:cardinals:go_to", 100, &extra, &dir.path().join("graph.jsonl"));
+    let (mut child, log, remote) =
+        started_run(pointer_run(), &graph, "text:cardinals:go_to,grid:cardinals:go_to", 100, &extra, &dir.path().join("graph.jsonl"));
     let out = dir.path().join("plug-grid");
-    plug(&["train", "--space", "grid", "--graph", &graph, "--epochs", "3", "--episodes", "100", "--watch", "0", "--data", &goto_data().display().to_string(), "--out", &out.display().to_string()]);
+    plug(&[
+        "train",
+        "--space",
+        "grid",
+        "--graph",
+        &graph,
+        "--epochs",
+        "3",
+        "--episodes",
+        "100",
+        "--watch",
+        "0",
+        "--data",
+        &goto_data().display().to_string(),
+        "--out",
+        &out.display().to_string(),
+    ]);
 
     let run = RunDir(pointer_run().to_path_buf());
     let manifest = RunManifest::read(&run).unwrap();
@@ -260,11 +282,19 @@ fn a_module_trained_against_a_pointing_graph_learns_to_be_pointed_at() {
     let (controller, _) = coin_modules::model::load_controller(&modules.module("controller", None), &Device::Cpu, true, m, 0).unwrap();
     let plugged_run = RunDir(out);
     let plugged_manifest = RunManifest::read(&plugged_run).unwrap();
-    let (plugged, _) = coin_modules::model::load_perception(&plugged_manifest.modules(&plugged_run).unwrap().module("perception", Some("grid")), &Device::Cpu, true).unwrap();
+    let (plugged, _) =
+        coin_modules::model::load_perception(&plugged_manifest.modules(&plugged_run).unwrap().module("perception", Some("grid")), &Device::Cpu, true).unwrap();
     let (own, _) = coin_modules::model::load_perception(&modules.module("perception", Some("grid")), &Device::Cpu, true).unwrap();
     let fresh = {
         let store = coin_modules::params::ParamStore::seeded("perception.grid", 7, &Device::Cpu);
-        coin_modules::perception::PerceptionModule::new(store.var_builder(), ObservationSpace::Grid, manifest.config.d(), manifest.config.controller.vocab_size, m).unwrap()
+        coin_modules::perception::PerceptionModule::new(
+            store.var_builder(),
+            ObservationSpace::Grid,
+            manifest.config.d(),
+            manifest.config.controller.vocab_size,
+            m,
+        )
+        .unwrap()
     };
 
     // Episodes 200..240 of the GoTo data: neither module learned from them.
@@ -332,10 +362,17 @@ fn replacing_removing_and_killing_a_module_under_load_lose_no_episode() {
 fn a_space_without_a_module_ends_its_episodes_as_unserved_not_in_a_hang() {
     let dir = tempfile::tempdir().unwrap();
     let graph = graph_name("unserved");
-    let out = launch(tiny_run(), &graph, "grid:cardinals:go_to,text:cardinals:go_to", 20, &["--unplugged", "text", "--unserved-timeout", "3"], &dir.path().join("e.jsonl"))
-        .stdout(Stdio::null())
-        .output()
-        .unwrap();
+    let out = launch(
+        tiny_run(),
+        &graph,
+        "grid:cardinals:go_to,text:cardinals:go_to",
+        20,
+        &["--unplugged", "text", "--unserved-timeout", "3"],
+        &dir.path().join("e.jsonl"),
+    )
+    .stdout(Stdio::null())
+    .output()
+    .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains("20 episodes were never served"), "{err}");
