@@ -151,9 +151,25 @@ fn spawn_perception(coin: &Path, graph: &str, space: ObservationSpace, run: &Pat
         .map_err(|e| anyhow::anyhow!("starting {} serve perception: {e}", coin.display()))
 }
 
+/// An embedding-shaped request: its header and sections.
+struct EmbeddingRequest {
+    header: Header,
+    rows: Vec<Row>,
+    data: Vec<f32>,
+    aux: Vec<f32>,
+}
+
+impl EmbeddingRequest {
+    fn fill(&self, w: &mut crate::schema::Writer, prompts: &Prompts) {
+        w.rows_mut().copy_from_slice(&self.rows);
+        w.prompt_u32_mut().copy_from_slice(&prompts.ids);
+        w.data_f32_mut().copy_from_slice(&self.data);
+        w.aux_f32_mut().copy_from_slice(&self.aux);
+    }
+}
+
 /// An embedding-shaped request of what a module sends, `obs`: f32 `[L + S, d]` rows with
 /// token prompts, aux the slots' mask `[S]` and then each of `extra` (`[n, ...]`) row by row.
-/// Its header, data, aux and rows.
 fn embedding_request(
     kind: Kind,
     ports: &Ports,
@@ -161,7 +177,7 @@ fn embedding_request(
     prompts: &Prompts,
     spaces: &[ActionSpace],
     extra: &[&Tensor],
-) -> ModelResult<(Header, Vec<f32>, Vec<f32>, Vec<Row>)> {
+) -> ModelResult<EmbeddingRequest> {
     let joined = obs.joined()?;
     let (n, ls, d) = joined.dims3()?;
     let mut parts = Vec::new();
@@ -180,7 +196,7 @@ fn embedding_request(
     h.rank = 2;
     h.shape[..2].copy_from_slice(&[ls as u32, d as u32]);
     h.aux_len = (aux.len() / n.max(1)) as u32;
-    Ok((h, joined.flatten_all()?.to_vec1::<f32>()?, aux, rows_for(spaces, prompts, ls * d)))
+    Ok(EmbeddingRequest { header: h, rows: rows_for(spaces, prompts, ls * d), data: joined.flatten_all()?.to_vec1::<f32>()?, aux })
 }
 
 fn rows_for(spaces: &[ActionSpace], prompts: &Prompts, data_len: usize) -> Vec<Row> {
@@ -211,8 +227,8 @@ fn reply_data(reply: &Reply, graph: u64, kind: Kind, rows: usize, shape: &[u32])
 impl FrozenRest for Remote {
     fn forward(&mut self, obs: &Observation, prompts: &Prompts, spaces: &[ActionSpace]) -> ModelResult<(Tensor, Option<Tensor>)> {
         let (n, _, d) = obs.pooled.dims3()?;
-        let (h, data, aux, rows) = embedding_request(Kind::GradForward, &self.ports, obs, prompts, spaces, &[])?;
-        let reply = self.call(&self.controller, h, |w| fill_embedding(w, &rows, prompts, &data, &aux))?;
+        let req = embedding_request(Kind::GradForward, &self.ports, obs, prompts, spaces, &[])?;
+        let reply = self.call(&self.controller, req.header, |w| req.fill(w, prompts))?;
         let q = reply.user_header().shape[0];
         let (emb, logits) = reply_data(&reply, self.ports.graph, Kind::GradForwardReply, n, &[q, d as u32])?;
         let dev = obs.pooled.device();
@@ -277,17 +293,10 @@ impl FrozenRest for Remote {
             (None, _) => None,
         };
         let extra: Vec<&Tensor> = std::iter::once(upstream).chain(pointer_upstream).collect();
-        let (h, data, aux, rows) = embedding_request(Kind::GradVjp, &self.ports, obs, prompts, spaces, &extra)?;
-        let (n, ls, d) = (h.rows as usize, h.shape[0], h.shape[1]);
-        let reply = self.call(&self.controller, h, |w| fill_embedding(w, &rows, prompts, &data, &aux))?;
+        let req = embedding_request(Kind::GradVjp, &self.ports, obs, prompts, spaces, &extra)?;
+        let (n, ls, d) = (req.header.rows as usize, req.header.shape[0], req.header.shape[1]);
+        let reply = self.call(&self.controller, req.header, |w| req.fill(w, prompts))?;
         let (g, _) = reply_data(&reply, self.ports.graph, Kind::GradVjpReply, n, &[ls, d])?;
         Ok(Tensor::from_vec(g, (n, ls as usize, d as usize), obs.pooled.device())?)
     }
-}
-
-fn fill_embedding(w: &mut crate::schema::Writer, rows: &[Row], prompts: &Prompts, data: &[f32], aux: &[f32]) {
-    w.rows_mut().copy_from_slice(rows);
-    w.prompt_u32_mut().copy_from_slice(&prompts.ids);
-    w.data_f32_mut().copy_from_slice(data);
-    w.aux_f32_mut().copy_from_slice(aux);
 }
