@@ -153,6 +153,46 @@ fn replies(inbox: &coin_runtime::transport::Inbox, rogue: &coin_runtime::transpo
     got
 }
 
+/// A Text observation of more sentences than the world makes has no pointer slot for some:
+/// the Text module of a pointing graph refuses it, naming the count, and plays on.
+#[test]
+fn a_text_of_too_many_sentences_is_refused_by_a_pointing_graph() {
+    use coin_runtime::schema::{DType, Header, Kind, Row};
+    use coin_runtime::transport::Ports;
+
+    let dir = tempfile::tempdir().unwrap();
+    let graph = graph_name("sentences");
+    // An untrained combination plays all its steps: the graph runs long enough.
+    let combos = "text:move_nw:pickup_n";
+    let expected = eval_episodes_of(pointer_run(), combos, 100, &dir.path().join("eval.jsonl"));
+    let (mut child, mut log) = spawn_logged(&mut launch_run(pointer_run(), &graph, combos, 100, 8, &dir.path().join("graph.jsonl")));
+    log.wait_for("steps/s", Duration::from_secs(120));
+
+    let rogue = Ports::new(&graph, "rogue").unwrap();
+    let patience = Duration::from_secs(5);
+    let obs = rogue.outbox(&rogue.open("obs", "text", patience).unwrap(), 1 << 16).unwrap();
+    let errors = rogue.inbox(&rogue.open("error", "obs-text", patience).unwrap()).unwrap();
+    let text = b"The agent is at (1, 1), facing north. A. B. C. D. E. F.";
+    let mut h = Header::new(Kind::Observation, rogue.graph, rogue.sender, 0);
+    (h.rows, h.prompt_width, h.dtype, h.rank) = (1, 8, DType::U8 as u32, 1);
+    h.shape[0] = text.len() as u32;
+    let seq = obs
+        .send(h, |w| {
+            w.rows_mut()[0] = Row { env: 7, step: 0, obs_space: 0, action_space: 0, prompt_len: 8, data_len: text.len() as u16 };
+            w.prompt_u8_mut()[..8].copy_from_slice(b"go to it");
+            w.data_u8_mut().copy_from_slice(text);
+        })
+        .unwrap();
+    let got = replies(&errors, &rogue, 1);
+    let why = got.iter().find(|(s, _)| *s == seq).map(|(_, r)| r.clone()).unwrap_or_else(|| panic!("no reply: {got:?}"));
+    assert!(why.contains("7 sentences") && why.contains("at most 6"), "{why}");
+
+    assert!(child.wait().unwrap().success(), "{}", log.rest());
+    assert_eq!(std::fs::read_to_string(dir.path().join("graph.jsonl")).unwrap(), expected, "the refused text changed the episodes");
+    drop((obs, errors, rogue));
+    assert_graph_gone(&graph);
+}
+
 #[test]
 fn malformed_messages_from_a_rogue_process_are_refused_with_a_reason_and_change_no_episode() {
     use coin_runtime::schema::{DType, Header, Kind, Row};
