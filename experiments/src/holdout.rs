@@ -194,6 +194,29 @@ struct Agent {
     play: Vec<Combination>,
 }
 
+/// Whether an instruction space names what the agent must find (a colour, a shape, an
+/// object): all but GoTo (a cell) and PickupN (a count).
+fn names_an_object(i: InstructionSpace) -> bool {
+    !matches!(i, InstructionSpace::GoTo | InstructionSpace::PickupN)
+}
+
+/// How many redraws [`hard_split`] tries before it gives up.
+const HARD_REDRAWS: u64 = 100;
+
+/// A hard hold-out's training combinations, `train` of `easy`: the seed's random draw, or, if
+/// it leaves an image space no combination whose instruction names an object, the first draw
+/// of seeds `seed + 1000 k` (k = 1, 2, ...) that does not. An image module that never tells
+/// objects apart cannot compose the hard combinations; the paper's 240-combination grid keeps
+/// object tasks for both image spaces at every level, the `cpu` sub-grid's draws at 32 and
+/// 55 % need not.
+fn hard_split(easy: &[Combination], train: usize, min_per_space: usize, seed: u64) -> Option<Vec<Combination>> {
+    let images = [ObservationSpace::TopView, ObservationSpace::SideView];
+    let keeps_objects = |t: &[Combination]| {
+        images.iter().all(|&o| !easy.iter().any(|c| c.obs == o && names_an_object(c.instruction)) || t.iter().any(|c| c.obs == o && names_an_object(c.instruction)))
+    };
+    (0..HARD_REDRAWS).filter_map(|k| random_split(easy, train, min_per_space, seed + 1000 * k)).map(|(t, _)| t).find(|t| keeps_objects(t))
+}
+
 /// The agents of `experiment` for `seed`, in the order they run.
 fn agents(experiment: Experiment, scale: &Scale, seed: u64, only: &[Combination]) -> anyhow::Result<Vec<Agent>> {
     let all = scale.combos();
@@ -241,7 +264,8 @@ fn agents(experiment: Experiment, scale: &Scale, seed: u64, only: &[Combination]
             let mut out = Vec::new();
             for &level in &scale.hard_levels {
                 let held = ((level as usize * n + 50) / 100).max(hard.len());
-                let (train, _) = split(&easy, n - held, &format!("a {level} % hard hold-out"))?;
+                let train = hard_split(&easy, n - held, scale.min_per_space, seed)
+                    .ok_or_else(|| UsageError(format!("a {level} % hard hold-out: no choice of {} of {n} combinations holds every space and an object task for each image space", n - held)))?;
                 out.push(agent(experiment, format!("hard-{level}"), train, scale.episodes));
             }
             // The paper's comparisons: a random 25 % hold-out, one agent per hard combination.
@@ -365,6 +389,11 @@ mod tests {
                         }
                         if e == Experiment::HardHoldout {
                             assert!(scale.hard().iter().all(|h| !a.train.contains(h)), "{} trains on a hard combination", a.name);
+                            // Each image space still learns to tell objects apart.
+                            for o in [ObservationSpace::TopView, ObservationSpace::SideView].into_iter().filter(|o| scale.observations.contains(o)) {
+                                let objects = scale.instructions.iter().any(|&i| names_an_object(i) && !scale.hard().iter().any(|h| h.obs == o && h.instruction == i));
+                                assert!(!objects || a.train.iter().any(|c| c.obs == o && names_an_object(c.instruction)), "{} leaves {o} no object task", a.name);
+                            }
                         }
                     }
                 }
