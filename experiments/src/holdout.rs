@@ -212,7 +212,9 @@ const HARD_REDRAWS: u64 = 100;
 fn hard_split(easy: &[Combination], train: usize, min_per_space: usize, seed: u64) -> Option<Vec<Combination>> {
     let images = [ObservationSpace::TopView, ObservationSpace::SideView];
     let keeps_objects = |t: &[Combination]| {
-        images.iter().all(|&o| !easy.iter().any(|c| c.obs == o && names_an_object(c.instruction)) || t.iter().any(|c| c.obs == o && names_an_object(c.instruction)))
+        images
+            .iter()
+            .all(|&o| !easy.iter().any(|c| c.obs == o && names_an_object(c.instruction)) || t.iter().any(|c| c.obs == o && names_an_object(c.instruction)))
     };
     (0..HARD_REDRAWS).filter_map(|k| random_split(easy, train, min_per_space, seed + 1000 * k)).map(|(t, _)| t).find(|t| keeps_objects(t))
 }
@@ -264,8 +266,12 @@ fn agents(experiment: Experiment, scale: &Scale, seed: u64, only: &[Combination]
             let mut out = Vec::new();
             for &level in &scale.hard_levels {
                 let held = ((level as usize * n + 50) / 100).max(hard.len());
-                let train = hard_split(&easy, n - held, scale.min_per_space, seed)
-                    .ok_or_else(|| UsageError(format!("a {level} % hard hold-out: no choice of {} of {n} combinations holds every space and an object task for each image space", n - held)))?;
+                let train = hard_split(&easy, n - held, scale.min_per_space, seed).ok_or_else(|| {
+                    UsageError(format!(
+                        "a {level} % hard hold-out: no choice of {} of {n} combinations holds every space and an object task for each image space",
+                        n - held
+                    ))
+                })?;
                 out.push(agent(experiment, format!("hard-{level}"), train, scale.episodes));
             }
             // The paper's comparisons: a random 25 % hold-out, one agent per hard combination.
@@ -391,8 +397,13 @@ mod tests {
                             assert!(scale.hard().iter().all(|h| !a.train.contains(h)), "{} trains on a hard combination", a.name);
                             // Each image space still learns to tell objects apart.
                             for o in [ObservationSpace::TopView, ObservationSpace::SideView].into_iter().filter(|o| scale.observations.contains(o)) {
-                                let objects = scale.instructions.iter().any(|&i| names_an_object(i) && !scale.hard().iter().any(|h| h.obs == o && h.instruction == i));
-                                assert!(!objects || a.train.iter().any(|c| c.obs == o && names_an_object(c.instruction)), "{} leaves {o} no object task", a.name);
+                                let objects =
+                                    scale.instructions.iter().any(|&i| names_an_object(i) && !scale.hard().iter().any(|h| h.obs == o && h.instruction == i));
+                                assert!(
+                                    !objects || a.train.iter().any(|c| c.obs == o && names_an_object(c.instruction)),
+                                    "{} leaves {o} no object task",
+                                    a.name
+                                );
                             }
                         }
                     }

@@ -231,6 +231,12 @@ pub struct TrainConfig {
     /// can get most steps right from the state alone and be lost once off the expert's path.
     #[serde(default)]
     pub relabel: f64,
+    /// Attribute-swap counterfactuals ([`crate::data::SampleSet::swap_attributes`]): for this
+    /// share of the training samples (0 to 1) whose instruction names a colour or shape, the
+    /// state with the named object's colour or shape swapped with a distractor's, relabelled
+    /// by the expert, joins what the epochs draw their batches from.
+    #[serde(default)]
+    pub swap: f64,
     /// A staged curriculum: the first `warm_epochs` epochs draw their batches only from the
     /// training samples of the observation spaces `warm_spaces` (e.g. `["grid", "list"]`, over
     /// every action and instruction space they are trained with), so the controller and heads
@@ -428,6 +434,7 @@ impl Preset {
                 dagger_from: 0,
                 dagger_episodes: 0,
                 relabel: 0.0,
+                swap: 0.0,
                 warm_epochs: 0,
                 warm_spaces: Vec::new(),
                 combo_sampling_exponent: 1.0,
@@ -445,6 +452,7 @@ impl Preset {
                 dagger_from: 0,
                 dagger_episodes: 0,
                 relabel: 0.0,
+                swap: 0.0,
                 warm_epochs: 0,
                 warm_spaces: Vec::new(),
                 combo_sampling_exponent: 1.0,
@@ -465,6 +473,7 @@ impl Preset {
                 dagger_from: 0,
                 dagger_episodes: 0,
                 relabel: 0.0,
+                swap: 0.0,
                 warm_epochs: 0,
                 warm_spaces: Vec::new(),
                 combo_sampling_exponent: 1.0,
@@ -512,6 +521,9 @@ impl RunConfig {
         }
         if !(t.combo_sampling_exponent >= 0.0 && t.combo_sampling_exponent.is_finite()) {
             return Err(format!("combo_sampling_exponent {} must be 0 or more", t.combo_sampling_exponent));
+        }
+        if !(0.0..=1.0).contains(&t.swap) {
+            return Err(format!("swap {} must be in [0, 1]", t.swap));
         }
         if !(0.0..=1.0).contains(&t.relabel) {
             return Err(format!("relabel {} must be in [0, 1]", t.relabel));

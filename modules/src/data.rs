@@ -193,6 +193,66 @@ impl SampleSet {
         Ok(added)
     }
 
+    /// Attribute-swap counterfactuals: for a `share` of the samples `indices` (chosen by a hash
+    /// of `seed` and the index) whose instruction names what to find by colour or shape
+    /// (PickupColor, BringShape, BringObject, PickupInOrder), the sample's state with the colour
+    /// (PickupColor), the shape (BringShape) or either (the others, by the hash) of the object
+    /// the expert goes for next swapped with another floor object's, under the same
+    /// instruction, labelled with the expert's action there. The named object and a distractor
+    /// trade places, so where the expert goes no longer follows from the scene alone. Each is an
+    /// episode of one step. A swap that leaves two objects alike or the goal met, and a state
+    /// the expert has no action for, add nothing. Returns the new samples' indices, in the order
+    /// of `indices`.
+    pub fn swap_attributes(&mut self, indices: &[usize], share: f64, seed: u64, encoder: &BatchEncoder) -> Result<Vec<usize>> {
+        use coin_env::InstructionSpace as I;
+        let seed = seed ^ 0x5357_4150_4154_5452;
+        let drawn: Vec<(usize, State, u8)> = indices
+            .par_iter()
+            .filter(|&&i| unit_hash(seed, i as u64) < share)
+            .filter_map(|&i| {
+                let s = &self.samples[i];
+                let goal = &self.goals[s.episode as usize];
+                let h = unit_hash(seed ^ 1, i as u64);
+                let colour = match s.combo.instruction {
+                    I::PickupColor => true,
+                    I::BringShape => false,
+                    I::BringObject | I::PickupInOrder => h < 0.5,
+                    _ => return None,
+                };
+                let named = s.state.floor_item_at(subgoal(&s.state, goal, s.combo.action)?)?;
+                let others: Vec<usize> =
+                    (0..s.state.items().len()).filter(|&k| k != named && matches!(s.state.items()[k].place, coin_env::Place::Floor(_))).collect();
+                let other = *others.get((unit_hash(seed ^ 2, i as u64) * others.len() as f64) as usize)?;
+                let mut items = s.state.items().to_vec();
+                let (a, b) = (items[named].object, items[other].object);
+                if colour {
+                    (items[named].object.color, items[other].object.color) = (b.color, a.color);
+                } else {
+                    (items[named].object.shape, items[other].object.shape) = (b.shape, a.shape);
+                }
+                if items[named].object == a {
+                    return None;
+                }
+                let state = State::new(s.state.agent, s.state.dir, &items).ok()?;
+                if goal.is_satisfied(&state) {
+                    return None;
+                }
+                let label = expert_action(&state, goal, s.combo.action)?;
+                Some((i, state, label))
+            })
+            .collect();
+        let mut added = Vec::with_capacity(drawn.len());
+        for (i, state, label) in drawn {
+            let (combo, episode) = (self.samples[i].combo, self.samples[i].episode as usize);
+            let new = self.instructions.len() as u32;
+            self.instructions.push(self.instructions[episode].clone());
+            self.goals.push(self.goals[episode].clone());
+            self.starts.push(self.samples.len());
+            added.push(self.push_step(combo, state, label, new, encoder)?);
+        }
+        Ok(added)
+    }
+
     pub fn item(&self, i: usize) -> Item<'_> {
         let s = &self.samples[i];
         let obs_tokens = s.combo.obs.is_text().then(|| &self.tokens[s.tokens.0 as usize..(s.tokens.0 as usize + s.tokens.1 as usize)]);

@@ -340,8 +340,13 @@ pub(crate) fn fit(
     let steps_per_epoch = train_idx.len().div_ceil(bs);
     let expert_episodes = set.episodes_of(train_idx);
     // Drawn from the seed alone, so a resumed run draws the same before replaying its rounds.
+    let expert = train_idx.clone();
     if cfg.train.relabel > 0.0 {
-        let added = set.relabel(train_idx, cfg.train.relabel, cfg.train.seed, encoder)?;
+        let added = set.relabel(&expert, cfg.train.relabel, cfg.train.seed, encoder)?;
+        train_idx.extend(added);
+    }
+    if cfg.train.swap > 0.0 {
+        let added = set.swap_attributes(&expert, cfg.train.swap, cfg.train.seed, encoder)?;
         train_idx.extend(added);
     }
     // The rounds of the epochs already done, replayed from what they recorded.

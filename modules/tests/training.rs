@@ -200,3 +200,46 @@ fn other_instructions_label_the_experts_states_with_the_experts_action_for_them(
     assert_eq!(set.clone().relabel(&all, 0.5, 7, &encoder).unwrap(), added);
     assert_ne!(set.clone().relabel(&all, 0.5, 8, &encoder).unwrap(), added);
 }
+
+#[test]
+fn attribute_swaps_trade_the_named_object_s_colour_or_shape_with_a_distractor_s_and_relabel() {
+    use coin_env::InstructionSpace as I;
+    let dir = tempfile::tempdir().unwrap();
+    let combos = dataset(dir.path(), "grid:rotations:pickup_color,text:move_nw:bring_object,symbol:cardinals:pickup_in_order,list:cardinals:go_to", 20);
+    let encoder = BatchEncoder::new(CoinTokenizer::train_world().unwrap(), 64).unwrap();
+    let set = SampleSet::load(&coin_env::dataset::Dataset::open(dir.path()).unwrap(), &combos, &encoder).unwrap();
+    let all: Vec<usize> = (0..set.samples.len()).collect();
+    let mut grown = set.clone();
+    let added = grown.swap_attributes(&all, 0.5, 7, &encoder).unwrap();
+    assert_eq!(grown.samples.len(), set.samples.len() + added.len(), "the expert's samples stay as they were");
+    let mut from = BTreeSet::new();
+    let mut moved = 0;
+    for &new in &added {
+        let s = grown.samples[new];
+        let goal = &grown.goals[s.episode as usize];
+        assert!(s.combo.instruction != I::GoTo, "GoTo names no object");
+        from.insert(s.combo.instruction);
+        // An expert state with the same cells, the same instruction, and two objects changed.
+        let old = (0..set.samples.len())
+            .find(|&i| {
+                let o = &set.samples[i];
+                o.combo == s.combo
+                    && o.state.agent == s.state.agent
+                    && o.state.dir == s.state.dir
+                    && &set.goals[o.episode as usize] == goal
+                    && o.state.items().iter().zip(s.state.items()).all(|(a, b)| a.place == b.place)
+                    && o.state.items().iter().zip(s.state.items()).filter(|(a, b)| a.object != b.object).count() == 2
+            })
+            .expect("the expert sample it was swapped from");
+        assert_eq!(Some(s.action), expert_action(&s.state, goal, s.combo.action), "the expert's action in the swapped state");
+        moved += usize::from(s.action != set.samples[old].action);
+        if s.combo.obs.is_text() {
+            assert_eq!(grown.item(new).obs_tokens.unwrap(), &encoder.observation_tokens(s.combo.obs, &s.state).unwrap()[..], "the swapped state's tokens");
+        }
+    }
+    assert_eq!(from, BTreeSet::from([I::PickupColor, I::BringObject, I::PickupInOrder]), "every object task gets swaps");
+    assert!(moved > added.len() / 4, "the swap changes where the expert goes: {moved} of {}", added.len());
+    // The same seed draws the same; another draws others.
+    assert_eq!(set.clone().swap_attributes(&all, 0.5, 7, &encoder).unwrap(), added);
+    assert_ne!(set.clone().swap_attributes(&all, 0.5, 8, &encoder).unwrap(), added);
+}
