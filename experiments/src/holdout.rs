@@ -288,6 +288,10 @@ fn agents(experiment: Experiment, scale: &Scale, seed: u64, only: &[Combination]
 /// empty, keeps those of the grid's combinations (for `individual`).
 /// `episodes` replaces the scale's episodes per combination of the hold-out and
 /// single-combination agents.
+///
+/// Several `coin experiment` commands may share `dir` (one per core): each agent is trained
+/// by whichever takes its lock first, an agent another command is training is left for last
+/// and then waited for, and every result is merged into `results.json` under a lock.
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     coin: &Coin,
@@ -303,77 +307,132 @@ pub fn run(
     if let Some(n) = episodes {
         scale.episodes = n;
     }
-    let mut results = Results::open(dir, preset, scale)?;
-    let scale = results.scale.clone();
+    let scale = Results::open(dir, preset, scale)?.scale;
     if !only.is_empty() && !scale.combos().iter().any(|c| only.contains(c)) {
         return Err(UsageError(format!("--combos names none of the {preset} scale's combinations ({})", format_spec(&scale.combos()))).into());
     }
-    let at = |p: &str| dir.join(p);
-    let s = |p: &Path| p.display().to_string();
-    let data = at("data");
     let all = scale.combos();
     println!("== expert episodes of the {} combinations of the {preset} scale", all.len());
-    coin.run(&["data", "gen", "--out", &s(&data), "--combos", &format_spec(&all), "--episodes", &scale.data_episodes().to_string()])?;
-    let preset_name = preset.to_string();
+    let data = dir.join("data").display().to_string();
+    coin.run(&["data", "gen", "--out", &data, "--combos", &format_spec(&all), "--episodes", &scale.data_episodes().to_string()])?;
+    let ctx = AgentContext { coin, dir, preset, scale: &scale, data: &data, config };
+    let mut busy = Vec::new();
     for seed in 0..seeds {
         for a in agents(experiment, &scale, seed, only)? {
-            if results.runs.contains_key(&a.name) {
-                continue;
+            match Lock::try_take(&ctx.lock_path(&a))? {
+                Some(lock) => ctx.play(a, lock)?,
+                None => busy.push(a),
             }
-            let run = at("runs").join(&a.name);
-            println!("\n== {}: trained on {} combinations, {} episodes each", a.name, a.train.len(), a.episodes);
-            if trained(&run, a.epochs) {
-                println!("{} is trained already", run.display());
-            } else if run.join("run.json").exists() {
-                coin.run(&["train", "--resume", "--data", &s(&data), "--epochs", &a.epochs.to_string(), "--out", &s(&run)])?;
-            } else {
-                std::fs::create_dir_all(run.parent().expect("a run has a parent")).with_context(|| format!("creating {}", run.display()))?;
-                let (episodes, epochs, seed) = (a.episodes.to_string(), a.epochs.to_string(), a.seed.to_string());
-                let train = format_spec(&a.train);
-                let (data, run) = (s(&data), s(&run));
-                let mut args = vec![
-                    "train",
-                    "--data",
-                    &data,
-                    "--combos",
-                    &train,
-                    "--episodes",
-                    &episodes,
-                    "--preset",
-                    &preset_name,
-                    "--epochs",
-                    &epochs,
-                    "--seed",
-                    &seed,
-                    "--out",
-                    &run,
-                ];
-                args.extend(config.iter().map(String::as_str));
-                coin.run(&args)?;
-            }
-            let json = at("evals").join(format!("{}.json", a.name));
-            if !json.exists() {
-                std::fs::create_dir_all(json.parent().expect("a file has a parent")).with_context(|| format!("creating {}", json.display()))?;
-                let n = scale.eval_episodes.to_string();
-                coin.run(&["eval", "--run", &s(&run), "--combos", &format_spec(&a.play), "--episodes", &n, "--json", &s(&json)])?;
-            }
-            let report: EvalReport = coin_modules::checkpoint::read_json(&json, "evaluation report")?;
-            let completion = report.combos.iter().map(|c| (c.combo.clone(), c.completion)).collect();
-            let trained_on = a.train.iter().map(|c| c.to_string()).collect();
-            let r = RunResult {
-                experiment: a.experiment.to_string(),
-                group: a.group,
-                seed: a.seed,
-                trained_on,
-                episodes: a.episodes,
-                epochs: a.epochs,
-                completion,
-            };
-            results.runs.insert(a.name, r);
-            coin_modules::checkpoint::write_json(&results, &Results::path(dir))?;
         }
     }
+    for a in busy {
+        println!("\n== {}: another `coin experiment` on {} is training it; waiting", a.name, dir.display());
+        let lock = Lock::take(&ctx.lock_path(&a))?;
+        ctx.play(a, lock)?;
+    }
     Ok(())
+}
+
+/// What every agent of one `coin experiment` shares.
+struct AgentContext<'a> {
+    coin: &'a Coin,
+    dir: &'a Path,
+    preset: Preset,
+    scale: &'a Scale,
+    data: &'a str,
+    config: &'a [String],
+}
+
+impl AgentContext<'_> {
+    fn lock_path(&self, a: &Agent) -> PathBuf {
+        self.dir.join("runs").join(format!("{}.lock", a.name))
+    }
+
+    /// Trains, evaluates and records `a`, unless `results.json` has it; `_lock` is its lock.
+    fn play(&self, a: Agent, _lock: Lock) -> anyhow::Result<()> {
+        let (coin, s) = (self.coin, |p: &Path| p.display().to_string());
+        if Results::read(self.dir)?.is_some_and(|r| r.runs.contains_key(&a.name)) {
+            return Ok(());
+        }
+        let run = self.dir.join("runs").join(&a.name);
+        println!("\n== {}: trained on {} combinations, {} episodes each", a.name, a.train.len(), a.episodes);
+        if trained(&run, a.epochs) {
+            println!("{} is trained already", run.display());
+        } else if run.join("run.json").exists() {
+            coin.run(&["train", "--resume", "--data", self.data, "--epochs", &a.epochs.to_string(), "--out", &s(&run)])?;
+        } else {
+            let (episodes, epochs, seed) = (a.episodes.to_string(), a.epochs.to_string(), a.seed.to_string());
+            let (train, preset, run) = (format_spec(&a.train), self.preset.to_string(), s(&run));
+            let mut args = vec![
+                "train",
+                "--data",
+                self.data,
+                "--combos",
+                &train,
+                "--episodes",
+                &episodes,
+                "--preset",
+                &preset,
+                "--epochs",
+                &epochs,
+                "--seed",
+                &seed,
+                "--out",
+                &run,
+            ];
+            args.extend(self.config.iter().map(String::as_str));
+            coin.run(&args)?;
+        }
+        let json = self.dir.join("evals").join(format!("{}.json", a.name));
+        if !json.exists() {
+            std::fs::create_dir_all(json.parent().expect("a file has a parent")).with_context(|| format!("creating {}", json.display()))?;
+            let n = self.scale.eval_episodes.to_string();
+            coin.run(&["eval", "--run", &s(&run), "--combos", &format_spec(&a.play), "--episodes", &n, "--json", &s(&json)])?;
+        }
+        let report: EvalReport = coin_modules::checkpoint::read_json(&json, "evaluation report")?;
+        let r = RunResult {
+            experiment: a.experiment.to_string(),
+            group: a.group,
+            seed: a.seed,
+            trained_on: a.train.iter().map(|c| c.to_string()).collect(),
+            episodes: a.episodes,
+            epochs: a.epochs,
+            completion: report.combos.iter().map(|c| (c.combo.clone(), c.completion)).collect(),
+        };
+        // Another command may have added its agents since this one read the file.
+        let _merge = Lock::take(&self.dir.join("results.lock"))?;
+        let mut results = Results::open(self.dir, self.preset, self.scale.clone())?;
+        results.runs.insert(a.name, r);
+        coin_modules::checkpoint::write_json(&results, &Results::path(self.dir))?;
+        Ok(())
+    }
+}
+
+/// An exclusive lock on a file, held until dropped (the system frees it when a process dies).
+struct Lock(#[allow(dead_code)] std::fs::File);
+
+impl Lock {
+    fn open(path: &Path) -> anyhow::Result<std::fs::File> {
+        std::fs::create_dir_all(path.parent().expect("a lock has a parent")).with_context(|| format!("creating {}", path.display()))?;
+        std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(path).with_context(|| format!("opening {}", path.display()))
+    }
+
+    /// Waits for the lock.
+    fn take(path: &Path) -> anyhow::Result<Lock> {
+        let f = Lock::open(path)?;
+        f.lock().with_context(|| format!("locking {}", path.display()))?;
+        Ok(Lock(f))
+    }
+
+    /// The lock, or `None` where another process holds it.
+    fn try_take(path: &Path) -> anyhow::Result<Option<Lock>> {
+        let f = Lock::open(path)?;
+        match f.try_lock() {
+            Ok(()) => Ok(Some(Lock(f))),
+            Err(std::fs::TryLockError::WouldBlock) => Ok(None),
+            Err(std::fs::TryLockError::Error(e)) => Err(e).with_context(|| format!("locking {}", path.display())),
+        }
+    }
 }
 
 #[cfg(test)]

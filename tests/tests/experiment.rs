@@ -9,12 +9,23 @@ use std::sync::{Mutex, MutexGuard};
 use coin_testkit::coin;
 use serde_json::Value;
 
-/// Runs `coin ARGS`, which must succeed, and returns what it printed.
-fn run_ok(args: &[&str], out: &Path) -> String {
-    let o = coin().args(args).arg("--out").arg(out).stderr(Stdio::null()).output().unwrap();
+/// `coin ARGS --out OUT` on one thread, as a command of its own on each core would run.
+fn experiment(args: &[&str], out: &Path) -> std::process::Command {
+    let mut c = coin();
+    c.args(args).arg("--out").arg(out).env("RAYON_NUM_THREADS", "1").stderr(Stdio::null()).stdout(Stdio::piped());
+    c
+}
+
+/// What a finished `coin` printed, which must have succeeded.
+fn printed(args: &[&str], o: std::process::Output) -> String {
     let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
     assert!(o.status.success(), "coin {args:?}: {stdout}");
     stdout
+}
+
+/// Runs `coin ARGS`, which must succeed, and returns what it printed.
+fn run_ok(args: &[&str], out: &Path) -> String {
+    printed(args, experiment(args, out).output().unwrap())
 }
 
 /// One experiment at a time: each trains on every core, and candle's worker threads spin
@@ -69,10 +80,14 @@ fn the_hold_out_experiments_at_the_tiny_preset_share_their_agents_resume_and_rep
     fn tiny(e: &str) -> Vec<&str> {
         vec!["experiment", e, "--preset", "tiny"]
     }
-    run_ok(&tiny("hard-holdout"), &out);
-    let first = run_ok(&tiny("random-holdout"), &out);
-    // The hard hold-out trained the random 25 % agent already.
-    assert_eq!(first.matches("$ coin train").count(), 1, "{first}");
+    // Two commands at once on one folder: the random 25 % agent, which both need, is
+    // trained once, and both commands' agents reach the results.
+    let (hard_args, random_args) = (tiny("hard-holdout"), tiny("random-holdout"));
+    let (a, b) = (experiment(&hard_args, &out).spawn().unwrap(), experiment(&random_args, &out).spawn().unwrap());
+    let (a, b) = (printed(&hard_args, a.wait_with_output().unwrap()), printed(&random_args, b.wait_with_output().unwrap()));
+    let trains = |o: &str| o.matches("$ coin train").count();
+    // hard-8, hard-55, the four hard combinations' agents, random-25 and random-75.
+    assert_eq!(trains(&a) + trains(&b), 8, "{a}\n{b}");
     run_ok(&tiny("fixed-budget"), &out);
     run_ok(&[&tiny("individual")[..], &["--combos", "grid:cardinals:go_to"]].concat(), &out);
 
