@@ -45,7 +45,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Bumped whenever a message's layout changes meaning; receivers refuse other versions.
-pub const SCHEMA_VERSION: u32 = 2;
+pub const SCHEMA_VERSION: u32 = 3;
 /// Section alignment within a payload.
 pub const ALIGN: usize = 8;
 /// The most bytes a message's payload may hold (the largest the graph sends, a GPT-2 sized
@@ -204,7 +204,7 @@ pub struct Header {
 
 impl Header {
     /// Bytes of [`Header::to_wire`].
-    pub const WIRE_LEN: usize = 4 * 12 + 4 * 4 + 8 * 5;
+    pub const WIRE_LEN: usize = 4 * 13 + 8 * 5;
 
     /// The header in little-endian field order, without the padding of its `repr(C)` layout:
     /// how it crosses between hosts.
@@ -231,6 +231,7 @@ impl Header {
         for w in [self.about_seq, self.about_sender] {
             put(&w.to_le_bytes());
         }
+        debug_assert_eq!(at, Header::WIRE_LEN, "every byte of the wire header is a field's");
         out
     }
 
