@@ -671,7 +671,7 @@ fn signal(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, val: &[usi
 fn subgoal_accuracy(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, val: &[usize]) -> anyhow::Result<BTreeMap<&'static str, f64>> {
     let mut counts = BTreeMap::<&str, (usize, usize)>::new();
     let Some(decoder) = &model.subgoal_decoder else { return Ok(BTreeMap::new()) };
-    for (space, module) in &model.perception {
+    for space in model.perception.keys() {
         let rows: Vec<usize> = val.iter().copied().filter(|&i| set.samples[i].combo.obs == *space).take(256).collect();
         if rows.is_empty() {
             continue;
@@ -679,8 +679,8 @@ fn subgoal_accuracy(model: &CoinModel, encoder: &BatchEncoder, set: &SampleSet, 
         let items: Vec<Item> = rows.iter().map(|&i| set.item(i)).collect();
         let batch = encoder.encode(&items)?;
         let Some((with, cells)) = &batch.subgoals else { continue };
-        let h = module.forward(&batch.groups[0].1, &Device::Cpu)?;
-        let named = decoder.logits(&model.controller.forward(&h, &batch.prompts)?)?.argmax(1)?.to_vec1::<u32>()?;
+        // The action embeddings the decoder learned from: with a pointer's read, with FiLM.
+        let named = decoder.logits(&model.embed(&batch)?.1)?.argmax(1)?.to_vec1::<u32>()?;
         for (&r, &cell) in with.iter().zip(cells) {
             let e = counts.entry(set.samples[rows[r]].combo.instruction.name()).or_default();
             e.0 += (named[r] == cell) as usize;

@@ -352,10 +352,10 @@ pub fn parts(model: &CoinModel, batch: &Batch) -> anyhow::Result<()> {
     let mut outs = vec![];
     for (space, input) in &batch.groups {
         let m = &model.perception[space];
-        let fwd = time(&|| Ok(m.forward(input, &dev)?.sum_all()?.to_scalar::<f32>().map(|_| ())?))?;
-        let both = time(&|| Ok(m.forward(input, &dev)?.sum_all()?.backward().map(|_| ())?))?;
+        let fwd = time(&|| Ok(m.observe(input, &dev, false)?.pooled.sum_all()?.to_scalar::<f32>().map(|_| ())?))?;
+        let both = time(&|| Ok(m.observe(input, &dev, false)?.pooled.sum_all()?.backward().map(|_| ())?))?;
         eprintln!("  {space:<10} {:>4} rows: forward {fwd:6.2} ms, forward + backward {both:6.2} ms", input.len());
-        outs.push(m.forward(input, &dev)?.detach());
+        outs.push(m.observe(input, &dev, false)?.pooled.detach());
     }
     let obs = candle_core::Var::from_tensor(&Tensor::cat(&outs, 0)?)?;
     let c = &model.controller;

@@ -119,6 +119,13 @@ pub struct ModelConfig {
     /// its own, and the outputs blur the same objects.
     #[serde(default)]
     pub adapter_competition: bool,
+    /// BabyAI's FiLM before pooling: each row's instruction (the controller's hidden states
+    /// over its prompt alone, averaged) scales and shifts every vector the encoder gives,
+    /// `v ⊙ (1 + γ) + β`, from zero, so a fresh FiLM changes nothing; the adapter then pools
+    /// vectors that know what is asked. The perception module then reads the instruction,
+    /// which the paper's does not, and the process graph does not carry it to one.
+    #[serde(default)]
+    pub film: bool,
     /// Start the encoders' biases (every layer before the adapter) at 0 instead of PyTorch's
     /// uniform draw, so an empty cell, slot or padding encodes to nothing.
     #[serde(default)]
@@ -398,6 +405,7 @@ impl Preset {
             token_order: if small { crate::controller::TokenOrder::PromptFirst } else { crate::controller::TokenOrder::ObsFirst },
             adapter_bias_std: default_adapter_bias_std(),
             adapter_competition: false,
+            film: false,
             zero_encoder_biases: small,
             token_embedding_scale: if small { 50.0 } else { 1.0 },
             // Decoding the state from every space's adapter output: on the `cpu` probe's mix

@@ -17,7 +17,7 @@ use crate::config::{Gpt2Config, ModelConfig, RunConfig};
 use crate::controller::{Controller, ControllerInit, TokenOrder};
 use crate::error::{ModelError, Result};
 use crate::params::ParamStore;
-use crate::perception::{Observation, PerceptionModule};
+use crate::perception::{ObsInput, Observation, PerceptionModule};
 use crate::state_decoder::StateDecoder;
 use crate::subgoal::SubgoalDecoder;
 
@@ -495,12 +495,43 @@ impl CoinModel {
     /// embeddings, and with a pointer the slots.
     fn observe(&self, batch: &Batch) -> Result<Observation> {
         let slots = self.controller.pointer.is_some();
-        let mut parts = Vec::with_capacity(batch.groups.len());
+        let parts = self.per_group(batch, |m, input, instruction| m.observe_with(input, &self.device, slots, instruction))?;
+        Observation::cat(&parts)
+    }
+
+    /// `f` of each group of the batch with its module and, for a module with FiLM
+    /// (`ModelConfig::film`), its rows' instructions `[n, d]`.
+    fn per_group<T>(&self, batch: &Batch, f: impl Fn(&PerceptionModule, &ObsInput, Option<&Tensor>) -> Result<T>) -> Result<Vec<T>> {
+        let all = self.instructions(batch)?;
+        let mut at = 0;
+        let mut out = Vec::with_capacity(batch.groups.len());
         for (space, input) in &batch.groups {
             let m = self.perception.get(space).ok_or_else(|| ModelError::Invalid(format!("this agent has no perception module for {space}")))?;
-            parts.push(m.observe(input, &self.device, slots)?);
+            let instruction = all.as_ref().filter(|_| m.reads_instruction()).map(|t| t.narrow(0, at, input.len())).transpose()?;
+            out.push(f(m, input, instruction.as_ref())?);
+            at += input.len();
         }
-        Observation::cat(&parts)
+        Ok(out)
+    }
+
+    /// Each row's instruction `[rows, d]` for FiLM: the controller's hidden states over its
+    /// prompt alone, averaged (a mean of the token embeddings would not tell `Go to (2, 3).`
+    /// from `Go to (3, 2).`); `None` where no module reads it.
+    fn instructions(&self, batch: &Batch) -> Result<Option<Tensor>> {
+        if !self.perception.values().any(PerceptionModule::reads_instruction) {
+            return Ok(None);
+        }
+        let p = &batch.prompts;
+        let (b, w) = (p.lens.len(), p.width);
+        let ids = Tensor::from_slice(&p.ids, b * w, &self.device)?;
+        let tokens = self.controller.token_embeddings().index_select(&ids, 0)?.reshape((b, w, ()))?;
+        // Causal: the padding after a prompt changes none of its states.
+        let tokens = self.controller.transform(&tokens, &[])?;
+        let mut mean = vec![0f32; b * w];
+        for (r, &n) in p.lens.iter().enumerate() {
+            mean[r * w..r * w + n].fill(1.0 / n.max(1) as f32);
+        }
+        Ok(Some(Tensor::from_vec(mean, (b, 1, w), &self.device)?.matmul(&tokens)?.squeeze(1)?))
     }
 
     /// The observation embeddings `[rows, L, d]`, the action embeddings `[rows, action_tokens,
@@ -526,9 +557,8 @@ impl CoinModel {
     /// position), averaged over rows and pooled vectors.
     pub fn inspect(&self, batch: &Batch) -> Result<Inspection> {
         let mut adapter_entropy = BTreeMap::new();
-        for (space, input) in &batch.groups {
-            let Some(m) = self.perception.get(space) else { continue };
-            let (alpha, mask) = m.adapter_weights(input, &self.device)?;
+        let weights = self.per_group(batch, |m, input, instruction| m.adapter_weights(input, &self.device, instruction))?;
+        for ((space, _), (alpha, mask)) in batch.groups.iter().zip(weights) {
             let (n, lo, outputs) = alpha.dims3()?;
             let (alpha, mask) = (alpha.flatten_all()?.to_vec1::<f32>()?, mask.flatten_all()?.to_vec1::<f32>()?);
             let (mut sum, mut count) = (0f64, 0usize);
@@ -626,8 +656,9 @@ impl CoinModel {
         };
         let m = (self.perception.get(&ObservationSpace::Grid))
             .ok_or_else(|| ModelError::Invalid("align_loss needs a Grid perception module to align to".into()))?;
-        let target = m.forward(grid, &self.device)?.detach();
         let idx = Tensor::from_vec(rows.iter().map(|&r| r as u32).collect::<Vec<_>>(), rows.len(), &self.device)?;
+        let instruction = self.instructions(batch)?.filter(|_| m.reads_instruction()).map(|t| t.index_select(&idx, 0)).transpose()?;
+        let target = m.observe_with(grid, &self.device, false, instruction.as_ref())?.pooled.detach();
         let gap = (obs.index_select(&idx, 0)? - &target)?.sqr()?.mean_all()?;
         let scale = target.sqr()?.mean_all()?.to_scalar::<f32>()? as f64;
         Ok(Some((gap * (weight / scale.max(1e-8)))?))

@@ -142,6 +142,8 @@ pub struct PerceptionModule {
     adapter: Adapter,
     /// The pointer's slots a row.
     slots: usize,
+    /// FiLM from the instruction, `[d] → [2d]` (`ModelConfig::film`).
+    film: Option<Dense>,
 }
 
 impl PerceptionModule {
@@ -164,7 +166,8 @@ impl PerceptionModule {
         let adapter = Adapter::new(vb.pp("adapter"), length, cfg.obs_tokens, d, cfg.adapter_bias_std, cfg.adapter_competition)?;
         let norm = (cfg.encoder_norm && !space.is_text()).then(|| crate::nn::LayerNorm::new(vb.pp("encoder").pp("out_ln"), d, 1e-5)).transpose()?;
         let slots = if space.is_text() { SENTENCE_SLOTS } else { length };
-        Ok(PerceptionModule { space, encoder, norm, adapter, slots })
+        let film = cfg.film.then(|| Dense::new(vb.pp("film"), d, 2 * d, 0.0)).transpose()?;
+        Ok(PerceptionModule { space, encoder, norm, adapter, slots, film })
     }
 
     /// The encoder's vectors `[n, Lo, d]` and mask `[n, Lo]`, before the adapter.
@@ -187,16 +190,34 @@ impl PerceptionModule {
         }
     }
 
-    /// The adapter's pooling weights `[n, Lo, L]` and the mask `[n, Lo]` of what they pool.
-    pub fn adapter_weights(&self, input: &ObsInput, device: &Device) -> Result<(Tensor, Tensor)> {
-        let (v, mask) = self.encode(input, device)?;
-        Ok((self.adapter.weights(&v, &mask)?, mask))
+    /// Whether the module reads each row's instruction (`ModelConfig::film`), which
+    /// [`PerceptionModule::observe_with`] must then be given.
+    pub fn reads_instruction(&self) -> bool {
+        self.film.is_some()
     }
 
-    /// `[n, L, d]`: the observation embedding the controller reads.
-    pub fn forward(&self, input: &ObsInput, device: &Device) -> Result<Tensor> {
+    /// The encoder's vectors `[n, Lo, d]`, FiLM-ed by `instruction` `[n, d]` where the module
+    /// reads it, and their mask `[n, Lo]`.
+    fn encode_for(&self, input: &ObsInput, device: &Device, instruction: Option<&Tensor>) -> Result<(Tensor, Tensor)> {
         let (v, mask) = self.encode(input, device)?;
-        self.adapter.forward(&v, &mask)
+        let Some(film) = &self.film else { return Ok((v, mask)) };
+        let instruction = instruction.ok_or_else(|| {
+            ModelError::Invalid(format!(
+                "the {} perception module reads the instruction (model.film), and was given none; the process graph does not carry it to a perception process",
+                self.space
+            ))
+        })?;
+        let d = v.dim(2)?;
+        let gb = film.forward(instruction)?.unsqueeze(1)?;
+        let (gamma, beta) = ((gb.narrow(2, 0, d)? + 1.0)?, gb.narrow(2, d, d)?);
+        // Positions that hold nothing stay zero.
+        Ok((v.broadcast_mul(&gamma)?.broadcast_add(&beta)?.broadcast_mul(&mask.unsqueeze(2)?)?, mask))
+    }
+
+    /// The adapter's pooling weights `[n, Lo, L]` and the mask `[n, Lo]` of what they pool.
+    pub fn adapter_weights(&self, input: &ObsInput, device: &Device, instruction: Option<&Tensor>) -> Result<(Tensor, Tensor)> {
+        let (v, mask) = self.encode_for(input, device, instruction)?;
+        Ok((self.adapter.weights(&v, &mask)?, mask))
     }
 
     /// How many slots the pointer reads in each row ([`PerceptionModule::observe`]): the
@@ -211,7 +232,13 @@ impl PerceptionModule {
     /// with the adapter's position bias, and for Text and Symbol the mean of those over one
     /// sentence, so that one slot is one object with its colour, shape and place.
     pub fn observe(&self, input: &ObsInput, device: &Device, slots: bool) -> Result<Observation> {
-        let (v, mask) = self.encode(input, device)?;
+        self.observe_with(input, device, slots, None)
+    }
+
+    /// [`PerceptionModule::observe`] with each row's instruction `[n, d]`, which a module
+    /// with FiLM needs and one without ignores.
+    pub fn observe_with(&self, input: &ObsInput, device: &Device, slots: bool, instruction: Option<&Tensor>) -> Result<Observation> {
+        let (v, mask) = self.encode_for(input, device, instruction)?;
         if !slots {
             return Ok(Observation { pooled: self.adapter.forward(&v, &mask)?, slots: None });
         }

@@ -91,7 +91,7 @@ fn every_variant() -> Vec<RunConfig> {
     (m.zero_encoder_biases, m.encoder_norm, m.token_embedding_scale, m.state_loss, m.align_loss, m.subgoal_loss) = (true, true, 50.0, 1.0, 1.0, 1.0);
     m.action_query_std = Some(0.0);
     m.prefix_attention = true;
-    m.fixed_positions = true;
+    (m.fixed_positions, m.film) = (true, true);
     (m.pointer, m.pointer_loss) = (true, 1.0);
     let mut token = all_on.clone();
     (token.model.pointer_read, token.model.adapter_competition) = (PointerRead::Token, true);
@@ -161,6 +161,23 @@ fn the_alignment_loss_moves_the_other_spaces_toward_grid_and_not_grid() {
     }
     assert!(norm("perception:grid") <= 1e-9 * norm("perception:text"), "the alignment moved Grid: {}", norm("perception:grid"));
     assert!(norm("controller") <= 1e-9 * norm("perception:text"), "the alignment moved the controller");
+}
+
+/// A module with FiLM plays where it is given the instruction, and is refused by name where
+/// it is not (a perception process of the graph, which has none to give).
+#[test]
+fn a_module_that_reads_the_instruction_is_refused_without_one() {
+    let mut cfg = tiny_config();
+    cfg.model.film = true;
+    let (obs, act) = all_spaces();
+    let model = CoinModel::build(&cfg, &obs, &act, Source::Fresh, &Learning::default(), &Device::Cpu).unwrap();
+    let b = encoder().encode(&Rows::new(1).items()).unwrap();
+    assert_eq!(model.logits(&b).unwrap().iter().map(|(_, rows, _)| rows.len()).sum::<usize>(), b.rows());
+    for (space, input) in &b.groups {
+        assert!(model.perception[space].reads_instruction());
+        let err = model.perception[space].observe(input, &Device::Cpu, false).unwrap_err().to_string();
+        assert!(err.contains("model.film") && err.contains(space.name()), "{err}");
+    }
 }
 
 #[test]

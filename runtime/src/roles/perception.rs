@@ -103,6 +103,13 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
     let manifest = RunManifest::read(&run)?;
     let modules = manifest.modules(&run)?;
     let (module, _) = coin_modules::model::load_perception(&modules.module("perception", Some(cfg.space.name())), &cfg.device, true)?;
+    if module.reads_instruction() {
+        anyhow::bail!(
+            "the {} module of {} reads the instruction (model.film), which the process graph does not carry to a perception process; play it with `coin eval`",
+            cfg.space,
+            run.0.display()
+        );
+    }
     let tokenizer = CoinTokenizer::from_file(&run.tokenizer())?;
     let descriptions: Vec<Vec<u32>> = ActionSpace::ALL.iter().map(|a| tokenizer.encode(&a.description())).collect::<Result<_, _>>()?;
     let image_size = manifest.config.model.image_size;
