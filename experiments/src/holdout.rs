@@ -409,7 +409,9 @@ impl AgentContext<'_> {
 }
 
 /// An exclusive lock on a file, held until dropped (the system frees it when a process dies).
-struct Lock(#[allow(dead_code)] std::fs::File);
+struct Lock {
+    _file: std::fs::File,
+}
 
 impl Lock {
     fn open(path: &Path) -> anyhow::Result<std::fs::File> {
@@ -421,14 +423,14 @@ impl Lock {
     fn take(path: &Path) -> anyhow::Result<Lock> {
         let f = Lock::open(path)?;
         f.lock().with_context(|| format!("locking {}", path.display()))?;
-        Ok(Lock(f))
+        Ok(Lock { _file: f })
     }
 
     /// The lock, or `None` where another process holds it.
     fn try_take(path: &Path) -> anyhow::Result<Option<Lock>> {
         let f = Lock::open(path)?;
         match f.try_lock() {
-            Ok(()) => Ok(Some(Lock(f))),
+            Ok(()) => Ok(Some(Lock { _file: f })),
             Err(std::fs::TryLockError::WouldBlock) => Ok(None),
             Err(std::fs::TryLockError::Error(e)) => Err(e).with_context(|| format!("locking {}", path.display())),
         }

@@ -116,6 +116,15 @@ impl SampleSet {
         Ok(self.samples.len() - 1)
     }
 
+    /// Opens an episode of `goal` (its instruction's `tokens`) whose first step is the next
+    /// sample pushed, and returns its index.
+    fn new_episode(&mut self, tokens: Vec<u32>, goal: Instruction) -> u32 {
+        self.instructions.push(tokens);
+        self.goals.push(goal);
+        self.starts.push(self.samples.len());
+        self.instructions.len() as u32 - 1
+    }
+
     fn subgoal_of(state: &State, goal: &Instruction, combo: Combination, encoder: &BatchEncoder) -> u8 {
         let cell = encoder.subgoal_targets.then(|| subgoal(state, goal, combo.action)).flatten();
         cell.map_or(NO_SUBGOAL, |p| p.cell() as u8)
@@ -183,10 +192,8 @@ impl SampleSet {
         for ((i, goal, label), tokens) in drawn.into_iter().zip(tokens) {
             // The same state: the observation's tokens are the sample's own.
             let subgoal = Self::subgoal_of(&self.samples[i].state, &goal, self.samples[i].combo, encoder);
-            let s = Sample { action: label, episode: self.instructions.len() as u32, subgoal, ..self.samples[i] };
-            self.instructions.push(tokens);
-            self.goals.push(goal);
-            self.starts.push(self.samples.len());
+            let episode = self.new_episode(tokens, goal);
+            let s = Sample { action: label, episode, subgoal, ..self.samples[i] };
             self.samples.push(s);
             added.push(self.samples.len() - 1);
         }
@@ -244,10 +251,7 @@ impl SampleSet {
         let mut added = Vec::with_capacity(drawn.len());
         for (i, state, label) in drawn {
             let (combo, episode) = (self.samples[i].combo, self.samples[i].episode as usize);
-            let new = self.instructions.len() as u32;
-            self.instructions.push(self.instructions[episode].clone());
-            self.goals.push(self.goals[episode].clone());
-            self.starts.push(self.samples.len());
+            let new = self.new_episode(self.instructions[episode].clone(), self.goals[episode].clone());
             added.push(self.push_step(combo, state, label, new, encoder)?);
         }
         Ok(added)
