@@ -28,6 +28,8 @@ pub use record::{EpisodeRecord, FORMAT_VERSION};
 /// The version of `docs/ENV_SPEC.md` the episodes follow.
 pub const SPEC_VERSION: u32 = 1;
 pub const MANIFEST: &str = "manifest.json";
+/// Held by the one generation writing into a folder.
+const LOCK: &str = "generate.lock";
 const EPISODES_DIR: &str = "episodes";
 const FORMAT_NAME: &str = "coin-episodes";
 
@@ -205,6 +207,14 @@ pub fn generate(dir: &Path, spec: &DatasetSpec, threads: usize, progress: &(dyn 
     if dir.exists() && !dir.is_dir() {
         return Err(io("use as a folder", dir)(std::io::Error::new(std::io::ErrorKind::AlreadyExists, "it is a file")));
     }
+    let episodes_dir = dir.join(EPISODES_DIR);
+    fs::create_dir_all(&episodes_dir).map_err(io("create", &episodes_dir))?;
+    // One writer at a time: a second generation into the folder (two experiments sharing one
+    // `--out`) waits, then finds the first's files complete. The system frees the lock when
+    // its process dies.
+    let lock_path = dir.join(LOCK);
+    let lock = fs::OpenOptions::new().create(true).truncate(false).write(true).open(&lock_path).map_err(io("open", &lock_path))?;
+    lock.lock().map_err(io("lock", &lock_path))?;
     let previous = read_manifest(dir)?;
     if let Some(m) = &previous
         && (m.split != spec.split || m.episodes_per_combination != spec.episodes)
@@ -212,9 +222,7 @@ pub fn generate(dir: &Path, spec: &DatasetSpec, threads: usize, progress: &(dyn 
         let what = format!("a {} dataset of {} episodes per combination", m.split, m.episodes_per_combination);
         return Err(DatasetError::OtherSettings { dir: dir.to_path_buf(), what });
     }
-    let episodes_dir = dir.join(EPISODES_DIR);
-    fs::create_dir_all(&episodes_dir).map_err(io("create", &episodes_dir))?;
-    // Leftovers of an interrupted write are never complete.
+    // Leftovers of an interrupted write are never complete (under the lock, no writer is live).
     for e in fs::read_dir(&episodes_dir).map_err(io("list", &episodes_dir))?.flatten() {
         if e.path().extension().is_some_and(|x| x == "tmp") {
             let _ = fs::remove_file(e.path());

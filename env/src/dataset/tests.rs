@@ -51,6 +51,22 @@ fn generation_is_deterministic_across_thread_counts_and_resumes() {
 }
 
 #[test]
+fn generations_into_one_folder_at_once_both_succeed_and_write_it_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = spec("grid:cardinals:*,top_view:move_nw:go_to", 8, Split::Train);
+    let stop = AtomicBool::new(false);
+    let reports: Vec<GenReport> = std::thread::scope(|t| {
+        let runs: Vec<_> = (0..2).map(|_| t.spawn(|| generate(dir.path(), &s, 1, &quiet, &stop).unwrap())).collect();
+        runs.into_iter().map(|r| r.join().unwrap()).collect()
+    });
+    // One wrote the 9 files; the other, waiting for it, found them complete.
+    let mut counts: Vec<(usize, usize)> = reports.iter().map(|r| (r.written, r.kept)).collect();
+    counts.sort();
+    assert_eq!(counts, [(0, 9), (9, 0)]);
+    assert_eq!(Dataset::open(dir.path()).unwrap().combos().len(), 9);
+}
+
+#[test]
 fn an_interrupted_run_leaves_nothing_that_looks_complete_and_a_rerun_finishes() {
     let dir = tempfile::tempdir().unwrap();
     let s = spec("grid:cardinals:*", 10, Split::Eval);
