@@ -253,7 +253,16 @@ fn agents(experiment: Experiment, scale: &Scale, seed: u64, only: &[Combination]
         play: vec![c],
     };
     Ok(match experiment {
-        Experiment::RandomHoldout => scale.holdouts.iter().map(|&p| random(p)).collect::<anyhow::Result<_>>()?,
+        Experiment::RandomHoldout => {
+            let mut out: Vec<Agent> = scale.holdouts.iter().map(|&p| random(p)).collect::<anyhow::Result<_>>()?;
+            // The paper's comparison on the unseen: one agent per combination the smallest
+            // hold-out held out (its draw is the seed's, so each seed has its own).
+            if let Some(first) = out.first() {
+                let unseen: Vec<Combination> = all.iter().filter(|c| !first.train.contains(c)).copied().collect();
+                out.extend(unseen.into_iter().map(individual));
+            }
+            out
+        }
         Experiment::FixedBudget => (scale.budget.iter())
             .map(|&(pct, episodes)| {
                 let (train, _) = split(&all, (pct as usize * n + 50) / 100, &format!("training on {pct} %"))?;
@@ -491,8 +500,13 @@ mod tests {
     #[test]
     fn hold_outs_are_seeded_and_sized_as_asked() {
         let scale = Scale::of(Preset::Cpu);
-        let a = agents(Experiment::RandomHoldout, &scale, 0, &[]).unwrap();
+        let all = agents(Experiment::RandomHoldout, &scale, 0, &[]).unwrap();
+        let (a, singles): (Vec<Agent>, Vec<Agent>) = all.into_iter().partition(|a| a.experiment == Experiment::RandomHoldout);
         assert_eq!(a.iter().map(|a| a.train.len()).collect::<Vec<_>>(), [36, 24, 12]);
+        // One single-combination agent on each of the 12 the 25 % hold-out held out.
+        let unseen: Vec<Combination> = scale.combos().into_iter().filter(|c| !a[0].train.contains(c)).collect();
+        assert_eq!(singles.iter().map(|s| s.train.clone()).collect::<Vec<_>>(), unseen.iter().map(|&c| vec![c]).collect::<Vec<_>>());
+        assert_eq!(unseen.len(), 12);
         let again = agents(Experiment::RandomHoldout, &scale, 0, &[]).unwrap();
         assert_eq!(a[0].train, again[0].train);
         assert_ne!(a[0].train, agents(Experiment::RandomHoldout, &scale, 1, &[]).unwrap()[0].train);

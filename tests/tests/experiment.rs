@@ -86,8 +86,15 @@ fn the_hold_out_experiments_at_the_tiny_preset_share_their_agents_resume_and_rep
     let (a, b) = (experiment(&hard_args, &out).spawn().unwrap(), experiment(&random_args, &out).spawn().unwrap());
     let (a, b) = (printed(&hard_args, a.wait_with_output().unwrap()), printed(&random_args, b.wait_with_output().unwrap()));
     let trains = |o: &str| o.matches("$ coin train").count();
-    // hard-8, hard-55, the four hard combinations' agents, random-25 and random-75.
-    assert_eq!(trains(&a) + trains(&b), 8, "{a}\n{b}");
+    let combos = |v: &Value| v.as_object().unwrap().keys().cloned().collect::<BTreeSet<String>>();
+    let trained_on = |v: &Value| v["trained_on"].as_array().unwrap().iter().map(|c| c.as_str().unwrap().to_string()).collect::<BTreeSet<_>>();
+    let r25 = &results(&out)["runs"]["random-25/seed-0"];
+    let unseen: BTreeSet<String> = combos(&r25["completion"]).difference(&trained_on(r25)).cloned().collect();
+    assert_eq!(unseen.len(), 3, "25 % of 12");
+    // hard-8, hard-55, random-25, random-75, and one agent for each hard combination and each
+    // combination random-25 held out, each once.
+    let singles: BTreeSet<String> = hard.iter().map(|c| c.to_string()).chain(unseen.iter().cloned()).collect();
+    assert_eq!(trains(&a) + trains(&b), 4 + singles.len(), "{a}\n{b}");
     run_ok(&tiny("fixed-budget"), &out);
     run_ok(&[&tiny("individual")[..], &["--combos", "grid:cardinals:go_to"]].concat(), &out);
 
@@ -95,12 +102,10 @@ fn the_hold_out_experiments_at_the_tiny_preset_share_their_agents_resume_and_rep
     let runs = r["runs"].as_object().unwrap();
     let mut expected: BTreeSet<String> =
         ["random-25", "random-75", "budget-75", "budget-25", "hard-8", "hard-55"].iter().map(|g| format!("{g}/seed-0")).collect();
-    for c in hard.iter().chain(&["grid:cardinals:go_to"]) {
+    for c in singles.iter().map(String::as_str).chain(["grid:cardinals:go_to"]) {
         expected.insert(format!("individual/{}/seed-0", c.replace(':', "-")));
     }
     assert_eq!(runs.keys().cloned().collect::<BTreeSet<_>>(), expected);
-    let combos = |v: &Value| v.as_object().unwrap().keys().cloned().collect::<BTreeSet<String>>();
-    let trained_on = |v: &Value| v["trained_on"].as_array().unwrap().iter().map(|c| c.as_str().unwrap().to_string()).collect::<BTreeSet<_>>();
     for (name, run) in runs {
         for (combo, rate) in run["completion"].as_object().unwrap() {
             assert!((0.0..=1.0).contains(&rate.as_f64().unwrap()), "{name} {combo}: {rate}");
@@ -144,6 +149,9 @@ fn the_hold_out_experiments_at_the_tiny_preset_share_their_agents_resume_and_rep
         assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n", "{fig}");
         assert!(report.contains(&format!("(plots/{fig}.png)")), "{report}");
     }
+    // The random hold-out's own single-combination agents fill its 25 % row.
+    let row25 = report.lines().find(|l| l.starts_with("| 25 % |")).unwrap();
+    assert_eq!(row25.matches(" (3) |").count(), 2, "unseen and single-combination agents on the 3 held out: {row25}");
     for row in ["| 25 % |", "| hard, 8 % (33 % here) |", "| single-combination agents |", "| 25 % × 24 |", "| top_view |"] {
         assert!(report.lines().any(|l| l.starts_with(row)), "no row {row} in\n{report}");
     }
