@@ -204,11 +204,12 @@ impl SampleSet {
     /// of `seed` and the index) whose instruction names what to find by colour or shape
     /// (PickupColor, BringShape, BringObject, PickupInOrder), the sample's state with the colour
     /// (PickupColor), the shape (BringShape) or either (the others, by the hash) of the object
-    /// the expert goes for next swapped with another floor object's, under the same
+    /// the expert goes for next swapped with another floor object's (for BringObject and
+    /// PickupInOrder, one that differs from it in that attribute alone), under the same
     /// instruction, labelled with the expert's action there. The named object and a distractor
     /// trade places, so where the expert goes no longer follows from the scene alone. Each is an
-    /// episode of one step. A swap that leaves two objects alike or the goal met, and a state
-    /// the expert has no action for, add nothing. Returns the new samples' indices, in the order
+    /// episode of one step. A sample without such a distractor, a swap that leaves two objects
+    /// alike or the goal met, and a state the expert has no action for, add nothing. Returns the new samples' indices, in the order
     /// of `indices`.
     pub fn swap_attributes(&mut self, indices: &[usize], share: f64, seed: u64, encoder: &BatchEncoder) -> Result<Vec<usize>> {
         use coin_env::InstructionSpace as I;
@@ -227,18 +228,25 @@ impl SampleSet {
                     _ => return None,
                 };
                 let named = s.state.floor_item_at(subgoal(&s.state, goal, s.combo.action)?)?;
-                let others: Vec<usize> =
-                    (0..s.state.items().len()).filter(|&k| k != named && matches!(s.state.items()[k].place, coin_env::Place::Floor(_))).collect();
+                let a = s.state.items()[named].object;
+                // Where the instruction names the whole object, the distractor shares the other
+                // attribute, so that it becomes the named object: otherwise none is left, and
+                // the expert's search for a plan exhausts its budget to find there is none.
+                let whole = matches!(s.combo.instruction, I::BringObject | I::PickupInOrder);
+                let swaps_with = |b: coin_env::Object| match colour {
+                    true => b.color != a.color && (!whole || b.shape == a.shape),
+                    false => b.shape != a.shape && (!whole || b.color == a.color),
+                };
+                let others: Vec<usize> = (0..s.state.items().len())
+                    .filter(|&k| k != named && matches!(s.state.items()[k].place, coin_env::Place::Floor(_)) && swaps_with(s.state.items()[k].object))
+                    .collect();
                 let other = *others.get((unit_hash(seed ^ 2, i as u64) * others.len() as f64) as usize)?;
                 let mut items = s.state.items().to_vec();
-                let (a, b) = (items[named].object, items[other].object);
+                let b = items[other].object;
                 if colour {
                     (items[named].object.color, items[other].object.color) = (b.color, a.color);
                 } else {
                     (items[named].object.shape, items[other].object.shape) = (b.shape, a.shape);
-                }
-                if items[named].object == a {
-                    return None;
                 }
                 let state = State::new(s.state.agent, s.state.dir, &items).ok()?;
                 if goal.is_satisfied(&state) {

@@ -232,6 +232,13 @@ fn attribute_swaps_trade_the_named_object_s_colour_or_shape_with_a_distractor_s_
             })
             .expect("the expert sample it was swapped from");
         assert_eq!(Some(s.action), expert_action(&s.state, goal, s.combo.action), "the expert's action in the swapped state");
+        if matches!(s.combo.instruction, I::BringObject | I::PickupInOrder) {
+            // The instruction names whole objects: the two changed ones traded places, so the
+            // named object is still there.
+            let changed: Vec<usize> = (0..s.state.items().len()).filter(|&k| set.samples[old].state.items()[k].object != s.state.items()[k].object).collect();
+            let (was, now) = (set.samples[old].state.items(), s.state.items());
+            assert_eq!((now[changed[0]].object, now[changed[1]].object), (was[changed[1]].object, was[changed[0]].object));
+        }
         moved += usize::from(s.action != set.samples[old].action);
         if s.combo.obs.is_text() {
             assert_eq!(grown.item(new).obs_tokens.unwrap(), &encoder.observation_tokens(s.combo.obs, &s.state).unwrap()[..], "the swapped state's tokens");
