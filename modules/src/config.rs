@@ -451,7 +451,10 @@ impl Preset {
             Preset::Cpu => TrainConfig {
                 learning_rate: 2e-3,
                 batch_size: 32,
-                epochs: 4,
+                // 10, not 4: the 75 % split's validation loss still fell 12 % an epoch at 4
+                // (0.35, completing 0.56 seen); at 10 it ends at 0.20, completing 0.84 seen
+                // (docs/training.md, 2 seeds). 109 min on 2 cores.
+                epochs: 10,
                 warmup: 0.03,
                 weight_decay: 0.01,
                 clip_norm: 1.0,
@@ -465,7 +468,7 @@ impl Preset {
                 warm_spaces: Vec::new(),
                 combo_sampling_exponent: 1.0,
                 // About what the learning benchmark's `cpu` probe trains in its 6 epochs (39,800
-                // steps; the 75 % split takes 135,500 in its 4): a smaller mix trains as long.
+                // steps; the 75 % split takes 338,900 in its 10): a smaller mix trains as long.
                 min_steps: 30_000,
             },
             // The paper's: AdamW 3e-4 with a linear schedule, batch 8, 80 epochs.
@@ -625,10 +628,10 @@ mod tests {
     fn the_budget_scales_the_epochs_of_a_small_mix_to_the_preset_s_steps() {
         let cpu = Preset::Cpu.config(0).train;
         let full = cpu.budget(33_886);
-        assert_eq!(full.epochs, 4, "the 75 % split keeps its 4 epochs: {}", full.why);
+        assert_eq!(full.epochs, 10, "the 75 % split keeps its 10 epochs: {}", full.why);
         let small = cpu.budget(1_700);
         assert_eq!(small.epochs, 18, "{}", small.why);
-        assert!(small.why.contains("6800 steps") && small.why.contains("30000"), "{}", small.why);
+        assert!(small.why.contains("17000 steps") && small.why.contains("30000"), "{}", small.why);
         let tiny_mix = cpu.budget(7);
         assert_eq!(tiny_mix.epochs, MAX_SCALED_EPOCHS);
         assert!(tiny_mix.why.contains("the most it scales to"), "{}", tiny_mix.why);
