@@ -209,8 +209,8 @@ impl SampleSet {
     /// instruction, labelled with the expert's action there. The named object and a distractor
     /// trade places, so where the expert goes no longer follows from the scene alone. Each is an
     /// episode of one step. A sample without such a distractor, a swap that leaves two objects
-    /// alike or the goal met, and a state the expert has no action for, add nothing. Returns the new samples' indices, in the order
-    /// of `indices`.
+    /// alike or the goal met, and a state the expert has no action for, add nothing. Returns
+    /// the new samples' indices, in the order of `indices`.
     pub fn swap_attributes(&mut self, indices: &[usize], share: f64, seed: u64, encoder: &BatchEncoder) -> Result<Vec<usize>> {
         use coin_env::InstructionSpace as I;
         let seed = seed ^ 0x5357_4150_4154_5452;
