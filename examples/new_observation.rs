@@ -27,7 +27,7 @@ use coin_env::dataset::{DatasetSpec, generate};
 use coin_env::{ActionSpace, ObservationSpace, Split, parse_spec};
 use coin_modules::checkpoint::RunDir;
 use coin_modules::model::{load_action_head, load_controller};
-use coin_modules::plug::{LocalRest, PlugSpec, train_plugged};
+use coin_modules::plug::{LocalRest, PlugSpec, state_decoder_of, train_plugged};
 use coin_modules::train::{Event, RunManifest};
 
 fn main() -> anyhow::Result<()> {
@@ -64,6 +64,7 @@ fn main() -> anyhow::Result<()> {
         resume: module_run.join("run.json").exists(),
         device: Device::Cpu,
         token_embeddings: None,
+        state_decoder: state_decoder_of(&run, &manifest, &Device::Cpu)?,
     };
     let mut rest = LocalRest { controller: &controller, heads: &heads };
     let mut on_event = |e: Event| {

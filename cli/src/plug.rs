@@ -9,7 +9,7 @@ use clap::{Args, Subcommand};
 use coin_env::ObservationSpace;
 use coin_env::dataset::Dataset;
 use coin_modules::checkpoint::RunDir;
-use coin_modules::plug::{PlugSpec, train_plugged};
+use coin_modules::plug::{PlugSpec, state_decoder_of, train_plugged};
 use coin_modules::train::RunManifest;
 use coin_runtime::plug::Remote;
 
@@ -124,7 +124,9 @@ fn plug_train(a: PlugTrainArgs) -> anyhow::Result<()> {
     let mut remote = connect(&a.live.graph)?;
     let desc = remote.describe()?;
     let base = RunDir(PathBuf::from(&desc.run));
-    let mut config = RunManifest::read(&base).with_context(|| format!("the controller's run {}", desc.run))?.config;
+    let manifest = RunManifest::read(&base).with_context(|| format!("the controller's run {}", desc.run))?;
+    let state_decoder = state_decoder_of(&base, &manifest, &dev).with_context(|| format!("the state decoder of the controller's run {}", desc.run))?;
+    let mut config = manifest.config;
     if let Some(e) = a.epochs {
         (config.train.epochs, config.train.min_steps) = (e, 0);
     }
@@ -165,6 +167,7 @@ fn plug_train(a: PlugTrainArgs) -> anyhow::Result<()> {
         resume: a.resume,
         device: dev,
         token_embeddings,
+        state_decoder,
     };
     let stop = crate::stop_on_ctrl_c();
     let mut progress = TrainProgress::new();

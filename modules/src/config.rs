@@ -463,7 +463,10 @@ impl Preset {
                 dagger_from: 0,
                 dagger_episodes: 0,
                 relabel: 0.0,
-                swap: 0.0,
+                // Half the named-object samples again with the colour or shape swapped with a
+                // distractor's: the `cpu` probe completes 0.98 seen / 0.97 unseen with it, 0.92
+                // / 0.92 without (3 seeds; BringObject 0.98 against 0.86).
+                swap: 0.5,
                 warm_epochs: 0,
                 warm_spaces: Vec::new(),
                 combo_sampling_exponent: 1.0,

@@ -172,6 +172,23 @@ pub fn load_action_head(dir: &Path, device: &Device, frozen: bool) -> Result<(Ac
     Ok((h, store))
 }
 
+/// The sizes an auxiliary decoder's `config.json` holds.
+#[derive(Deserialize)]
+struct DecoderConfig {
+    input: usize,
+    hidden: usize,
+}
+
+/// Loads a run's state decoder alone from its folder, frozen: a module trained later against
+/// the frozen controller learns, through it, to put the state where the agent's own modules do.
+pub fn load_state_decoder(dir: &Path, device: &Device) -> Result<StateDecoder> {
+    let cfg: DecoderConfig = read_json(&dir.join("config.json"), "state decoder config")?;
+    let store = ParamStore::from_safetensors(&ModuleId::StateDecoder.name(), &dir.join("model.safetensors"), &[], device)?.freezing(&[""]);
+    let d = StateDecoder::new(store.var_builder(), cfg.input, cfg.hidden).map_err(|e| at(dir, e))?;
+    all_used(dir, &store, |_| true)?;
+    Ok(d)
+}
+
 /// Loads the controller alone from its folder (ours, or a Hugging Face GPT-2 one, whose
 /// `transformer.` prefix is dropped, whose action queries are drawn from `seed`, and whose
 /// COIN settings come from `defaults`).

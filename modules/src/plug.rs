@@ -27,6 +27,7 @@ use crate::model::{ModuleId, PerceptionConfig};
 use crate::optim::AdamW;
 use crate::params::ParamStore;
 use crate::perception::{Observation, PerceptionModule};
+use crate::state_decoder::StateDecoder;
 use crate::tokenizer::CoinTokenizer;
 use crate::train::{DatasetRef, Event, RUN_FORMAT_VERSION, RunManifest, Trainee, fit};
 
@@ -115,6 +116,8 @@ pub struct PluggedModule<'a> {
     pub store: ParamStore,
     pub config: PerceptionConfig,
     pub rest: &'a mut dyn FrozenRest,
+    /// The agent's frozen state decoder, for the state loss its own modules learned with.
+    pub state_decoder: Option<&'a StateDecoder>,
 }
 
 impl Trainee for PluggedModule<'_> {
@@ -132,7 +135,13 @@ impl Trainee for PluggedModule<'_> {
         let (total, correct, d_obs) = loss_grad(self.rest, &obs.detach(), batch, self.config.model.pointer_loss)?;
         // A scalar whose value is the mean loss and whose gradient is the chained one.
         let surrogate = (obs.joined()? * (d_obs / n)?)?.sum_all()?;
-        let loss = ((&surrogate - surrogate.detach())? + total / n)?;
+        let mut loss = ((&surrogate - surrogate.detach())? + total / n)?;
+        // The state loss as the agent's own training weighs it: without it a module is free to
+        // put the state anywhere the controller's gradients allow, and the agent's modules are not.
+        if let (Some(decoder), Some(t)) = (self.state_decoder, &batch.state_targets) {
+            let t = Tensor::from_slice(t, (batch.rows(), crate::state_decoder::TARGETS), &dev)?;
+            loss = (loss + (decoder.loss(&obs.pooled, &t)? * self.config.model.state_loss)?)?;
+        }
         Ok((loss, correct))
     }
 
@@ -160,6 +169,18 @@ pub struct PlugSpec {
     pub device: Device,
     /// The controller's token embeddings, for a Text or Symbol module to start from.
     pub token_embeddings: Option<Tensor>,
+    /// The agent's state decoder ([`crate::model::load_state_decoder`]), where it was trained
+    /// with the state loss (`model.state_loss`): the module learns with that loss too.
+    pub state_decoder: Option<StateDecoder>,
+}
+
+/// The state decoder of the agent in `base` (`manifest` its run), frozen, where it was trained
+/// with the state loss; `None` where it was not.
+pub fn state_decoder_of(base: &RunDir, manifest: &RunManifest, device: &Device) -> Result<Option<StateDecoder>> {
+    if manifest.config.model.state_loss <= 0.0 {
+        return Ok(None);
+    }
+    crate::model::load_state_decoder(&manifest.modules(base)?.module("state_decoder", None), device).map(Some)
 }
 
 /// Trains a fresh perception module of `spec.space` against `rest`; its run folder holds that
@@ -234,7 +255,8 @@ pub fn train_plugged(spec: &PlugSpec, rest: &mut dyn FrozenRest, on_event: &mut 
         store.set("encoder.wte.weight", &table.to_device(&spec.device)?)?;
     }
 
-    let encoder = BatchEncoder::new(tokenizer.clone(), cfg.model.image_size)?.for_pointer_of(&cfg.model);
+    let mut encoder = BatchEncoder::new(tokenizer.clone(), cfg.model.image_size)?.for_pointer_of(&cfg.model);
+    encoder.state_targets = spec.state_decoder.is_some() && cfg.model.state_loss > 0.0;
     let mut set = SampleSet::load_first(&data, &spec.combos, &encoder, spec.episodes)?;
     let (mut train_idx, val_idx) = set.split(cfg.train.validation, cfg.train.seed);
     if train_idx.is_empty() {
@@ -257,7 +279,7 @@ pub fn train_plugged(spec: &PlugSpec, rest: &mut dyn FrozenRest, on_event: &mut 
     manifest.parameters = store.count();
     manifest.trainable_parameters = store.trainable().iter().map(|(_, v)| v.elem_count()).sum();
     write_json(&manifest, &run.manifest())?;
-    let mut trainee = PluggedModule { module, store, config, rest };
+    let mut trainee = PluggedModule { module, store, config, rest, state_decoder: spec.state_decoder.as_ref() };
     fit(&mut trainee, &mut opt, &mut manifest, &run, &encoder, &mut set, (&mut train_idx, &val_idx), on_event, stop)?;
     Ok(manifest)
 }

@@ -411,6 +411,53 @@ fn gradients_through_the_frozen_controller_and_heads_equal_in_process_autograd()
     }
 }
 
+/// A module trained against the frozen rest of an agent learns from the loss the agent's own
+/// modules learned from, the state loss through the agent's saved and reloaded state decoder
+/// included: the same value and the same gradients as in process.
+#[test]
+fn a_plugged_module_learns_from_the_agent_s_own_loss_the_state_loss_included() {
+    use crate::model::{ModuleId, PerceptionConfig, load_state_decoder};
+    use crate::plug::{LocalRest, PluggedModule};
+    use crate::train::Trainee;
+    let mut cfg = tiny_config();
+    (cfg.model.pointer, cfg.model.pointer_loss, cfg.model.state_loss) = (true, 0.7, 0.5);
+    (cfg.model.align_loss, cfg.model.subgoal_loss, cfg.model.film) = (0.0, 0.0, false);
+    let space = ObservationSpace::List;
+    let learning = Learning { train: None, freeze: vec!["controller".parse().unwrap(), "action_heads".parse().unwrap()] };
+    let model = CoinModel::build(&cfg, &BTreeSet::from([space]), &all_spaces().1, Source::Fresh, &learning, &Device::Cpu).unwrap();
+    let rows = Rows::new(1);
+    let items: Vec<Item> = rows.items().into_iter().filter(|i| i.obs == space).collect();
+    let b = encoder().for_losses_of(&cfg.model).encode(&items).unwrap();
+    assert!(b.state_targets.is_some(), "the batch carries the state targets");
+    let (loss, _) = model.loss(&b).unwrap();
+    let reference = loss.backward().unwrap();
+
+    let saved = tempfile::tempdir().unwrap();
+    model.save(&crate::checkpoint::ModuleDir(saved.path().to_path_buf())).unwrap();
+    let decoder = load_state_decoder(&saved.path().join("state_decoder"), &Device::Cpu).unwrap();
+    let store = model.stores[&ModuleId::Perception(space)].clone();
+    let config = PerceptionConfig { space, d: cfg.d(), vocab_size: cfg.controller.vocab_size, model: cfg.model.clone() };
+    let mut rest = LocalRest { controller: &model.controller, heads: &model.heads };
+    let mut plugged = PluggedModule { module: model.perception[&space].clone(), store: store.clone(), config, rest: &mut rest, state_decoder: Some(&decoder) };
+    let (got, _) = plugged.loss(&b).unwrap();
+    let (want, got_value) = (loss.to_scalar::<f32>().unwrap(), got.to_scalar::<f32>().unwrap());
+    assert!((got_value - want).abs() <= 1e-5 * want.abs(), "{got_value} vs {want}");
+    let chained = got.backward().unwrap();
+    let trainable = store.trainable();
+    assert!(trainable.len() > 4, "{} tensors", trainable.len());
+    for (name, var) in trainable {
+        let want = reference.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let got = chained.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let diff: f32 = want.iter().zip(&got).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
+        let norm: f32 = want.iter().map(|a| a * a).sum::<f32>().sqrt();
+        assert!(diff <= 1e-5 * norm.max(1e-12), "{name}: relative error {}", diff / norm);
+    }
+    // Without the decoder the loss lacks the state term.
+    plugged.state_decoder = None;
+    let without = plugged.loss(&b).unwrap().0.to_scalar::<f32>().unwrap();
+    assert!(want - without > 1e-3, "the state term: {want} with, {without} without");
+}
+
 /// A fresh `tiny` model over every space, and a GoTo and an object task to play.
 fn untrained_agent_and_two_combinations() -> (CoinModel, Vec<Combination>) {
     let (obs, act) = all_spaces();
