@@ -463,10 +463,11 @@ impl Preset {
                 dagger_from: 0,
                 dagger_episodes: 0,
                 relabel: 0.0,
-                // Half the named-object samples again with the colour or shape swapped with a
-                // distractor's: the `cpu` probe completes 0.98 seen / 0.97 unseen with it, 0.92
-                // / 0.92 without (3 seeds; BringObject 0.98 against 0.86).
-                swap: 0.5,
+                // Not 0.5: on the `cpu` probe's four tasks it lifts completion 0.92 -> 0.98
+                // (3 seeds), but on the full mix it falls 0.84 -> 0.81 (seen, 2 seeds), its
+                // steps taken from the tasks it does not swap (BringConditional 0.76 -> 0.49 on
+                // seed 0): docs/results/learning, `ptr-swap05`.
+                swap: 0.0,
                 warm_epochs: 0,
                 warm_spaces: Vec::new(),
                 combo_sampling_exponent: 1.0,
