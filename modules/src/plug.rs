@@ -136,8 +136,8 @@ impl Trainee for PluggedModule<'_> {
         // A scalar whose value is the mean loss and whose gradient is the chained one.
         let surrogate = (obs.joined()? * (d_obs / n)?)?.sum_all()?;
         let mut loss = ((&surrogate - surrogate.detach())? + total / n)?;
-        // The state loss as the agent's own training weighs it: without it a module is free to
-        // put the state anywhere the controller's gradients allow, and the agent's modules are not.
+        // The state loss as the agent's own training weighs it: the module minimises what
+        // in-process training with the rest frozen would (a test holds the two equal).
         if let (Some(decoder), Some(t)) = (self.state_decoder, &batch.state_targets) {
             let t = Tensor::from_slice(t, (batch.rows(), crate::state_decoder::TARGETS), &dev)?;
             loss = (loss + (decoder.loss(&obs.pooled, &t)? * self.config.model.state_loss)?)?;
