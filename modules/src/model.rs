@@ -173,7 +173,7 @@ pub fn load_action_head(dir: &Path, device: &Device, frozen: bool) -> Result<(Ac
 }
 
 /// The sizes an auxiliary decoder's `config.json` holds.
-#[derive(Deserialize)]
+#[derive(Serialize, Deserialize)]
 struct DecoderConfig {
     input: usize,
     hidden: usize,
@@ -485,12 +485,12 @@ impl CoinModel {
                     (run.module("perception", Some(space.name())), serde_json::to_value(c))
                 }
                 ModuleId::StateDecoder => {
-                    let c = serde_json::json!({"input": self.config.model.obs_tokens * d, "hidden": self.config.model.head_hidden * 4});
-                    (run.module("state_decoder", None), Ok(c))
+                    let c = DecoderConfig { input: self.config.model.obs_tokens * d, hidden: self.config.model.head_hidden * 4 };
+                    (run.module("state_decoder", None), serde_json::to_value(c))
                 }
                 ModuleId::SubgoalDecoder => {
-                    let c = serde_json::json!({"input": self.config.model.action_tokens * d, "hidden": self.config.model.head_hidden * 4});
-                    (run.module("subgoal_decoder", None), Ok(c))
+                    let c = DecoderConfig { input: self.config.model.action_tokens * d, hidden: self.config.model.head_hidden * 4 };
+                    (run.module("subgoal_decoder", None), serde_json::to_value(c))
                 }
                 ModuleId::ActionHead(space) => {
                     let c = ActionHeadConfig {

@@ -397,17 +397,20 @@ fn gradients_through_the_frozen_controller_and_heads_equal_in_process_autograd()
         assert!((total / n as f64 - loss_ref).abs() <= 1e-5 * loss_ref.abs(), "pointer {pointer}: {} vs {loss_ref}", total / n as f64);
         let d_obs = (d_obs / n as f64).unwrap();
         let chained = (sent.joined().unwrap() * d_obs).unwrap().sum_all().unwrap().backward().unwrap();
+        let trainable = model.trainable();
+        assert!(trainable.len() > 30, "{} tensors", trainable.len());
+        assert_same_gradients(&reference, &chained, &trainable, &format!("pointer {pointer}"));
+    }
+}
 
-        let mut compared = 0;
-        for (name, var) in model.trainable() {
-            let want = reference.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let got = chained.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let diff: f32 = want.iter().zip(&got).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
-            let norm: f32 = want.iter().map(|a| a * a).sum::<f32>().sqrt();
-            assert!(diff <= 1e-5 * norm.max(1e-12), "pointer {pointer}, {name}: relative error {}", diff / norm);
-            compared += 1;
-        }
-        assert!(compared > 30, "{compared} tensors");
+/// Every variable's gradient in `got` is `want`'s, to a relative 1e-5.
+fn assert_same_gradients(want: &candle_core::backprop::GradStore, got: &candle_core::backprop::GradStore, vars: &[(String, candle_core::Var)], what: &str) {
+    for (name, var) in vars {
+        let want = want.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let got = got.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let diff: f32 = want.iter().zip(&got).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
+        let norm: f32 = want.iter().map(|a| a * a).sum::<f32>().sqrt();
+        assert!(diff <= 1e-5 * norm.max(1e-12), "{what}, {name}: relative error {}", diff / norm);
     }
 }
 
@@ -445,13 +448,7 @@ fn a_plugged_module_learns_from_the_agent_s_own_loss_the_state_loss_included() {
     let chained = got.backward().unwrap();
     let trainable = store.trainable();
     assert!(trainable.len() > 4, "{} tensors", trainable.len());
-    for (name, var) in trainable {
-        let want = reference.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let got = chained.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let diff: f32 = want.iter().zip(&got).map(|(a, b)| (a - b).powi(2)).sum::<f32>().sqrt();
-        let norm: f32 = want.iter().map(|a| a * a).sum::<f32>().sqrt();
-        assert!(diff <= 1e-5 * norm.max(1e-12), "{name}: relative error {}", diff / norm);
-    }
+    assert_same_gradients(&reference, &chained, &trainable, "the plugged module");
     // Without the decoder the loss lacks the state term.
     plugged.state_decoder = None;
     let without = plugged.loss(&b).unwrap().0.to_scalar::<f32>().unwrap();
