@@ -64,20 +64,22 @@ fn seen(run: &RunResult, c: &Combination) -> bool {
     run.trained_on.contains(&c.to_string())
 }
 
-/// Rates of the single-combination agents on `combos`, if every one of them has an agent (an
-/// average over some would compare other combinations).
-fn single(r: &Results, combos: &[Combination]) -> Option<Stat> {
-    let agents: Vec<&RunResult> = r.runs.values().filter(|run| run.experiment == "individual").collect();
-    let rates: Vec<f64> =
-        agents.iter().flat_map(|run| run.completion.iter().filter(|(c, _)| combos.iter().any(|k| k.to_string() == **c)).map(|(_, v)| *v)).collect();
-    let covered = combos.iter().all(|c| agents.iter().any(|run| run.completion.contains_key(&c.to_string())));
-    if covered { Stat::of(&rates) } else { None }
+/// Rates of the single-combination agents on the `(seed, combination)` pairs `want`, each
+/// from the agent of that seed, if every pair has one (an average over some would compare
+/// other combinations).
+fn single(r: &Results, want: &[(u64, Combination)]) -> Option<Stat> {
+    let rate = |(seed, c): &(u64, Combination)| {
+        let key = c.to_string();
+        r.runs.values().filter(|run| run.experiment == "individual" && run.seed == *seed).find_map(|run| run.completion.get(&key).copied())
+    };
+    let rates: Option<Vec<f64>> = want.iter().map(rate).collect();
+    Stat::of(&rates?)
 }
 
-/// The combinations some random-holdout run of `group` held out.
-fn held_out_by(r: &Results, group: &str) -> Vec<Combination> {
-    let mut out: Vec<Combination> = (r.runs.values().filter(|run| run.group == group))
-        .flat_map(|run| run.completion.keys().filter(|c| !run.trained_on.contains(c)).filter_map(|c| c.parse().ok()))
+/// The `(seed, combination)` pairs the runs of `group` held out: each seed's draw its own.
+fn held_out_by(r: &Results, group: &str) -> Vec<(u64, Combination)> {
+    let mut out: Vec<(u64, Combination)> = (r.runs.values().filter(|run| run.group == group))
+        .flat_map(|run| run.completion.keys().filter(|c| !run.trained_on.contains(c)).filter_map(|c| c.parse().ok().map(|c| (run.seed, c))))
         .collect();
     out.sort();
     out.dedup();
@@ -125,7 +127,7 @@ fn figures(r: &Results) -> Vec<Figure> {
                 (
                     "single-combination agents, on the unseen".into(),
                     SINGLE,
-                    col(&|p| single(r, &held_out_by(r, "random-25").into_iter().filter(|c| p(c)).collect::<Vec<_>>())),
+                    col(&|p| single(r, &held_out_by(r, "random-25").into_iter().filter(|(_, c)| p(c)).collect::<Vec<_>>())),
                 ),
             ],
         });
@@ -152,7 +154,12 @@ fn figures(r: &Results) -> Vec<Figure> {
         let is_hard = |c: &Combination| hard.contains(c);
         let n = s.combos().len();
         let mut categories = vec!["single-combination agents".to_string(), "random 25 % hold-out".into()];
-        let mut ours = vec![single(r, &hard), Stat::of(&rates(r, "random-25", &|run, c| is_hard(c) && !seen(run, c)))];
+        // Each seed's single-combination agents, for the seeds the hard hold-outs ran.
+        let mut seeds: Vec<u64> = r.runs.values().filter(|run| run.experiment == "hard-holdout").map(|run| run.seed).collect();
+        seeds.sort();
+        seeds.dedup();
+        let hard_pairs: Vec<(u64, Combination)> = seeds.iter().flat_map(|&seed| hard.iter().map(move |&c| (seed, c))).collect();
+        let mut ours = vec![single(r, &hard_pairs), Stat::of(&rates(r, "random-25", &|run, c| is_hard(c) && !seen(run, c)))];
         // The paper's Fig. 6 (full grid, DistilGPT-2), as the issue quotes it.
         let paper_of = |l: u32| match l {
             8 => Some((0.26, 0.08)),
@@ -326,6 +333,34 @@ mod tests {
         let s = Stat::of(&[0.0, 1.0, 1.0, 0.0]).unwrap();
         assert_eq!((s.mean, s.std, s.n), (0.5, 0.5, 4));
         assert!(Stat::of(&[]).is_none());
+    }
+
+    #[test]
+    fn single_combination_agents_are_compared_on_their_own_seed_s_hold_out() {
+        let run = |experiment: &str, group: &str, seed: u64, trained_on: &[&str], completion: &[(&str, f64)]| RunResult {
+            experiment: experiment.into(),
+            group: group.into(),
+            seed,
+            trained_on: trained_on.iter().map(|c| c.to_string()).collect(),
+            episodes: 1,
+            epochs: 1,
+            completion: completion.iter().map(|(c, v)| (c.to_string(), *v)).collect(),
+        };
+        let (a, b) = ("grid:cardinals:go_to", "list:cardinals:go_to");
+        let mut r = Results { preset: "tiny".into(), scale: crate::holdout::Scale::of(coin_modules::Preset::Tiny), runs: Default::default() };
+        // Seed 0 held out `a`, seed 1 `b`; every combination has an agent of each seed.
+        r.runs.insert("random-25/seed-0".into(), run("random-holdout", "random-25", 0, &[b], &[(a, 0.5), (b, 0.5)]));
+        r.runs.insert("random-25/seed-1".into(), run("random-holdout", "random-25", 1, &[a], &[(a, 0.5), (b, 0.5)]));
+        for (seed, ra, rb) in [(0, 0.2, 0.9), (1, 0.8, 0.4)] {
+            r.runs.insert(format!("individual/a/seed-{seed}"), run("individual", a, seed, &[a], &[(a, ra)]));
+            r.runs.insert(format!("individual/b/seed-{seed}"), run("individual", b, seed, &[b], &[(b, rb)]));
+        }
+        let held = held_out_by(&r, "random-25");
+        assert_eq!(held, vec![(0, a.parse().unwrap()), (1, b.parse().unwrap())]);
+        // Seed 0's agent on `a` (0.2) and seed 1's on `b` (0.4), not every agent on both.
+        let s = single(&r, &held).unwrap();
+        assert!((s.mean - 0.3).abs() < 1e-9 && s.n == 2, "{s:?}");
+        assert!(single(&r, &[(2, a.parse().unwrap())]).is_none(), "no agent of seed 2");
     }
 
     #[test]
