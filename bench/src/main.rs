@@ -11,6 +11,7 @@ mod scaleout;
 mod soak;
 mod tables;
 mod train;
+mod watch;
 
 use clap::{Parser, Subcommand};
 
@@ -46,6 +47,9 @@ enum Command {
     /// latency through the bridges beside one host, steps/s with perception on the other host
     /// beside all on one, the bridges' CPU.
     Scaleout(scaleout::ScaleoutArgs),
+    /// `coin watch`: the graph's steps/s and step latency with a watcher and 50 clients beside
+    /// the same graph without, in paired rounds.
+    Watch(watch::WatchArgs),
     /// A markdown table (mean ± std over seeds, minimum) of `learn` results.
     LearnTable(learn::TableArgs),
     /// The performance guide's tables, made from bench/results/*.json.
@@ -70,6 +74,7 @@ fn main() -> anyhow::Result<()> {
         Command::Learn(a) => learn::run(a),
         Command::LearnTable(a) => learn::table(a),
         Command::Tables(a) => tables::run(a),
+        Command::Watch(a) => watch::run(a),
         Command::GraphEcho(a) => graph::echo(a),
         Command::Scaleout(a) => scaleout::run(a),
         Command::ScaleoutHop(a) => scaleout::hop(a),

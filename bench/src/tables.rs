@@ -158,6 +158,7 @@ fn block(name: &str, json: &Value, old: &str, path: &Path) -> anyhow::Result<Str
         "python" => (python(&j)?, &[]),
         "scaleout" => (scaleout(&j)?, &[]),
         "hotplug" => (hotplug(&j)?, &[]),
+        "watch" => (watch(&j)?, &[]),
         "soak" => (soak(&j)?, &[]),
         _ => bail!("`coin-bench tables` has no tables for `{name}`: add them to bench/src/tables.rs"),
     };
@@ -445,6 +446,23 @@ fn hotplug(j: &J) -> anyhow::Result<Vec<String>> {
         ),
     ]);
     Ok(vec![table(&["hot-plug", "figure"], rows)])
+}
+
+fn watch(j: &J) -> anyhow::Result<Vec<String>> {
+    let mut rows = Vec::new();
+    for r in j.get("watch").arr()? {
+        let ratios: Vec<f64> = r.get("ratio_by_round").arr()?.iter().map(|x| x.f64()).collect::<anyhow::Result<_>>()?;
+        let (lo, hi) = range(&ratios);
+        rows.push(vec![
+            int(r.get("envs").f64()?),
+            int(r.get("steps_per_s_watched").f64()?),
+            int(r.get("steps_per_s_unwatched").f64()?),
+            format!("{:.3} × ({lo:.3}–{hi:.3})", r.get("ratio").f64()?),
+            format!("{} / {}", micros(r.get("p99_us_watched").f64()?), micros(r.get("p99_us_unwatched").f64()?)),
+            format!("{} / {}", int(r.get("lost_watched").f64()?), int(r.get("lost_unwatched").f64()?)),
+        ]);
+    }
+    Ok(vec![table(&["environments", "steps/s watched", "unwatched", "ratio (rounds)", "step p99 watched / unwatched", "lost"], rows)])
 }
 
 /// Whole minutes where they are whole: 10, 0.5.

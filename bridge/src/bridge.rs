@@ -145,7 +145,7 @@ fn set(c: &mut zenoh::Config, key: &str, value: String) -> anyhow::Result<()> {
 
 /// The streams processes of `host` read, by the graph's placement: their inputs, the error
 /// streams of their outputs, control and the served table; the launcher's host also reads
-/// what goes up to the launcher.
+/// what goes up to the launcher and the other processes' status.
 pub fn reads_on(graph: &Graph, host: &str) -> BTreeSet<String> {
     let name = |s: &str| {
         let (stream, space) = s.split_once('/').expect("stream/space");
@@ -166,6 +166,10 @@ pub fn reads_on(graph: &Graph, host: &str) -> BTreeSet<String> {
     if graph.first_host().is_some_and(|h| h.name == host) {
         reads.insert(name("control/up"));
         reads.insert(name("progress/all"));
+        // What `coin watch`, beside the launcher, shows (the launcher's own is local).
+        for who in coin_runtime::status::WHO.iter().filter(|&&w| w != "launcher") {
+            reads.insert(name(&format!("status/{who}")));
+        }
     }
     reads
 }

@@ -28,7 +28,7 @@ pub fn run(a: BridgeArgs) -> anyhow::Result<()> {
     let stop = crate::stop_on_ctrl_c();
     // The launcher stops its children with SIGTERM when Stop cannot reach them.
     let term = stop.clone();
-    let _ = signal_hook_flag(libc::SIGTERM, term);
+    let _ = crate::stop_on_signal(libc::SIGTERM, term);
     let carried = bridge::Carried::default();
     // SAFETY: getppid has no preconditions.
     let parent = unsafe { libc::getppid() };
@@ -53,21 +53,6 @@ pub fn run(a: BridgeArgs) -> anyhow::Result<()> {
         carried.refused.load(Ordering::Relaxed)
     );
     Ok(())
-}
-
-/// Sets `flag` when `signal` arrives.
-#[cfg(feature = "scaleout")]
-fn signal_hook_flag(signal: i32, flag: std::sync::Arc<std::sync::atomic::AtomicBool>) -> std::io::Result<()> {
-    static FLAG: std::sync::OnceLock<std::sync::Arc<std::sync::atomic::AtomicBool>> = std::sync::OnceLock::new();
-    extern "C" fn on_signal(_: i32) {
-        if let Some(f) = FLAG.get() {
-            f.store(true, std::sync::atomic::Ordering::SeqCst);
-        }
-    }
-    let _ = FLAG.set(flag);
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    let previous = unsafe { libc::signal(signal, on_signal as *const () as libc::sighandler_t) };
-    if previous == libc::SIG_ERR { Err(std::io::Error::last_os_error()) } else { Ok(()) }
 }
 
 #[cfg(not(feature = "scaleout"))]

@@ -30,6 +30,9 @@ pub struct DemoArgs {
     /// Training epochs of the hot-plugged Symbol module.
     #[arg(long, default_value_t = 12)]
     plug_epochs: usize,
+    /// Serve a live view of the graph (`coin watch`) on this loopback port while it runs.
+    #[arg(long, value_name = "PORT", num_args = 0..=1, default_missing_value = "8340")]
+    watch: Option<u16>,
 }
 
 /// What the agent learns from: two observation spaces with two action spaces, and a third
@@ -40,6 +43,10 @@ const UNSEEN: &str = "text:move_nw:go_to,list:move_nw:go_to";
 const PLUGGED: &str = "symbol:cardinals:go_to";
 
 pub fn run(a: DemoArgs) -> anyhow::Result<()> {
+    if let Some(p) = a.watch {
+        // Said now rather than from inside the background launch.
+        drop(coin_watch::bind(([127, 0, 0, 1], p).into()).map_err(|e| crate::UsageError(format!("--watch {p}: {e:#}")))?);
+    }
     let coin = Coin::this_binary()?;
     let path = |p: &str| a.out.join(p).display().to_string();
     let (data, run, results) = (path("data"), path("run"), path("graph.json"));
@@ -68,7 +75,12 @@ pub fn run(a: DemoArgs) -> anyhow::Result<()> {
     let play = a.play.to_string();
     let log = a.out.join("launch.log");
     let launch_args = ["launch", "--run", &run, "--combos", &combos, "--episodes", &play, "--envs", "32", "--graph", "demo"];
-    let graph = coin.spawn(&[&launch_args[..], &["--unplugged", "symbol", "--unserved-timeout", "900", "--json", &results]].concat(), &log)?;
+    let port = a.watch.map(|p| p.to_string());
+    let watch: Vec<&str> = port.as_deref().map_or(vec![], |p| vec!["--watch", p]);
+    let graph = coin.spawn(&[&launch_args[..], &["--unplugged", "symbol", "--unserved-timeout", "900", "--json", &results], &watch].concat(), &log)?;
+    if let Some(p) = &port {
+        println!("Watch it live at http://127.0.0.1:{p}/ (the graph, its modules, its episodes and the Symbol module's training).");
+    }
 
     println!("\n== 4. Hot-plug: a Symbol module trained against the live graph, then plugged in");
     println!("The trainer holds only its own module; the running controller and action heads answer its");

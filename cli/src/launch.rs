@@ -51,6 +51,9 @@ pub struct LaunchArgs {
     /// and lost by each process, restarts, and every process's resident memory over time.
     #[arg(long)]
     stats: Option<PathBuf>,
+    /// Serve a live view of the graph on this loopback port (`coin watch`) while it runs.
+    #[arg(long, value_name = "PORT")]
+    watch: Option<u16>,
 }
 
 pub fn run(a: LaunchArgs) -> anyhow::Result<()> {
@@ -67,6 +70,14 @@ pub fn run(a: LaunchArgs) -> anyhow::Result<()> {
     let unserved_timeout = seconds("--unserved-timeout", a.unserved_timeout)?;
     let time_limit = a.time_limit.map(|t| seconds("--for", t)).transpose()?;
     let opts = LaunchOptions { unserved_timeout, time_limit, ..LaunchOptions::new(std::env::current_exe()?, &a.device) };
+    let _watcher = match a.watch {
+        Some(port) => {
+            let w = crate::watch::Watcher::start(&graph.name, port)?;
+            eprintln!("watch the graph live at {}", w.url);
+            Some(w)
+        }
+        None => None,
+    };
     let names: Vec<&str> = graph.processes.iter().map(|p| p.name.as_str()).collect();
     eprintln!("graph '{}': {} processes ({})", graph.name, names.len(), names.join(", "));
     let total = (graph.combos.len() * graph.episodes) as u64;

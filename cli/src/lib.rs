@@ -13,6 +13,7 @@ pub mod launch;
 pub mod plug;
 pub mod serve;
 pub mod train;
+pub mod watch;
 
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -76,4 +77,18 @@ pub fn stop_on_ctrl_c() -> Arc<AtomicBool> {
         eprintln!("\ninterrupting: finishing the episodes in flight...");
     });
     stop
+}
+
+/// Sets `flag` when `signal` arrives (SIGTERM: how a launcher ends its children).
+pub fn stop_on_signal(signal: i32, flag: Arc<AtomicBool>) -> std::io::Result<()> {
+    static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
+    extern "C" fn on_signal(_: i32) {
+        if let Some(f) = FLAG.get() {
+            f.store(true, Ordering::SeqCst);
+        }
+    }
+    let _ = FLAG.set(flag);
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    let previous = unsafe { libc::signal(signal, on_signal as *const () as libc::sighandler_t) };
+    if previous == libc::SIG_ERR { Err(std::io::Error::last_os_error()) } else { Ok(()) }
 }

@@ -34,6 +34,9 @@ enum Command {
     Serve(cli::serve::ServeCommand),
     /// Start a graph of processes, play its episodes and stop it cleanly.
     Launch(cli::launch::LaunchArgs),
+    /// A live web view of a running graph: its processes, served modules, episodes and
+    /// training curves, with a JSON API.
+    Watch(cli::watch::WatchArgs),
     /// Hot-plug: train a perception module against a running graph, plug it in, remove it.
     #[command(subcommand)]
     Plug(cli::plug::PlugCommand),
@@ -62,6 +65,7 @@ fn main() -> ExitCode {
         Command::Export(c) => cli::icl::run(c),
         Command::Serve(c) => cli::serve::run(c),
         Command::Launch(a) => cli::launch::run(a),
+        Command::Watch(a) => cli::watch::run_watch(a),
         Command::Plug(c) => cli::plug::run(c),
         Command::Experiment(a) => cli::experiment::run(a),
         Command::Report(a) => cli::experiment::run_report(a),

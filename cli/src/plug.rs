@@ -10,8 +10,9 @@ use coin_env::ObservationSpace;
 use coin_env::dataset::Dataset;
 use coin_modules::checkpoint::RunDir;
 use coin_modules::plug::{PlugSpec, state_decoder_of, train_plugged};
-use coin_modules::train::RunManifest;
+use coin_modules::train::{Event, RunManifest};
 use coin_runtime::plug::Remote;
+use coin_runtime::status::{PlugStatus, StatusOut, unix_ms};
 
 use crate::train::{TrainProgress, device};
 use coin_env::Combos;
@@ -171,15 +172,72 @@ fn plug_train(a: PlugTrainArgs) -> anyhow::Result<()> {
     };
     let stop = crate::stop_on_ctrl_c();
     let mut progress = TrainProgress::new();
-    let mut on_event = |e| progress.on(e);
+    let mut watched = PlugWatch::new(&remote, &out, a.space)?;
+    let mut on_event = |e: Event| {
+        watched.on(&e);
+        progress.on(e)
+    };
     let result = train_plugged(&spec, &mut remote, &mut on_event, &stop);
     progress.bar.finish_and_clear();
+    watched.done();
     let m = result.with_context(|| format!("training into {}", out.display()))?;
     eprintln!("{}: {} epochs done", out.display(), m.epochs_done);
     if a.no_plug {
         return Ok(());
     }
     plug_in(&mut remote, a.space, &out, &a.live)
+}
+
+/// The training as `status/plug` tells `coin watch`: its newest step, five times a second.
+struct PlugWatch {
+    out: StatusOut,
+    status: PlugStatus,
+    sent: Instant,
+}
+
+impl PlugWatch {
+    fn new(remote: &Remote, out: &std::path::Path, space: ObservationSpace) -> anyhow::Result<PlugWatch> {
+        let run = std::fs::canonicalize(out).unwrap_or(out.to_path_buf()).display().to_string();
+        let status = PlugStatus {
+            unix_ms: unix_ms(),
+            run,
+            space: space.name().to_string(),
+            epoch: 0,
+            step: 0,
+            steps_per_epoch: 0,
+            loss: 0.0,
+            accuracy: 0.0,
+            learning_rate: 0.0,
+            done: false,
+        };
+        Ok(PlugWatch { out: StatusOut::open(&remote.ports, "plug")?, status, sent: Instant::now() })
+    }
+
+    fn on(&mut self, e: &Event) {
+        match *e {
+            Event::Started { steps_per_epoch, .. } => self.status.steps_per_epoch = steps_per_epoch,
+            Event::Step { epoch, step, loss, accuracy, learning_rate, .. } => {
+                (self.status.epoch, self.status.step, self.status.loss, self.status.accuracy, self.status.learning_rate) =
+                    (epoch, step, loss, accuracy, learning_rate);
+            }
+            _ => return,
+        }
+        if self.sent.elapsed() >= Duration::from_millis(200) {
+            self.send();
+        }
+    }
+
+    fn done(&mut self) {
+        self.status.done = true;
+        self.send();
+    }
+
+    /// A watcher is told, or misses this one; the training never waits for it.
+    fn send(&mut self) {
+        self.status.unix_ms = unix_ms();
+        let _ = self.out.send(&self.status);
+        self.sent = Instant::now();
+    }
 }
 
 /// Plugs the module of `space` from `run` into the live graph and reports its environments.

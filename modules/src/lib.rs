@@ -23,6 +23,7 @@ pub mod perception;
 pub mod plug;
 pub mod pointer;
 pub mod state_decoder;
+pub mod step_log;
 pub mod subgoal;
 pub mod tokenizer;
 pub mod train;

@@ -24,6 +24,7 @@ use crate::data::SampleSet;
 use crate::error::{ModelError, Result};
 use crate::model::{CoinModel, Learning, Part, Source};
 use crate::optim::AdamW;
+use crate::step_log::{StepLog, StepRecord};
 use crate::tokenizer::CoinTokenizer;
 
 /// Bumped when a run folder's layout changes meaning.
@@ -185,6 +186,10 @@ pub enum Event {
         seconds: f64,
     },
     Epoch(EpochRecord),
+}
+
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
 }
 
 /// The learning rate at `step` of `total`: linear warm-up, then linear decay to 0.
@@ -357,6 +362,7 @@ pub(crate) fn fit(
         }
     }
     let total = steps_per_epoch * cfg.train.epochs;
+    let mut step_log = StepLog::open(run)?;
     let val_batches: Vec<Vec<usize>> = val_idx.chunks(256).map(|c| c.to_vec()).collect();
     on_event(Event::Started {
         epochs: cfg.train.epochs,
@@ -438,10 +444,13 @@ pub(crate) fn fit(
                 loss_sum += l * batch.rows() as f64;
                 correct += c;
                 rows += batch.rows();
-                on_event(Event::Step { epoch, step: k + 1, loss: l, accuracy: c as f64 / batch.rows() as f64, learning_rate: lr, grad_norm: norm });
+                let accuracy = c as f64 / batch.rows() as f64;
+                step_log.write(&StepRecord { epoch, step: step + 1, loss: l, accuracy, learning_rate: lr, grad_norm: norm, unix_ms: unix_ms() })?;
+                on_event(Event::Step { epoch, step: k + 1, loss: l, accuracy, learning_rate: lr, grad_norm: norm });
             }
             Ok(())
         });
+        step_log.flush()?;
         outcome?;
         let seconds = started.elapsed().as_secs_f64();
         let validation = if val_batches.is_empty() { Validation::none() } else { measure(model, encoder, set, &val_batches)? };

@@ -52,6 +52,18 @@ pub enum Role {
     ActionHead,
 }
 
+impl Role {
+    /// Its name in graph files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Env => "env",
+            Role::Perception => "perception",
+            Role::Controller => "controller",
+            Role::ActionHead => "action_head",
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Restart {
@@ -265,6 +277,14 @@ impl Graph {
     }
 }
 
+/// A graph id names its services and nodes: 1 to 64 letters, digits, - and _.
+pub fn check_id(id: &str) -> Result<(), String> {
+    if id.is_empty() || id.len() > 64 || !id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+        return Err(format!("graph id '{id}' must be 1 to 64 letters, digits, - and _"));
+    }
+    Ok(())
+}
+
 fn spec(name: &str, role: Role, space: Option<&str>) -> ProcessSpec {
     ProcessSpec { name: name.into(), role, space: space.map(Into::into), run: None, restart: Restart::default(), host: None, inputs: vec![], outputs: vec![] }
 }
@@ -272,9 +292,7 @@ fn spec(name: &str, role: Role, space: Option<&str>) -> ProcessSpec {
 impl GraphFile {
     /// Checks the file and adds the processes it leaves out.
     pub fn resolve(self) -> Result<Graph, String> {
-        if self.graph.is_empty() || self.graph.len() > 64 || !self.graph.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
-            return Err(format!("graph id '{}' must be 1 to 64 letters, digits, - and _", self.graph));
-        }
+        check_id(&self.graph)?;
         let combos = parse_spec(&self.combos).map_err(|e| format!("combos: {e}"))?;
         if self.episodes == 0 || self.envs == 0 {
             return Err(format!("episodes {} and envs {} must be positive", self.episodes, self.envs));

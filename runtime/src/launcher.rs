@@ -20,8 +20,9 @@ use iceoryx2::prelude::*;
 
 use crate::graph::{Graph, ProcessSpec, Role};
 use crate::roles::env_worker::{DONE_WIDTH, EpisodeResult};
-use crate::schema::{DType, Header, Kind};
-use crate::supervisor::Supervisor;
+use crate::schema::{DType, Header, Kind, Stats};
+use crate::status::{LauncherStatus, Phase, ProcessState, ProcessStatus, StatusOut};
+use crate::supervisor::{LookState, Supervisor};
 use crate::transport::{Inbox, Ipc, Limits, MessageCounts, Outbox, Ports, Stream, view};
 
 pub struct LaunchOptions {
@@ -321,12 +322,13 @@ pub struct StreamName {
     pub state: bool,
 }
 
-/// Every stream of `graph`: control, the state streams, and the data and error streams of
-/// every observation space (so a module can be plugged in for any of them later) and of the
-/// graph's action spaces.
+/// Every stream of `graph`: control, the state streams (`status/<who>` among them), and the
+/// data and error streams of every observation space (so a module can be plugged in for any of
+/// them later) and of the graph's action spaces.
 pub fn streams_of(graph: &Graph) -> Vec<StreamName> {
     let name = |stream: &str, space: &str, state: bool| StreamName { stream: stream.into(), space: space.into(), state };
     let mut s = vec![name("control", "down", false), name("control", "up", false), name("served", "all", true), name("progress", "all", true)];
+    s.extend(crate::status::WHO.iter().map(|who| name("status", who, true)));
     let data = |s: &mut Vec<StreamName>, streams: [&str; 2], space: &str| {
         for stream in streams {
             s.push(name(stream, space, false));
@@ -383,7 +385,9 @@ struct Heard {
     /// The names of the processes that said they are ready, by sender (every incarnation).
     names: BTreeMap<u64, String>,
     /// The newest accounting of each sender.
-    stats: BTreeMap<u64, MessageCounts>,
+    stats: BTreeMap<u64, Stats>,
+    /// The sender of each name's newest incarnation.
+    current: BTreeMap<String, u64>,
     counters: Counters,
     done: Option<Vec<EpisodeResult>>,
     /// Senders that said ready since the last look (a restarted process among them).
@@ -400,6 +404,7 @@ impl Heard {
                     if let Ok(v) = view(&s, graph, Kind::Ready, None) {
                         let name = String::from_utf8_lossy(v.data_u8()).into_owned();
                         self.names.insert(sender, name.clone());
+                        self.current.insert(name.clone(), sender);
                         self.new_ready.push(name);
                     }
                 }
@@ -411,10 +416,10 @@ impl Heard {
                 }
                 Some(Kind::Stats) => {
                     if let Ok(v) = view(&s, graph, Kind::Stats, None)
-                        && v.expect_data(DType::U32, &[4]).is_ok()
+                        && v.expect_data(DType::U32, &[Stats::WIDTH as u32]).is_ok()
+                        && let Some(stats) = Stats::decode(v.data_u32())
                     {
-                        let d = v.data_u32();
-                        self.stats.insert(sender, MessageCounts { received: d[0] as u64 | (d[1] as u64) << 32, lost: d[2] as u64 | (d[3] as u64) << 32 });
+                        self.stats.insert(sender, stats);
                     }
                 }
                 // Only the env worker's, and only with every episode of the graph once.
@@ -457,7 +462,6 @@ impl Heard {
 pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Counters), stop: &AtomicBool) -> anyhow::Result<LaunchReport> {
     let run = RunDir(graph.run.clone());
     let manifest = RunManifest::read(&run).with_context(|| format!("the graph's run {}", graph.run.display()))?;
-    let seen: BTreeSet<Combination> = manifest.seen();
     // What crashed graphs left (this one's id included) goes first.
     let stale = clean_dead_nodes();
     if stale > 0 {
@@ -476,6 +480,27 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
             Err(e) => anyhow::bail!("{e:#}; is a graph named '{}' already running? Stop it, or choose another --graph", graph.name),
         }
     };
+    let mut board = Board::new(&ports, graph, &manifest)?;
+    let result = run_launch(graph, opts, &manifest, &ports, &mut board, progress, stop);
+    let (phase, message) = match &result {
+        Ok(_) => (Phase::Ended, None),
+        Err(e) => (Phase::Failed, Some(format!("{e:#}"))),
+    };
+    board.finish(phase, message);
+    result
+}
+
+/// [`launch`] once the graph's services exist.
+fn run_launch(
+    graph: &Graph,
+    opts: &LaunchOptions,
+    manifest: &RunManifest,
+    ports: &Ports,
+    board: &mut Board,
+    progress: &mut dyn FnMut(&Counters),
+    stop: &AtomicBool,
+) -> anyhow::Result<LaunchReport> {
+    let seen: BTreeSet<Combination> = manifest.seen();
     // The env worker's episode journal lives as long as the launch (the folder names this
     // launcher, so one left by a launcher that was killed can be told and removed).
     for (dir, pid) in scratch_dirs(&graph.name) {
@@ -492,7 +517,7 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
     let mut s = Session {
         down: ports.outbox(&ports.open("control", "down", Duration::from_secs(1))?, 4096)?,
         up: ports.inbox(&ports.open("control", "up", Duration::from_secs(1))?)?,
-        ports: &ports,
+        ports,
         heard: Heard::default(),
         shape: (graph.combos.len(), graph.episodes),
         supervisor: Supervisor::new(graph, opts, image, &journal, "[launcher]", false),
@@ -512,6 +537,7 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
     let started = Instant::now();
     loop {
         s.heard.read(&s.up, ports.graph, s.shape, progress)?;
+        board.tick(graph, &mut s.supervisor, &s.heard, Phase::Starting);
         let ready: BTreeSet<String> = s.heard.new_ready.iter().cloned().collect();
         if expected.is_subset(&ready) {
             break;
@@ -527,7 +553,7 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
         let _ = s.up.listener.timed_wait(|_| {}, Duration::from_millis(50));
     }
     s.heard.new_ready.clear();
-    control(&s.down, &ports, Kind::Start)?;
+    control(&s.down, ports, Kind::Start)?;
 
     let t0 = Instant::now();
     let mut restarts: BTreeMap<String, u32> = BTreeMap::new();
@@ -543,9 +569,10 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
             break;
         }
         s.heard.read(&s.up, ports.graph, s.shape, progress)?;
+        board.tick(graph, &mut s.supervisor, &s.heard, Phase::Running);
         // A restarted env worker waits for the go, as the first did.
         if s.heard.new_ready.drain(..).any(|n| n == "env") {
-            control(&s.down, &ports, Kind::Start)?;
+            control(&s.down, ports, Kind::Start)?;
         }
         if last_memory.is_none_or(|t| t.elapsed() >= opts.memory_every) {
             last_memory = Some(Instant::now());
@@ -557,6 +584,8 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
             if p.role == Role::Env {
                 steps_before += s.heard.counters.steps;
             }
+            // Not ready until its new incarnation says so.
+            s.heard.current.remove(&role_name(&p));
             *restarts.entry(p.name).or_default() += 1;
         }
         let _ = s.up.listener.timed_wait(|_| {}, Duration::from_millis(100));
@@ -586,6 +615,7 @@ pub fn launch(graph: &Graph, opts: &LaunchOptions, progress: &mut dyn FnMut(&Cou
             looped: None,
         })
         .collect();
+    board.tick_now(graph, &mut s.supervisor, &s.heard, Phase::Stopping);
     let steps = steps_before + s.heard.counters.steps;
     let counters = s.heard.counters;
     let messages = s.finish();
@@ -647,4 +677,130 @@ pub fn role_name(p: &ProcessSpec) -> String {
         Role::Controller => "controller".into(),
         Role::ActionHead => format!("action_head:{}", p.space.as_deref().unwrap_or("")),
     }
+}
+
+/// The launcher's `status/launcher` ([`LauncherStatus`]), sent twice a second and when the
+/// phase changes.
+struct Board {
+    out: StatusOut,
+    status: LauncherStatus,
+    /// Each pid's CPU time (clock ticks) at the previous look.
+    cpu: BTreeMap<u32, (u64, Instant)>,
+    last: Option<(Instant, Phase)>,
+    /// Whether anyone ever watched, so the last status is worth waiting a moment for.
+    watched: bool,
+}
+
+impl Board {
+    const EVERY: Duration = Duration::from_millis(500);
+
+    fn new(ports: &Ports, graph: &Graph, manifest: &RunManifest) -> anyhow::Result<Board> {
+        let seen = manifest.seen();
+        let status = LauncherStatus {
+            graph: graph.name.clone(),
+            run: std::fs::canonicalize(&graph.run).unwrap_or(graph.run.clone()).display().to_string(),
+            combos: graph.combos.iter().map(|c| c.to_string()).collect(),
+            seen: graph.combos.iter().map(|c| seen.contains(c)).collect(),
+            episodes: graph.episodes,
+            envs: graph.envs,
+            image_size: manifest.config.model.image_size,
+            phase: Phase::Starting,
+            message: None,
+            started_unix_ms: crate::status::unix_ms(),
+            unix_ms: crate::status::unix_ms(),
+            processes: Vec::new(),
+        };
+        let out = StatusOut::open(ports, "launcher")?;
+        Ok(Board { out, status, cpu: BTreeMap::new(), last: None, watched: false })
+    }
+
+    /// Sends the status if it is due or the phase changed.
+    fn tick(&mut self, graph: &Graph, sup: &mut Supervisor, heard: &Heard, phase: Phase) {
+        if self.last.is_none_or(|(t, p)| p != phase || t.elapsed() >= Board::EVERY) {
+            self.tick_now(graph, sup, heard, phase);
+        }
+    }
+
+    fn tick_now(&mut self, graph: &Graph, sup: &mut Supervisor, heard: &Heard, phase: Phase) {
+        let looks = sup.look();
+        let now = Instant::now();
+        let mut processes = Vec::new();
+        for p in &graph.processes {
+            let announces = role_name(p);
+            let sender = heard.current.get(&announces);
+            let look = looks.get(&p.name);
+            let state = match look.map(|l| l.state) {
+                Some(LookState::Finished) => ProcessState::Finished,
+                Some(LookState::Dead) => ProcessState::Dead,
+                _ if sender.is_some() => ProcessState::Ready,
+                _ => ProcessState::Starting,
+            };
+            let pid = look.map(|l| l.pid).filter(|_| state != ProcessState::Dead);
+            let cpu_percent = pid.and_then(|pid| {
+                let ticks = cpu_ticks(pid)?;
+                let before = self.cpu.insert(pid, (ticks, now));
+                let (t0, at) = before?;
+                // SAFETY: sysconf has no preconditions.
+                let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+                let dt = now.duration_since(at).as_secs_f64();
+                (dt > 0.0).then(|| 100.0 * ticks.saturating_sub(t0) as f64 / hz / dt)
+            });
+            processes.push(ProcessStatus {
+                name: p.name.clone(),
+                announces,
+                role: p.role.name().to_string(),
+                space: p.space.clone(),
+                host: p.host.clone(),
+                state,
+                pid,
+                restarts: look.map_or(0, |l| l.restarts),
+                stats: sender.and_then(|s| heard.stats.get(s)).map(|&s| s.into()),
+                rss_kib: pid.and_then(rss_kib),
+                cpu_percent,
+                inputs: p.inputs.clone(),
+                outputs: p.outputs.clone(),
+            });
+        }
+        self.status.processes = processes;
+        self.status.phase = phase;
+        self.send();
+        self.last = Some((now, phase));
+    }
+
+    fn send(&mut self) {
+        self.status.unix_ms = crate::status::unix_ms();
+        self.watched |= self.out.watched();
+        // Nobody in the graph reads it; a failure to tell a watcher must not end the launch.
+        if let Err(e) = self.out.send(&self.status) {
+            eprintln!("[launcher] could not send the graph's status: {e:#}");
+        }
+    }
+
+    /// The last status: how the launch ended. A watcher, if there is one, gets a moment to
+    /// read it before the services go.
+    fn finish(&mut self, phase: Phase, message: Option<String>) {
+        self.status.phase = phase;
+        self.status.message = message;
+        for p in &mut self.status.processes {
+            if matches!(p.state, ProcessState::Ready | ProcessState::Starting) {
+                p.state = ProcessState::Finished;
+            }
+            p.pid = None;
+            p.cpu_percent = None;
+            p.rss_kib = None;
+        }
+        self.send();
+        if self.watched {
+            std::thread::sleep(Duration::from_millis(300));
+        }
+    }
+}
+
+/// User and system CPU time of process `pid` in clock ticks (from /proc), if it is alive.
+fn cpu_ticks(pid: u32) -> Option<u64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name (in parentheses) may hold spaces: fields count from after it.
+    let rest = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    Some(f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?)
 }

@@ -23,9 +23,10 @@
 //! | `error/<stream>-<space>` | a receiver → the senders of `<stream>/<space>` | UTF-8 text saying what was wrong |
 //! | `served/all` | controller → env worker, tools | u32 `[6, 2]`: per observation space, the sender id of its module (0: none) |
 //! | `progress/all` | env worker → tools | the env worker's [`Progress`], as on `control/up` |
+//! | `status/<who>` | launcher, env worker, controller, `coin plug` → `coin watch` | JSON (`crate::status`) |
 //!
-//! `served` and `progress` are streams of state: a subscriber that does not read loses the
-//! oldest messages instead of holding up the publisher.
+//! `served`, `progress` and `status` are streams of state: a subscriber that does not read
+//! loses the oldest messages instead of holding up the publisher.
 //!
 //! Every stream has an event service of the same name beside it, notified after each send,
 //! so receivers block instead of spinning.
@@ -45,7 +46,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Bumped whenever a message's layout changes meaning; receivers refuse other versions.
-pub const SCHEMA_VERSION: u32 = 3;
+pub const SCHEMA_VERSION: u32 = 4;
 /// Section alignment within a payload.
 pub const ALIGN: usize = 8;
 /// The most bytes a message's payload may hold (the largest the graph sends, a GPT-2 sized
@@ -91,12 +92,15 @@ pub enum Kind {
     Done = 14,
     /// Which module serves each observation space (served stream; see the table above).
     Served = 15,
-    /// A process's message accounting, about once a second and when it stops (control; data:
-    /// u32 `[received lo, hi, lost lo, hi]`, see `transport::MessageCounts`).
+    /// A process's message accounting and work, about once a second and when it stops
+    /// (control; data: u32 × [`Stats::WIDTH`], see [`Stats`]).
     Stats = 16,
     /// The graph's nodes alive on other hosts, as the bridge of this one sees them (the
     /// `nodes/remote` stream of state; data: their ids, u8 text, one per line).
     RemoteNodes = 17,
+    /// What a process tells whoever watches the graph (the `status/<who>` streams of state;
+    /// data: JSON, see `crate::status`).
+    Status = 18,
     /// A receiver refused a message (error streams; data: the reason).
     Error = 20,
     /// A perception module asks to be plugged in, or a tool to unplug or describe (JSON).
@@ -129,6 +133,7 @@ impl Kind {
             15 => Kind::Served,
             16 => Kind::Stats,
             17 => Kind::RemoteNodes,
+            18 => Kind::Status,
             20 => Kind::Error,
             30 => Kind::Register,
             31 => Kind::RegisterReply,
@@ -373,6 +378,37 @@ impl Progress {
             lost: d[28],
             latency_us: std::array::from_fn(|k| d[29 + k]),
         })
+    }
+}
+
+/// A process's accounting, in a Stats message's data section (u32 × [`Stats::WIDTH`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Stats {
+    /// Messages received and lost on its accounted streams (`transport::MessageCounts`).
+    pub received: u64,
+    pub lost: u64,
+    /// Rows (environments) its forwards have handled so far.
+    pub rows: u64,
+    /// How long one forward took, receipt to send, in µs: p50 and p99 over those since the
+    /// last Stats message (0 when none ran).
+    pub work_p50_us: u32,
+    pub work_p99_us: u32,
+}
+
+impl Stats {
+    pub const WIDTH: usize = 8;
+
+    pub fn encode(&self) -> [u32; Stats::WIDTH] {
+        let split = |v: u64| [v as u32, (v >> 32) as u32];
+        let [a, b] = split(self.received);
+        let [c, d] = split(self.lost);
+        let [e, f] = split(self.rows);
+        [a, b, c, d, e, f, self.work_p50_us, self.work_p99_us]
+    }
+
+    pub fn decode(d: &[u32]) -> Option<Stats> {
+        let join = |k: usize| d[k] as u64 | (d[k + 1] as u64) << 32;
+        (d.len() == Stats::WIDTH).then(|| Stats { received: join(0), lost: join(2), rows: join(4), work_p50_us: d[6], work_p99_us: d[7] })
     }
 }
 

@@ -30,6 +30,21 @@ struct Bridge {
     restarts: u32,
 }
 
+/// A process as [`Supervisor::look`] finds it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Look {
+    pub pid: u32,
+    pub restarts: u32,
+    pub state: LookState,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LookState {
+    Alive,
+    Finished,
+    Dead,
+}
+
 /// The processes one host runs.
 pub struct Supervisor<'a> {
     graph: &'a Graph,
@@ -127,6 +142,21 @@ impl<'a> Supervisor<'a> {
             restarted.push(spec);
         }
         Ok(restarted)
+    }
+
+    /// Every process started, by name: its pid, restarts, and whether it is alive, ended by
+    /// itself successfully, or dead (and not restarted yet).
+    pub fn look(&mut self) -> BTreeMap<String, Look> {
+        let mut out = BTreeMap::new();
+        for r in &mut self.running {
+            let state = match r.child.try_wait() {
+                _ if r.finished => LookState::Finished,
+                Ok(None) => LookState::Alive,
+                _ => LookState::Dead,
+            };
+            out.insert(r.spec.name.clone(), Look { pid: r.child.id(), restarts: r.restarts, state });
+        }
+        out
     }
 
     /// The resident memory of every process still running, by name.

@@ -53,6 +53,13 @@ pub struct Stream {
     pub event: Event,
 }
 
+impl Stream {
+    /// How many subscribers the stream has now.
+    pub fn subscribers(&self) -> usize {
+        self.pubsub.dynamic_config().number_of_subscribers()
+    }
+}
+
 /// A request–response service and its two event services (requests, replies).
 pub struct Service {
     pub name: String,
@@ -262,6 +269,26 @@ impl Ports {
         Ok(Outbox { publisher, notifier, seq: std::cell::Cell::new(0), name: stream.name.clone() })
     }
 
+    /// A reading end on the stream of state `stream/space` if it exists now: a subscriber
+    /// alone, which the owner polls. It has no listener, so no sender ever wakes it, and a
+    /// stream of state drops what it does not read: it can hold nobody up (`coin watch`).
+    pub fn state_reader(&self, stream: &str, space: &str) -> anyhow::Result<StateReader> {
+        let n = service_name(&self.graph_name, stream, space);
+        let pubsub = self
+            .node
+            .service_builder(&name(&n)?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<Header>()
+            .payload_alignment(Alignment::new(ALIGN).expect("a power of two"))
+            .open()
+            .map_err(|e| anyhow::anyhow!("opening {n}: {e:?}"))?;
+        if !pubsub.static_config().has_safe_overflow() {
+            bail!("{n} is not a stream of state; reading it could hold its senders up");
+        }
+        let subscriber = pubsub.subscriber_builder().create().map_err(|e| anyhow::anyhow!("a subscriber on {n}: {e:?}"))?;
+        Ok(StateReader { subscriber, name: n })
+    }
+
     /// A receiving end on `stream`.
     pub fn inbox(&self, stream: &Stream) -> anyhow::Result<Inbox> {
         let subscriber = stream.pubsub.subscriber_builder().create().map_err(|e| anyhow::anyhow!("a subscriber on {}: {e:?}", stream.name))?;
@@ -348,6 +375,19 @@ impl Outbox {
     /// The publisher's id, which its messages carry as their origin.
     pub fn publisher_id(&self) -> iceoryx2::identifiers::UniquePublisherId {
         self.publisher.id()
+    }
+}
+
+/// See [`Ports::state_reader`].
+pub struct StateReader {
+    subscriber: Subscriber<Ipc, [u8], Header>,
+    pub name: String,
+}
+
+impl StateReader {
+    /// The next message waiting, if any.
+    pub fn receive(&self) -> anyhow::Result<Option<Received>> {
+        self.subscriber.receive().with_context(|| format!("receiving on {}", self.name))
     }
 }
 

@@ -1,8 +1,11 @@
 //! What COIN's end-to-end tests and benchmarks share, and no product crate depends on: the
 //! real `coin` binary ([`coin_binary`]), the `tiny` agent trained once per build of it
-//! ([`tiny_run`]), helpers to watch and stop the processes a test starts, and two hosts made of
-//! network namespaces ([`twohosts`]).
+//! ([`tiny_run`]), helpers to watch and stop the processes a test starts, two hosts made of
+//! network namespaces ([`twohosts`]), HTTP for `coin watch` ([`http`]) and a headless browser
+//! ([`browser`]).
 
+pub mod browser;
+pub mod http;
 pub mod twohosts;
 
 use std::io::{BufRead, BufReader};

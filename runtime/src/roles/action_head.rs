@@ -66,6 +66,7 @@ pub fn run(cfg: HeadConfig) -> anyhow::Result<()> {
         }
         if !rows.is_empty() {
             let n = rows.len();
+            let started = std::time::Instant::now();
             let logits = head.forward(&Tensor::from_vec(emb, (n, q, d), &cfg.device)?)?;
             let actions = logits.argmax(1)?.to_vec1::<u32>()?;
             let mut h = Header::new(Kind::Action, ports.graph, ports.sender, cfg.space.index() as u32);
@@ -79,6 +80,7 @@ pub fn run(cfg: HeadConfig) -> anyhow::Result<()> {
                 }
                 w.data_u32_mut().copy_from_slice(&actions);
             })?;
+            control.work.borrow_mut().record(n, started.elapsed());
         }
         if let Some(req) = grad.receive()?
             && let Err(e) = serve_gradient(&grad, &req, &ports, &head, cfg.space, (q, d), &cfg.device)

@@ -26,6 +26,7 @@ use iceoryx2::prelude::*;
 
 use super::{Control, read_errors, reject, wait};
 use crate::schema::{DType, Header, Invalid, Kind, Registration, RegistrationReply, Row, View};
+use crate::status::{ControllerStatus, EVENTS_KEPT, PlugEvent, PlugWhat, StatusOut, unix_ms};
 use crate::transport::{Inbox, Ipc, Outbox, Ports, Request, Server, view};
 
 pub struct ControllerConfig {
@@ -158,6 +159,9 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
     let register = ports.server(&ports.open_service("register", "controller", patience)?)?;
     let grad = ports.server(&ports.open_service("grad", "controller", patience)?)?;
     let served_out = ports.outbox(&ports.open("served", "all", patience)?, 4096)?;
+    let status_out = StatusOut::open(&ports, "controller")?;
+    let mut log = PlugLog::default();
+    let mut last_status = Instant::now() - Duration::from_secs(1);
     let remote_nodes = ports.inbox(&ports.open("nodes", "remote", patience)?)?;
     let mut remote = RemoteNodes::default();
     let waitset = WaitSetBuilder::new().create::<Ipc>().map_err(|e| anyhow::anyhow!("a wait set: {e:?}"))?;
@@ -181,7 +185,8 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
     let mut changed = true;
     loop {
         while let Some(req) = register.receive()? {
-            let reply = registration(&req, &ports, &model, &mut plugged, &mut retired, &weights_sha256, &run_path, &mut changed);
+            let reply = registration(&req, &ports, &model, &mut plugged, &mut retired, &weights_sha256, &run_path, &mut log);
+            changed |= log.changed;
             let text = serde_json::to_string(&reply)?;
             let mut h = Header::new(Kind::RegisterReply, ports.graph, ports.sender, 0);
             h.rows = 1;
@@ -208,6 +213,7 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
                     && !alive.contains(&m.node)
                 {
                     eprintln!("[{role}] the {} module ({:#x}) died or is out of reach; its space is unplugged", ObservationSpace::ALL[k], m.sender);
+                    log.add(ObservationSpace::ALL[k], PlugWhat::Lost, m);
                     retired.insert(m.sender);
                     lost[k] = p.take();
                     changed = true;
@@ -216,6 +222,7 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
                     && let Some(m) = lost[k].take_if(|m| alive.contains(&m.node))
                 {
                     eprintln!("[{role}] the {} module ({:#x}) is back; its space is served again", ObservationSpace::ALL[k], m.sender);
+                    log.add(ObservationSpace::ALL[k], PlugWhat::Back, &m);
                     retired.remove(&m.sender);
                     *p = Some(Plugged { since: Instant::now(), ..m });
                     changed = true;
@@ -226,6 +233,10 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
             publish_served(&served_out, &ports, &plugged)?;
             last_served = Instant::now();
             changed = false;
+        }
+        if std::mem::take(&mut log.changed) || last_status.elapsed() > Duration::from_secs(1) {
+            status_out.send(&ControllerStatus { unix_ms: unix_ms(), events: log.events.iter().cloned().collect() })?;
+            last_status = Instant::now();
         }
 
         // Every embedding that has arrived from a plugged module, up to a batch.
@@ -259,6 +270,7 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
         }
         if !rows.is_empty() {
             let b = rows.len();
+            let started = Instant::now();
             let (q, d) = (model.q, model.d);
             let (emb, _) = model.controller.forward_observed(&Observation::cat(&obs)?, &Prompts::new(&prompts))?;
             let emb = emb.flatten_all()?.to_vec1::<f32>()?;
@@ -279,6 +291,7 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
                     }
                 })?;
             }
+            control.work.borrow_mut().record(b, started.elapsed());
         }
         // One gradient request per inference batch, so the environments keep their pace.
         if let Some(req) = grad.receive()?
@@ -331,6 +344,26 @@ impl RemoteNodes {
     }
 }
 
+/// The controller's hot-plug events, for `status/controller`; `changed` says a new one came.
+#[derive(Default)]
+struct PlugLog {
+    seq: u64,
+    events: std::collections::VecDeque<PlugEvent>,
+    changed: bool,
+}
+
+impl PlugLog {
+    fn add(&mut self, space: ObservationSpace, what: PlugWhat, m: &Plugged) {
+        self.seq += 1;
+        if self.events.len() == EVENTS_KEPT {
+            self.events.pop_front();
+        }
+        let checkpoint = m.checkpoint.chars().take(12).collect();
+        self.events.push_back(PlugEvent { seq: self.seq, unix_ms: unix_ms(), space: space.name().to_string(), what, sender: m.sender, checkpoint });
+        self.changed = true;
+    }
+}
+
 fn publish_served(out: &Outbox, ports: &Ports, plugged: &[Option<Plugged>; 6]) -> anyhow::Result<()> {
     let mut h = Header::new(Kind::Served, ports.graph, ports.sender, 0);
     h.rows = 1;
@@ -356,7 +389,7 @@ fn registration(
     retired: &mut BTreeSet<u64>,
     weights_sha256: &str,
     run: &str,
-    changed: &mut bool,
+    log: &mut PlugLog,
 ) -> RegistrationReply {
     let mut reply = RegistrationReply {
         accepted: false,
@@ -380,7 +413,7 @@ fn registration(
                 let old = plugged[s.index()].take().ok_or(format!("no module serves {s}"))?;
                 retired.insert(old.sender);
                 reply.previous = Some(old.sender);
-                *changed = true;
+                log.add(s, PlugWhat::Removed, &old);
                 eprintln!("[controller] unplugged the {s} module ({:#x})", old.sender);
                 Ok(format!("unplugged the {s} module"))
             }
@@ -397,8 +430,10 @@ fn registration(
                 if sender == 0 || retired.contains(&sender) {
                     return Err(format!("sender id {sender:#x} is not usable"));
                 }
-                let old = plugged[s.index()].replace(Plugged { sender, slots, node, checkpoint: checkpoint_sha256.clone(), since: Instant::now() });
-                *changed = true;
+                let new = Plugged { sender, slots, node, checkpoint: checkpoint_sha256.clone(), since: Instant::now() };
+                let old = plugged[s.index()].replace(new.clone());
+                let what = if old.as_ref().is_some_and(|o| o.sender != sender) { PlugWhat::Replaced } else { PlugWhat::Plugged };
+                log.add(s, what, &new);
                 match old {
                     Some(o) if o.sender != sender => {
                         retired.insert(o.sender);

@@ -105,6 +105,35 @@ struct Worker<'a> {
 }
 
 impl Worker<'_> {
+    /// `status/env`: per combination its episodes so far, and one running episode per
+    /// observation space, the same one until it ends (`followed`).
+    fn status(&self, followed: &mut [Option<u32>; 6], combos: usize, results: &[EpisodeResult]) -> crate::status::EnvStatus {
+        let mut counts = vec![[0u32; 2]; combos];
+        for r in results.iter().filter(|r| !r.unserved) {
+            let c = &mut counts[r.combo as usize];
+            c[0] += 1;
+            c[1] += r.success as u32;
+        }
+        let mut live = Vec::new();
+        for (k, f) in followed.iter_mut().enumerate() {
+            if f.is_none_or(|id| !self.live.contains_key(&id)) {
+                *f = self.live.iter().filter(|(_, l)| l.env.combo().obs.index() == k).map(|(&id, _)| id).min();
+            }
+            if let Some(id) = *f {
+                let l = &self.live[&id];
+                live.push(crate::status::LiveEpisode {
+                    env: id,
+                    combo: l.combo,
+                    episode: l.episode,
+                    step: l.env.steps() as u32,
+                    key: l.env.state().key(),
+                    action: l.actions.last().copied(),
+                });
+            }
+        }
+        crate::status::EnvStatus { unix_ms: crate::status::unix_ms(), combos: counts, live }
+    }
+
     /// Publishes the observations of `envs`, one message per observation space and up to
     /// [`MAX_ROWS`] environments.
     fn publish(&mut self, envs: &[u32]) -> anyhow::Result<()> {
@@ -231,6 +260,8 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
     }
     let served_in = ports.inbox(&ports.open("served", "all", patience)?)?;
     let progress_out = ports.outbox(&ports.open("progress", "all", patience)?, 4096)?;
+    let status_out = crate::status::StatusOut::open(&ports, "env")?;
+    let mut followed: [Option<u32>; 6] = [None; 6];
     let observer = Observer::new(cfg.image_size).map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut w = Worker { ports: &ports, observer, obs_out, live: HashMap::new() };
 
@@ -445,6 +476,7 @@ pub fn run(cfg: EnvConfig) -> anyhow::Result<()> {
             n.lost = crate::transport::message_counts().lost as u32;
             n.latency_us = latency.take();
             send_progress(&[&control.up, &progress_out], &ports, &cfg.combos, &n, &results, total)?;
+            status_out.send(&w.status(&mut followed, cfg.combos.len(), &results))?;
             last_progress = Instant::now();
         }
         if results.len() == total && !done_sent {

@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 
-use crate::schema::{DType, Header, Invalid, Kind, Registration, RegistrationReply, View};
+use crate::schema::{DType, Header, Invalid, Kind, Registration, RegistrationReply, Stats, View};
 use crate::transport::{Client, Inbox, Ipc, Outbox, Ports, Received, view};
 
 /// Streams every role has, besides its data streams.
@@ -22,6 +22,34 @@ pub struct Control {
     pub up: Outbox,
     pub stopped: std::cell::Cell<bool>,
     last_stats: std::cell::Cell<std::time::Instant>,
+    /// This process's forwards, reported with its accounting.
+    pub work: std::cell::RefCell<Work>,
+}
+
+/// How long a process's forwards take, and how many rows they handled, for `coin watch`.
+pub struct Work {
+    rows: u64,
+    window: hdrhistogram::Histogram<u64>,
+}
+
+impl Work {
+    fn new() -> Work {
+        Work { rows: 0, window: hdrhistogram::Histogram::new_with_bounds(1, 3_600_000_000, 2).expect("valid bounds") }
+    }
+
+    /// One forward of `rows` rows that took `took`.
+    pub fn record(&mut self, rows: usize, took: Duration) {
+        self.rows += rows as u64;
+        let _ = self.window.record((took.as_micros() as u64).max(1));
+    }
+
+    /// Rows so far, and p50 and p99 in µs of the forwards since the last call.
+    fn take(&mut self) -> (u64, u32, u32) {
+        let q = |p: f64| if self.window.is_empty() { 0 } else { self.window.value_at_quantile(p).min(u32::MAX as u64) as u32 };
+        let out = (self.rows, q(0.5), q(0.99));
+        self.window.reset();
+        out
+    }
 }
 
 impl Control {
@@ -29,19 +57,27 @@ impl Control {
         let patience = Duration::from_secs(30);
         let down = ports.inbox(&ports.open("control", "down", patience)?)?;
         let up = ports.outbox(&ports.open("control", "up", patience)?, 4096)?;
-        Ok(Control { down, up, stopped: std::cell::Cell::new(false), last_stats: std::cell::Cell::new(std::time::Instant::now()) })
+        Ok(Control {
+            down,
+            up,
+            stopped: std::cell::Cell::new(false),
+            last_stats: std::cell::Cell::new(std::time::Instant::now()),
+            work: std::cell::RefCell::new(Work::new()),
+        })
     }
 
-    /// Sends this process's message accounting to the launcher.
+    /// Sends this process's accounting to the launcher: messages, and the forwards since the
+    /// last time ([`Work`]).
     pub fn send_stats(&self, ports: &Ports) -> anyhow::Result<()> {
         let c = crate::transport::message_counts();
+        let (rows, work_p50_us, work_p99_us) = self.work.borrow_mut().take();
+        let stats = Stats { received: c.received, lost: c.lost, rows, work_p50_us, work_p99_us };
         let mut h = Header::new(Kind::Stats, ports.graph, ports.sender, 0);
         h.rows = 1;
         h.dtype = DType::U32 as u32;
         h.rank = 1;
-        h.shape[0] = 4;
-        let words = [c.received as u32, (c.received >> 32) as u32, c.lost as u32, (c.lost >> 32) as u32];
-        self.up.send(h, |w| w.data_u32_mut().copy_from_slice(&words))?;
+        h.shape[0] = Stats::WIDTH as u32;
+        self.up.send(h, |w| w.data_u32_mut().copy_from_slice(&stats.encode()))?;
         self.last_stats.set(std::time::Instant::now());
         Ok(())
     }
@@ -167,16 +203,21 @@ pub struct Served {
     pub by_space: [u64; 6],
 }
 
+impl Served {
+    /// The table a `served/all` message holds, if it is one.
+    pub fn decode(s: &Received, graph: u64) -> Option<Served> {
+        let v = view(s, graph, Kind::Served, None).ok()?;
+        v.expect_data(DType::U32, &[6, 2]).ok()?;
+        let d = v.data_u32();
+        Some(Served { controller: v.header.sender, by_space: std::array::from_fn(|k| d[2 * k] as u64 | (d[2 * k + 1] as u64) << 32) })
+    }
+}
+
 /// The newest served table on `served/all`, if one has come since the last call.
 pub fn latest_served(inbox: &Inbox, graph: u64) -> anyhow::Result<Option<Served>> {
     let mut latest = None;
     while let Some(s) = inbox.receive()? {
-        let Ok(v) = view(&s, graph, Kind::Served, None) else { continue };
-        if v.expect_data(DType::U32, &[6, 2]).is_err() {
-            continue;
-        }
-        let d = v.data_u32();
-        latest = Some(Served { controller: v.header.sender, by_space: std::array::from_fn(|k| d[2 * k] as u64 | (d[2 * k + 1] as u64) << 32) });
+        latest = Served::decode(&s, graph).or(latest);
     }
     Ok(latest)
 }

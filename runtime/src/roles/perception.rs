@@ -246,6 +246,7 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
             }
         }
         if !g.rows.is_empty() {
+            let started = std::time::Instant::now();
             let input = g.input(cfg.space);
             let o = module.observe(&input, &cfg.device, slots > 0)?;
             let emb = o.joined()?.flatten_all()?.to_vec1::<f32>()?;
@@ -270,6 +271,7 @@ pub fn run(cfg: PerceptionConfig) -> anyhow::Result<()> {
                 w.data_f32_mut().copy_from_slice(&emb);
                 w.aux_f32_mut().copy_from_slice(&mask);
             })?;
+            control.work.borrow_mut().record(g.rows.len(), started.elapsed());
         }
         read_errors(&emb_errors, &ports, &role)?;
         if control.stop_requested(&ports)? {
