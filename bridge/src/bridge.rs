@@ -577,11 +577,7 @@ fn liveness(graph: &Graph, host: &str, session: &zenoh::Session, stop: &AtomicBo
             }
         }
         let text: String = remote.lock().expect("the remote nodes").keys().map(|id| format!("{id}\n")).collect();
-        let mut h = Header::new(Kind::RemoteNodes, ports.graph, ports.sender, 0);
-        h.rows = 1;
-        h.dtype = DType::U8 as u32;
-        h.rank = 1;
-        h.shape[0] = text.len() as u32;
+        let h = Header::text(Kind::RemoteNodes, ports.graph, ports.sender, 0, text.len());
         out.send(h, |w| w.data_u8_mut().copy_from_slice(text.as_bytes()))?;
         std::thread::sleep(LIVENESS_EVERY);
     }

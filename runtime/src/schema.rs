@@ -282,6 +282,16 @@ impl Header {
         }
     }
 
+    /// A header of one row of `len` bytes of UTF-8 (names, reasons, JSON).
+    pub fn text(kind: Kind, graph: u64, sender: u64, space: u32, len: usize) -> Header {
+        let mut h = Header::new(kind, graph, sender, space);
+        h.rows = 1;
+        h.dtype = DType::U8 as u32;
+        h.rank = 1;
+        h.shape[0] = len as u32;
+        h
+    }
+
     /// Elements per row of the data section.
     pub fn row_elems(&self) -> usize {
         // Saturating: a shape this large never passes `Layout::of`, and asking must not panic.

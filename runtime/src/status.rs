@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::schema::{DType, Header, Kind, View};
+use crate::schema::{Header, Kind, View};
 use std::time::Duration;
 
 use crate::transport::{Outbox, Ports, Stream};
@@ -37,11 +37,7 @@ impl StatusOut {
     /// Sends `value` as JSON.
     pub fn send<T: Serialize>(&self, value: &T) -> anyhow::Result<()> {
         let text = serde_json::to_vec(value)?;
-        let mut h = Header::new(Kind::Status, self.graph, self.sender, 0);
-        h.rows = 1;
-        h.dtype = DType::U8 as u32;
-        h.rank = 1;
-        h.shape[0] = text.len() as u32;
+        let h = Header::text(Kind::Status, self.graph, self.sender, 0, text.len());
         self.out.send(h, |w| w.data_u8_mut().copy_from_slice(&text))?;
         Ok(())
     }

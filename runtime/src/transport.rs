@@ -515,11 +515,7 @@ impl Server {
 
     /// Answers `request` with an error saying `why`.
     pub fn refuse(&self, request: &Request, graph: u64, sender: u64, why: &str) -> anyhow::Result<()> {
-        let mut h = Header::new(Kind::Error, graph, sender, request.user_header().space);
-        h.rows = 1;
-        h.dtype = crate::schema::DType::U8 as u32;
-        h.rank = 1;
-        h.shape[0] = why.len() as u32;
+        let h = Header::text(Kind::Error, graph, sender, request.user_header().space, why.len());
         self.respond(request, h, |w| w.data_u8_mut().copy_from_slice(why.as_bytes()))
     }
 

@@ -188,11 +188,7 @@ pub fn run(cfg: ControllerConfig) -> anyhow::Result<()> {
             let reply = registration(&req, &ports, &model, &mut plugged, &mut retired, &weights_sha256, &run_path, &mut log);
             changed |= log.changed;
             let text = serde_json::to_string(&reply)?;
-            let mut h = Header::new(Kind::RegisterReply, ports.graph, ports.sender, 0);
-            h.rows = 1;
-            h.dtype = DType::U8 as u32;
-            h.rank = 1;
-            h.shape[0] = text.len() as u32;
+            let h = Header::text(Kind::RegisterReply, ports.graph, ports.sender, 0, text.len());
             // A client gone before its answer costs only the answer.
             if let Err(e) = register.respond(&req, h, |w| w.data_u8_mut().copy_from_slice(text.as_bytes())) {
                 eprintln!("[{role}] could not answer a registration: {e:#}");

@@ -84,11 +84,7 @@ impl Control {
 
     /// Tells the launcher this process is `name` and ready.
     pub fn ready(&self, ports: &Ports, name: &str) -> anyhow::Result<()> {
-        let mut h = Header::new(Kind::Ready, ports.graph, ports.sender, 0);
-        h.rows = 1;
-        h.dtype = DType::U8 as u32;
-        h.rank = 1;
-        h.shape[0] = name.len() as u32;
+        let h = Header::text(Kind::Ready, ports.graph, ports.sender, 0, name.len());
         self.up.send(h, |w| w.data_u8_mut().copy_from_slice(name.as_bytes()))?;
         Ok(())
     }
@@ -120,13 +116,9 @@ pub fn reject(errors: &Outbox, ports: &Ports, role: &str, about: &Received, why:
     let n = REFUSED.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
     eprintln!("[{role}] refused message {} from {:#x} on {} ({n} refused so far): {why}", h.seq, h.sender, errors.name);
     let text = why.to_string();
-    let mut e = Header::new(Kind::Error, ports.graph, ports.sender, h.space);
+    let mut e = Header::text(Kind::Error, ports.graph, ports.sender, h.space, text.len());
     e.about_seq = h.seq;
     e.about_sender = h.sender;
-    e.rows = 1;
-    e.dtype = DType::U8 as u32;
-    e.rank = 1;
-    e.shape[0] = text.len() as u32;
     errors.send(e, |w| w.data_u8_mut().copy_from_slice(text.as_bytes()))?;
     Ok(())
 }
@@ -177,11 +169,7 @@ impl Control {
 /// the controller is not up yet (it may still be loading) for up to `patience`.
 pub fn register(client: &Client, ports: &Ports, r: &Registration, patience: Duration) -> anyhow::Result<RegistrationReply> {
     let text = serde_json::to_string(r)?;
-    let mut h = Header::new(Kind::Register, ports.graph, ports.sender, 0);
-    h.rows = 1;
-    h.dtype = DType::U8 as u32;
-    h.rank = 1;
-    h.shape[0] = text.len() as u32;
+    let h = Header::text(Kind::Register, ports.graph, ports.sender, 0, text.len());
     let start = std::time::Instant::now();
     loop {
         match client.call(h, |w| w.data_u8_mut().copy_from_slice(text.as_bytes()), Duration::from_secs(10)) {
