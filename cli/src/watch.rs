@@ -84,7 +84,15 @@ impl Watcher {
             let why = why.trim().strip_prefix("error: ").unwrap_or(why.trim()).to_string();
             return Err(UsageError(format!("--watch {port}: the watcher did not start: {why}")).into());
         };
-        // Its own messages say nothing the launch does not; only its errors matter then.
+        // What it says from now on (only its errors) goes where the launch's own messages go.
+        if let Some(err) = child.stderr.take() {
+            std::thread::spawn(move || {
+                // Its greeting repeats the launch's own line.
+                for line in std::io::BufReader::new(err).lines().map_while(Result::ok).filter(|l| !l.starts_with("watching graph")) {
+                    eprintln!("[watch] {line}");
+                }
+            });
+        }
         Ok(Watcher { url: format!("http://{addr}"), child })
     }
 }
