@@ -56,9 +56,11 @@ fn the_watcher_shows_a_live_graph_as_the_launch_reports_it() {
     let w = watcher(&graph);
     let addr = w.addr;
     assert_eq!(snapshot(addr)["phase"], "waiting", "no graph yet");
-    let (mut launched, _log) = spawn_logged(&mut launch(&graph, 1500, dir.path()));
+    // Long enough (about 10 s here) that the live checks below run while it plays.
+    let episodes = 3000;
+    let (mut launched, _log) = spawn_logged(&mut launch(&graph, episodes, dir.path()));
 
-    // Live: every process ready, every trained space served, steps going, a frame of each.
+    // Live: every process ready, every trained space served, steps going.
     let s = snapshot_until(addr, Duration::from_secs(120), "a running graph with steps", |s| {
         s["phase"] == "running" && s["progress"]["steps"].as_u64().unwrap_or(0) > 0 && s["live"].as_array().is_some_and(|l| l.len() == 3)
     });
@@ -69,14 +71,6 @@ fn the_watcher_shows_a_live_graph_as_the_launch_reports_it() {
     assert_eq!(s["streams"].as_array().unwrap().len(), 8, "obs and emb of each observation space, actemb and action of cardinals: {s}");
     let plugged = s["events"].as_array().unwrap().iter().filter(|e| e["what"] == "plugged").count();
     assert_eq!(plugged, 3, "{s}");
-    for live in s["live"].as_array().unwrap() {
-        for which in ["world", "agent"] {
-            let a = get(addr, live[which].as_str().unwrap()).unwrap();
-            assert_eq!((a.status, a.header("content-type")), (200, Some("image/png")), "{}", a.text());
-            let png = tiny_skia::Pixmap::decode_png(&a.body).expect("a PNG");
-            assert!(png.width() >= 64 && png.height() >= 64, "{which} of {live}: {}x{}", png.width(), png.height());
-        }
-    }
     // Server-sent events: the whole snapshot first, then ticks with the steps going up.
     let mut steps = Vec::new();
     let got = events(addr, "/events", Duration::from_secs(30), |e| {
@@ -92,6 +86,15 @@ fn the_watcher_shows_a_live_graph_as_the_launch_reports_it() {
     assert!(got[1..].iter().all(|e| e.event == "tick" || e.event == "runs"), "{got:?}");
     assert!(steps.windows(2).all(|w| w[1] >= w[0]), "steps only go up: {steps:?}");
 
+    // A frame of each live episode, while they are live.
+    for live in s["live"].as_array().unwrap() {
+        for which in ["world", "agent"] {
+            let a = get(addr, live[which].as_str().unwrap()).unwrap();
+            assert_eq!((a.status, a.header("content-type")), (200, Some("image/png")), "{}", a.text());
+            let png = tiny_skia::Pixmap::decode_png(&a.body).expect("a PNG");
+            assert!(png.width() >= 64 && png.height() >= 64, "{which} of {live}: {}x{}", png.width(), png.height());
+        }
+    }
     // Bad requests: a 4xx and a sentence naming the value.
     let refused = |method: &str, path: &str, status: u16, names: &str| {
         let a = request(addr, method, path).unwrap();
@@ -118,8 +121,8 @@ fn the_watcher_shows_a_live_graph_as_the_launch_reports_it() {
     for (c, r) in s["combos"].as_array().unwrap().iter().zip(report["combos"].as_array().unwrap()) {
         assert_eq!(c["combo"], r["combo"]);
         assert_eq!(c["seen"], r["seen"]);
-        assert_eq!(c["finished"], 1500);
-        let completion = c["succeeded"].as_f64().unwrap() / 1500.0;
+        assert_eq!(c["finished"], episodes);
+        let completion = c["succeeded"].as_f64().unwrap() / episodes as f64;
         assert!((completion - r["completion"].as_f64().unwrap()).abs() < 1e-9, "{c} against {r}");
     }
     // The graph's run is trained: its curves are there, as steps.jsonl and run.json have them.
@@ -149,11 +152,13 @@ fn a_stopped_then_killed_watcher_changes_no_episode_and_a_watcher_outlives_launc
 
     // The next launch of the same id: the same watcher attaches; a second one is stopped,
     // then killed, while it streams to a client.
-    let expected = eval_episodes(TRAINED, 60, &dir.path().join("eval.jsonl"));
+    // Enough episodes (about 4 s here) that the watcher is stopped and killed mid-run.
+    let episodes = 1000;
+    let expected = eval_episodes(TRAINED, episodes, &dir.path().join("eval.jsonl"));
     let mut w2 = watcher(&graph);
     let addr2 = w2.addr;
-    let mut launched = launch(&graph, 60, dir.path()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
-    snapshot_until(addr1, Duration::from_secs(120), "the second launch running", |s| s["launches"] == 2 && s["phase"] == "running");
+    let mut launched = launch(&graph, episodes, dir.path()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    snapshot_until(addr1, Duration::from_secs(120), "the second launch", |s| s["launches"] == 2);
     let client = std::thread::spawn(move || events(addr2, "/events", Duration::from_secs(60), |e| e.event == "tick"));
     std::thread::sleep(Duration::from_millis(300));
     signal(w2.child.id(), "STOP");
