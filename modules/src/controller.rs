@@ -4,9 +4,11 @@
 //!
 //! Input per row: the `L` observation vectors and the prompt's token embeddings (instruction,
 //! then the action-space description) in the order [`TokenOrder`] says, then the action
-//! queries, with position embeddings `0..T_row`. Rows are padded at the end, after their
-//! queries, so causal attention never looks at padding and a row's output does not depend on
-//! the rest of the batch. Output: the vectors at the query positions, `[B, action_tokens, d]`.
+//! queries, with position embeddings `0..T_row`. On the CPU the rows lie end to end, each as
+//! long as it is ([`Span::packed`]), so no work goes to padding; elsewhere they are padded at
+//! the end, after their queries, where causal attention never looks. Either way a row's output
+//! does not depend on the rest of the batch. Output: the vectors at the query positions,
+//! `[B, action_tokens, d]`.
 
 use candle_core::{Module, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -14,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Gpt2Config;
 use crate::error::{ModelError, Result};
-use crate::fused::Gpt2Block;
+use crate::fused::{Gpt2Block, Span};
 use crate::nn::{Dense, LayerNorm};
 use crate::perception::Observation;
 use crate::pointer::{Pointer, PointerRead};
@@ -54,8 +56,8 @@ impl Block {
         })
     }
 
-    /// `prefix`: per row, the positions that attend to each other in full (empty: causal).
-    fn forward(&self, x: &Tensor, prefix: &[usize]) -> candle_core::Result<Tensor> {
+    /// The block on `x` `[N, d]` holding the sequences `spans` (padded ones off the CPU).
+    fn forward(&self, x: &Tensor, spans: &[Span]) -> candle_core::Result<Tensor> {
         if x.device().is_cpu() {
             let params = [
                 &self.ln_1.weight,
@@ -72,9 +74,11 @@ impl Block {
                 &self.mlp_proj.bias,
             ];
             let shape = Gpt2Block { d: self.ln_1.weight.dim(0)?, inner: self.c_fc.weight.dim(1)?, heads: self.attn.heads, eps: self.ln_1.eps as f32 };
-            return crate::fused::gpt2_block(x, &params, shape, prefix);
+            return crate::fused::gpt2_block(x, &params, shape, spans);
         }
-        self.forward_composed(x, prefix)
+        let (b, t) = (spans.len(), spans.first().map_or(0, |s| s.len));
+        let prefix: Vec<usize> = spans.iter().map(|s| s.prefix).collect();
+        self.forward_composed(&x.reshape((b, t, ()))?, &prefix)?.reshape(x.shape())
     }
 
     /// The same block from the single operations (other devices, and the check of the fused one).
@@ -195,25 +199,24 @@ impl Controller {
     /// the final hidden states after `ln_f`; each row's first `prefix[r]` positions attend to
     /// each other in full (empty: GPT-2's causal mask).
     pub fn transform(&self, x: &Tensor, prefix: &[usize]) -> candle_core::Result<Tensor> {
-        self.transform_at(x, prefix, None)
+        let (b, t, d) = x.dims3()?;
+        let positions: Vec<u32> = (0..b).flat_map(|_| 0..t as u32).collect();
+        self.transform_at(&x.reshape((b * t, d))?, &Span::padded(b, t, prefix), &positions)?.reshape((b, t, d))
     }
 
-    /// [`Controller::transform`] with each row's position ids (`[B · T]`), or GPT-2's 0..T.
-    fn transform_at(&self, x: &Tensor, prefix: &[usize], positions: Option<&[u32]>) -> candle_core::Result<Tensor> {
+    /// The final hidden states `[N, d]` of input embeddings `x` `[N, d]` holding the sequences
+    /// `spans`, with each position's position id (`[N]`).
+    fn transform_at(&self, x: &Tensor, spans: &[Span], positions: &[u32]) -> candle_core::Result<Tensor> {
         let mut h = self.embed_positions(x, positions)?;
         for b in &self.blocks {
-            h = b.forward(&h, prefix)?;
+            h = b.forward(&h, spans)?;
         }
         self.ln_f.forward(&h)
     }
 
-    /// `x` `[B, T, d]` plus the position embeddings of `positions` (`[B · T]`), or of 0..T.
-    fn embed_positions(&self, x: &Tensor, positions: Option<&[u32]>) -> candle_core::Result<Tensor> {
-        let (b, t, d) = x.dims3()?;
-        match positions {
-            None => x.broadcast_add(&self.wpe.narrow(0, 0, t)?),
-            Some(ids) => x + self.wpe.index_select(&Tensor::from_slice(ids, b * t, x.device())?, 0)?.reshape((b, t, d))?,
-        }
+    /// `x` `[N, d]` plus the position embeddings of `positions` (`[N]`).
+    fn embed_positions(&self, x: &Tensor, positions: &[u32]) -> candle_core::Result<Tensor> {
+        x + self.wpe.index_select(&Tensor::from_slice(positions, positions.len(), x.device())?, 0)?
     }
 
     /// GPT-2 on token ids `[B, T]`: the hidden states after `ln_f` (for checking against other
@@ -231,11 +234,11 @@ impl Controller {
 
     /// [`Controller::forward`] with `extra` observation vectors past the `obs_tokens`.
     fn forward_with(&self, obs: &Tensor, prompts: &Prompts, extra: usize) -> Result<Tensor> {
-        let (b, l, d) = obs.dims3()?;
+        let (b, _, d) = obs.dims3()?;
         let q = self.action_tokens();
-        let (x, gather, positions) = self.inputs(obs, prompts, extra)?;
-        let hidden = self.transform_at(&x, &self.prefix(prompts, l), positions.as_deref())?.reshape((b * x.dim(1)?, d))?;
-        Ok(hidden.index_select(&Tensor::from_vec(gather, b * q, obs.device())?, 0)?.reshape((b, q, d))?)
+        let input = self.inputs(obs, prompts, extra, obs.device().is_cpu())?;
+        let hidden = self.transform_at(&input.x, &input.spans, &input.positions)?;
+        Ok(hidden.index_select(&Tensor::from_vec(input.gather, b * q, obs.device())?, 0)?.reshape((b, q, d))?)
     }
 
     /// The action embeddings `[B, action_tokens, d]` of what perception sends, and with the
@@ -270,10 +273,9 @@ impl Controller {
         }
     }
 
-    /// The input sequences `[B, T, d]` of observations and prompts, checked, the flat
-    /// indices of their query positions in `[B · T]`, and with fixed positions each place's
-    /// position id (`[B · T]`).
-    fn inputs(&self, obs: &Tensor, prompts: &Prompts, extra: usize) -> Result<(Tensor, Vec<u32>, Option<Vec<u32>>)> {
+    /// The input sequences of observations and prompts, checked: packed end to end, or padded
+    /// to the longest.
+    fn inputs(&self, obs: &Tensor, prompts: &Prompts, extra: usize, packed: bool) -> Result<Inputs> {
         let (b, l, d) = obs.dims3()?;
         if l != self.obs_tokens + extra || d != self.cfg.n_embd || prompts.lens.len() != b {
             return Err(ModelError::Invalid(format!(
@@ -289,18 +291,21 @@ impl Controller {
         if t > self.cfg.n_positions {
             return Err(ModelError::Invalid(format!("a sequence of {t} tokens is longer than n_positions {}", self.cfg.n_positions)));
         }
+        let lens: Vec<usize> = prompts.lens.iter().map(|n| if packed { l + n + q } else { t }).collect();
+        let prefix = self.prefix(prompts, l);
+        let spans = if packed { Span::packed(&lens, &prefix) } else { Span::padded(b, t, &prefix) };
+        let total: usize = lens.iter().sum();
         let dev = obs.device();
         let ids = Tensor::from_slice(&prompts.ids, prompts.ids.len(), dev)?;
         let tokens = self.wte.index_select(&ids, 0)?;
         // One table of every vector a sequence may hold, then each row's positions point into it.
         let pad_row = (b * l + prompts.ids.len() + q) as u32;
         let source = Tensor::cat(&[&obs.reshape((b * l, d))?, &tokens, &self.queries, &Tensor::zeros((1, d), obs.dtype(), dev)?], 0)?;
-        let mut index = vec![pad_row; b * t];
+        let mut index = vec![pad_row; total];
         let mut gather = Vec::with_capacity(b * q);
-        // By role: observation 0..l, queries l..l + q, prompt from l + q (padding at 0).
-        let mut positions = self.fixed_positions.then(|| vec![0u32; b * t]);
-        for r in 0..b {
-            let row = &mut index[r * t..(r + 1) * t];
+        let mut positions = vec![0u32; total];
+        for (r, s) in spans.iter().enumerate() {
+            let row = &mut index[s.start..s.start + s.len];
             let n = prompts.lens[r];
             let (obs_at, prompt_at) = match self.token_order {
                 TokenOrder::ObsFirst => (0, l),
@@ -314,28 +319,31 @@ impl Controller {
             }
             for k in 0..q {
                 row[l + n + k] = (b * l + prompts.ids.len() + k) as u32;
-                gather.push((r * t + l + n + k) as u32);
+                gather.push((s.start + l + n + k) as u32);
             }
-            if let Some(p) = &mut positions {
-                let p = &mut p[r * t..(r + 1) * t];
+            // GPT-2's 0..T_row, or by role: observation 0..l, queries l..l + q, prompt from l + q.
+            let p = &mut positions[s.start..s.start + s.len];
+            if self.fixed_positions {
                 (0..l).for_each(|k| p[obs_at + k] = k as u32);
                 (0..n).for_each(|k| p[prompt_at + k] = (l + q + k) as u32);
                 (0..q).for_each(|k| p[l + n + k] = (l + k) as u32);
+            } else {
+                p.iter_mut().enumerate().for_each(|(k, p)| *p = k as u32);
             }
         }
-        let x = source.index_select(&Tensor::from_vec(index, b * t, dev)?, 0)?.reshape((b, t, d))?;
-        Ok((x, gather, positions))
+        let x = source.index_select(&Tensor::from_vec(index, total, dev)?, 0)?;
+        Ok(Inputs { x, spans, gather, positions })
     }
 
     /// What each layer does with a batch: where the action queries look and how widely, and
     /// how many MLP units never open (the diagnostics of seeds that land apart).
     pub fn inspect(&self, obs: &Tensor, prompts: &Prompts) -> Result<Vec<LayerReport>> {
-        let (x, _, positions) = self.inputs(obs, prompts, 0)?;
+        let input = self.inputs(obs, prompts, 0, false)?;
         let prefix = self.prefix(prompts, self.obs_tokens);
-        let (b, l, _) = obs.dims3()?;
+        let (b, l, d) = obs.dims3()?;
         let q = self.action_tokens();
-        let t = x.dim(1)?;
-        let mut h = self.embed_positions(&x, positions.as_deref())?;
+        let t = input.spans.first().map_or(0, |s| s.len);
+        let mut h = self.embed_positions(&input.x, &input.positions)?.reshape((b, t, d))?;
         let mut layers = Vec::with_capacity(self.blocks.len());
         for blk in &self.blocks {
             let qkv = blk.attn.c_attn.forward(&blk.ln_1.forward(&h)?)?;
@@ -391,6 +399,15 @@ impl Controller {
         }
         Ok(layers)
     }
+}
+
+/// The controller's input: the sequences' vectors `x` `[N, d]` and where they lie, the flat
+/// indices of the query positions (`[B · action_tokens]`), and each position's position id.
+struct Inputs {
+    x: Tensor,
+    spans: Vec<Span>,
+    gather: Vec<u32>,
+    positions: Vec<u32>,
 }
 
 /// One layer of [`Controller::inspect`]; per-head figures are means over the rows' action

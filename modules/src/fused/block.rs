@@ -11,7 +11,7 @@ use std::sync::Mutex;
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
-use super::{attention_bwd, attention_fwd, gelu_bwd, gelu_fwd, layer_norm_bwd, layer_norm_fwd, linear_bwd, linear_fwd, slice};
+use super::{Span, attention_bwd, attention_fwd, gelu_bwd, gelu_fwd, layer_norm_bwd, layer_norm_fwd, linear_bwd, linear_fwd, slice};
 
 /// The sizes of a block.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -22,7 +22,7 @@ pub struct Gpt2Block {
     pub eps: f32,
 }
 
-/// What the forward keeps for the backward (rows `R = B · T`).
+/// What the forward keeps for the backward (rows: the `N` positions).
 struct Saved {
     ln1: Vec<f32>,
     qkv: Vec<f32>,
@@ -75,11 +75,12 @@ impl Gpt2Block {
         }))
     }
 
-    /// The forward on `x` `[B, T, d]` (flat), returning the output and what the backward needs.
-    fn run(&self, x: &[f32], p: &[&[f32]; 12], (b, t): (usize, usize), prefix: &[usize]) -> (Vec<f32>, Saved) {
+    /// The forward on `x` `[N, d]` (flat) holding the sequences `spans`, returning the output
+    /// and what the backward needs.
+    fn run(&self, x: &[f32], p: &[&[f32]; 12], spans: &[Span]) -> (Vec<f32>, Saved) {
         let ln1 = layer_norm_fwd(x, p[0], p[1], self.eps);
         let qkv = linear_fwd(&ln1, p[2], p[3]);
-        let y = attention_fwd(&qkv, (b, t, self.d), self.heads, prefix);
+        let y = attention_fwd(&qkv, self.d, self.heads, spans);
         let mut x1 = linear_fwd(&y, p[4], p[5]);
         x1.iter_mut().zip(x).for_each(|(a, b)| *a += b);
         let ln2 = layer_norm_fwd(&x1, p[6], p[7], self.eps);
@@ -94,8 +95,8 @@ impl Gpt2Block {
 /// The operation: a block and, once the forward has run, what it saved.
 struct BlockOp {
     block: Gpt2Block,
-    /// Per batch row, the positions that attend to each other in full (empty: causal).
-    prefix: Vec<usize>,
+    /// The sequences of the input's positions.
+    spans: Vec<Span>,
     saved: Mutex<Option<Saved>>,
     keep: bool,
 }
@@ -105,10 +106,11 @@ struct BlockGrad<'a> {
     op: &'a BlockOp,
 }
 
-fn dims_of(l: &Layout, d: usize) -> Result<(usize, usize)> {
-    match l.dims() {
-        &[b, t, w] if w == d => Ok((b, t)),
-        other => Err(candle_core::Error::Msg(format!("a GPT-2 block of width {d} takes [B, T, {d}], got {other:?}"))),
+/// The positions `N` of an input `[.., d]`.
+fn positions_of(l: &Layout, d: usize) -> Result<usize> {
+    match l.dims().last() {
+        Some(&w) if w == d => Ok(l.shape().elem_count() / d),
+        _ => Err(candle_core::Error::Msg(format!("a GPT-2 block of width {d} takes [.., {d}], got {:?}", l.dims()))),
     }
 }
 
@@ -120,8 +122,8 @@ impl CustomOp2 for BlockOp {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = slice(s1, l1, self.name())?;
         let p = self.block.split(slice(s2, l2, self.name())?)?;
-        let (b, t) = dims_of(l1, self.block.d)?;
-        let (z, saved) = self.block.run(x, &p, (b, t), &self.prefix);
+        Span::check(&self.spans, positions_of(l1, self.block.d)?)?;
+        let (z, saved) = self.block.run(x, &p, &self.spans);
         if self.keep {
             *self.saved.lock().expect("not poisoned") = Some(saved);
         }
@@ -145,11 +147,11 @@ impl candle_core::CustomOp3 for BlockGrad<'_> {
         let x = slice(s1, l1, self.name())?;
         let p = blk.split(slice(s2, l2, self.name())?)?;
         let dz = slice(s3, l3, self.name())?;
-        let (b, t) = dims_of(l1, blk.d)?;
+        Span::check(&self.op.spans, positions_of(l1, blk.d)?)?;
         // The forward's buffers, or the forward again when it did not keep them.
         let s = match self.op.saved.lock().expect("not poisoned").take() {
             Some(s) => s,
-            None => blk.run(x, &p, (b, t), &self.op.prefix).1,
+            None => blk.run(x, &p, &self.op.spans).1,
         };
         let sizes = blk.sizes();
         let mut out = vec![0f32; x.len() + sizes.iter().sum::<usize>()];
@@ -178,7 +180,7 @@ impl candle_core::CustomOp3 for BlockGrad<'_> {
         // x₁ = x + y W₄ + b₅, y = attention(qkv), qkv = ln₁(x) W₂ + b₃.
         let mut dy = vec![0f32; rows * blk.d];
         linear_bwd(&s.y, p[4], &dx1, &mut dy, g4, g5);
-        let dqkv = attention_bwd(&s.qkv, &dy, (b, t, blk.d), blk.heads, &self.op.prefix);
+        let dqkv = attention_bwd(&s.qkv, &dy, blk.d, blk.heads, &self.op.spans);
         let mut dln1 = vec![0f32; rows * blk.d];
         linear_bwd(&s.ln1, p[2], &dqkv, &mut dln1, g2, g3);
         layer_norm_bwd(x, p[0], &dln1, blk.eps, dx, &mut sums);
@@ -190,16 +192,16 @@ impl candle_core::CustomOp3 for BlockGrad<'_> {
     }
 }
 
-/// The block on `x` `[B, T, d]` with `params` in [`Gpt2Block::PARAMS`] order, each row's first
-/// `prefix[r]` positions attending to each other in full (empty: causal). CPU only: the
-/// controller composes candle's operations on other devices.
-pub fn gpt2_block(x: &Tensor, params: &[&Tensor; 12], block: Gpt2Block, prefix: &[usize]) -> Result<Tensor> {
-    super::check_prefix(x, prefix)?;
+/// The block on `x` `[.., d]`, whose positions hold the sequences `spans` (padded
+/// [`Span::padded`] or packed [`Span::packed`]), with `params` in [`Gpt2Block::PARAMS`] order.
+/// CPU only: the controller composes candle's operations on other devices.
+pub fn gpt2_block(x: &Tensor, params: &[&Tensor; 12], block: Gpt2Block, spans: &[Span]) -> Result<Tensor> {
+    Span::check(spans, x.elem_count() / block.d.max(1))?;
     let flat = params.iter().map(|p| p.flatten_all()).collect::<Result<Vec<_>>>()?;
     let packed = Tensor::cat(&flat, 0)?;
     // Keep the activations only when a backward may follow.
     let keep = x.track_op() || packed.track_op();
-    x.contiguous()?.apply_op2(&packed, BlockOp { block, prefix: prefix.to_vec(), saved: Mutex::new(None), keep })
+    x.contiguous()?.apply_op2(&packed, BlockOp { block, spans: spans.to_vec(), saved: Mutex::new(None), keep })
 }
 
 #[cfg(test)]
@@ -232,7 +234,7 @@ mod tests {
         let p: Vec<&Tensor> = params.iter().map(|v| v.as_tensor()).collect();
         let x = var(&[2, 7, d], 1.0, 20);
         let prefix = [5, 0];
-        let z = gpt2_block(x.as_tensor(), &p.clone().try_into().unwrap(), block, &prefix).unwrap();
+        let z = gpt2_block(x.as_tensor(), &p.clone().try_into().unwrap(), block, &Span::padded(2, 7, &prefix)).unwrap();
         let xt = x.as_tensor();
         let a = linear(&prefix_attention(&linear(&layer_norm(xt, p[0], p[1], 1e-5).unwrap(), p[2], p[3]).unwrap(), 3, &prefix).unwrap(), p[4], p[5]).unwrap();
         let x1 = (xt + a).unwrap();
@@ -249,5 +251,39 @@ mod tests {
             let e = rel(ours.get(v.as_tensor()).unwrap(), theirs.get(v.as_tensor()).unwrap());
             assert!(e < 1e-5, "d {name}: {e}");
         }
+    }
+
+    #[test]
+    fn packed_sequences_give_what_their_padded_rows_give_and_the_same_gradients() {
+        let block = Gpt2Block { d: 24, inner: 40, heads: 3, eps: 1e-5 };
+        let (d, i) = (block.d, block.inner);
+        let shapes: [Vec<usize>; 12] =
+            [vec![d], vec![d], vec![d, 3 * d], vec![3 * d], vec![d, d], vec![d], vec![d], vec![d], vec![d, i], vec![i], vec![i, d], vec![d]];
+        let params: Vec<Var> = shapes.iter().enumerate().map(|(k, s)| var(s, 0.4, k + 3)).collect();
+        let p: [&Tensor; 12] = params.iter().map(|v| v.as_tensor()).collect::<Vec<_>>().try_into().unwrap();
+        let (lens, prefix, t) = ([7usize, 3, 5], [5usize, 0, 2], 7);
+        let padded = var(&[3, t, d], 1.0, 30);
+        // The packed input holds each padded row's first lens[r] positions, end to end.
+        let keep: Vec<u32> = lens.iter().enumerate().flat_map(|(r, &n)| (0..n).map(move |k| (r * t + k) as u32)).collect();
+        let keep = Tensor::new(keep.as_slice(), &Device::Cpu).unwrap();
+        let packed = Var::from_tensor(&padded.as_tensor().reshape((3 * t, d)).unwrap().index_select(&keep, 0).unwrap()).unwrap();
+        let z_padded = gpt2_block(padded.as_tensor(), &p, block, &Span::padded(3, t, &prefix)).unwrap().reshape((3 * t, d)).unwrap();
+        let z_packed = gpt2_block(packed.as_tensor(), &p, block, &Span::packed(&lens, &prefix)).unwrap();
+        let z_kept = z_padded.index_select(&keep, 0).unwrap();
+        assert!(rel(&z_packed, &z_kept) < 1e-6, "output: {}", rel(&z_packed, &z_kept));
+        // A loss on the kept positions alone: padding gets no gradient, so the parameters' match.
+        let g: Vec<f32> = (0..z_packed.elem_count()).map(|k| (k as f32 * 0.29).sin()).collect();
+        let g = Tensor::from_vec(g, z_packed.shape(), &Device::Cpu).unwrap();
+        let ours = (z_packed * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        let theirs = (z_kept * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        let dx_kept = theirs.get(padded.as_tensor()).unwrap().reshape((3 * t, d)).unwrap().index_select(&keep, 0).unwrap();
+        let e = rel(ours.get(packed.as_tensor()).unwrap(), &dx_kept);
+        assert!(e < 1e-5, "dx: {e}");
+        for (name, v) in Gpt2Block::PARAMS.iter().zip(&params) {
+            let e = rel(ours.get(v.as_tensor()).unwrap(), theirs.get(v.as_tensor()).unwrap());
+            assert!(e < 1e-5, "d {name}: {e}");
+        }
+        let bad = gpt2_block(packed.as_tensor(), &p, block, &Span::packed(&[7, 3, 6], &prefix)).unwrap_err().to_string();
+        assert!(bad.contains("does not fit in 15 positions"), "{bad}");
     }
 }

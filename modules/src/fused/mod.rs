@@ -469,6 +469,44 @@ fn column_sums_into(g: &[f32], out: &mut [f32]) {
     }
 }
 
+/// Where one sequence of a batch lies in a flat buffer of positions `[N, ·]`: `len` positions
+/// from `start`, the first `prefix` of which attend to each other in full (0: causal alone).
+/// Padded batches `[B, T, ·]` are `B` spans of `T`; packed ones lie end to end, each as long
+/// as it is, so no work goes to padding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Span {
+    pub start: usize,
+    pub len: usize,
+    pub prefix: usize,
+}
+
+impl Span {
+    /// `b` rows of `t` positions; row `r` with `prefix[r]` (empty: causal).
+    pub fn padded(b: usize, t: usize, prefix: &[usize]) -> Vec<Span> {
+        (0..b).map(|r| Span { start: r * t, len: t, prefix: prefix.get(r).copied().unwrap_or(0) }).collect()
+    }
+
+    /// Sequences of `lens` positions end to end; row `r` with `prefix[r]` (empty: causal).
+    pub fn packed(lens: &[usize], prefix: &[usize]) -> Vec<Span> {
+        let mut start = 0;
+        lens.iter()
+            .enumerate()
+            .map(|(r, &len)| {
+                start += len;
+                Span { start: start - len, len, prefix: prefix.get(r).copied().unwrap_or(0) }
+            })
+            .collect()
+    }
+
+    /// Refuses spans that leave `n` positions, or whose prefix is longer than they are.
+    pub fn check(spans: &[Span], n: usize) -> Result<()> {
+        match spans.iter().find(|s| s.start + s.len > n || s.prefix > s.len) {
+            Some(s) => Err(candle_core::Error::Msg(format!("the span {s:?} does not fit in {n} positions"))),
+            None => Ok(()),
+        }
+    }
+}
+
 /// `prefix`: per batch row, the positions that attend to each other in full (a prefix LM's
 /// mask); empty, or 0 for a row, is the causal mask alone.
 struct CausalAttention {
@@ -642,10 +680,11 @@ unsafe fn gemm_raw(dst: *mut f32, dst_rs: usize, (m, n, k): (usize, usize, usize
     }
 }
 
-/// The views of batch row `r`, head `h` in packed `qkv` `[B, T, 3d]`: Q, K, V `[T, dh]`.
-fn head_views(qkv: *const f32, r: usize, h: usize, (t, d, dh): (usize, usize, usize)) -> [Mat; 3] {
-    // SAFETY (of the offsets): r < B and h·dh + 2d < 3d stay inside the buffer.
-    let base = unsafe { qkv.add(r * t * 3 * d + h * dh) };
+/// The views of head `h` of the sequence from position `start` in packed `qkv` `[N, 3d]`:
+/// Q, K, V `[len, dh]`.
+fn head_views(qkv: *const f32, start: usize, h: usize, (d, dh): (usize, usize)) -> [Mat; 3] {
+    // SAFETY (of the offsets): start < N and h·dh + 2d < 3d stay inside the buffer.
+    let base = unsafe { qkv.add(start * 3 * d + h * dh) };
     [0, 1, 2].map(|k| Mat(unsafe { base.add(k * d) }, 3 * d, 1))
 }
 
@@ -663,38 +702,40 @@ fn causal_softmax(s: &mut [f32], t: usize, scale: f32, prefix: usize) {
     }
 }
 
-/// Batch row `item / heads`, head `item % heads` of [`CausalAttention`]: `P = softmax(Q Kᵀ/√dh)`,
-/// `Y = P V`, written into `y` `[B, T, d]`.
+/// Sequence `item / heads`, head `item % heads` of [`CausalAttention`]: `P = softmax(Q Kᵀ/√dh)`,
+/// `Y = P V`, written into `y` `[N, d]`.
 #[inline(always)]
-fn attention_item(qkv: &[f32], y: Shared, item: usize, heads: usize, prefix: &[usize], (t, d, dh): (usize, usize, usize)) {
-    let (r, h) = (item / heads, item % heads);
-    let [q, k, v] = head_views(qkv.as_ptr(), r, h, (t, d, dh));
+fn attention_item(qkv: &[f32], y: Shared, item: usize, heads: usize, spans: &[Span], (d, dh): (usize, usize)) {
+    let (s, h) = (spans[item / heads], item % heads);
+    let t = s.len;
+    let [q, k, v] = head_views(qkv.as_ptr(), s.start, h, (d, dh));
     let mut p = vec![0f32; t * t];
     let out = y;
-    // SAFETY: the views lie inside qkv; item (r, h) alone writes head h's columns of row r of y.
+    // SAFETY: the views lie inside qkv; item (s, h) alone writes head h's columns of s's rows of y.
     unsafe {
         gemm_raw(p.as_mut_ptr(), t, (t, t, dh), q, k.t(), false);
-        causal_softmax(&mut p, t, 1.0 / (dh as f32).sqrt(), prefix.get(r).copied().unwrap_or(0));
-        gemm_raw(out.0.add(r * t * d + h * dh), d, (t, dh, t), Mat(p.as_ptr(), t, 1), v, false);
+        causal_softmax(&mut p, t, 1.0 / (dh as f32).sqrt(), s.prefix);
+        gemm_raw(out.0.add(s.start * d + h * dh), d, (t, dh, t), Mat(p.as_ptr(), t, 1), v, false);
     }
 }
 
-/// Batch row `item / heads`, head `item % heads` of [`CausalAttentionGrad`]: with `P`
+/// Sequence `item / heads`, head `item % heads` of [`CausalAttentionGrad`]: with `P`
 /// recomputed, `dP = dY Vᵀ`, `dS = P ∘ (dP − rowsum(P ∘ dP)) / √dh`, then `dQ = dS K`,
-/// `dK = dSᵀ Q`, `dV = Pᵀ dY`, written into `dqkv` `[B, T, 3d]`.
+/// `dK = dSᵀ Q`, `dV = Pᵀ dY`, written into `dqkv` `[N, 3d]`.
 #[inline(always)]
-fn attention_grad_item(qkv: &[f32], dy: &[f32], dqkv: Shared, item: usize, heads: usize, prefix: &[usize], (t, d, dh): (usize, usize, usize)) {
-    let (r, h) = (item / heads, item % heads);
+fn attention_grad_item(qkv: &[f32], dy: &[f32], dqkv: Shared, item: usize, heads: usize, spans: &[Span], (d, dh): (usize, usize)) {
+    let (s, h) = (spans[item / heads], item % heads);
+    let t = s.len;
     let scale = 1.0 / (dh as f32).sqrt();
-    let [q, k, v] = head_views(qkv.as_ptr(), r, h, (t, d, dh));
-    let dyh = Mat(dy[r * t * d + h * dh..].as_ptr(), d, 1);
+    let [q, k, v] = head_views(qkv.as_ptr(), s.start, h, (d, dh));
+    let dyh = Mat(dy[s.start * d + h * dh..].as_ptr(), d, 1);
     let (mut p, mut ds) = (vec![0f32; t * t], vec![0f32; t * t]);
-    let [dq, dk, dv] = head_views(dqkv.0, r, h, (t, d, dh));
-    // SAFETY: the views lie inside their buffers; item (r, h) alone writes head h's columns of
-    // row r of dqkv.
+    let [dq, dk, dv] = head_views(dqkv.0, s.start, h, (d, dh));
+    // SAFETY: the views lie inside their buffers; item (s, h) alone writes head h's columns of
+    // s's rows of dqkv.
     unsafe {
         gemm_raw(p.as_mut_ptr(), t, (t, t, dh), q, k.t(), false);
-        causal_softmax(&mut p, t, scale, prefix.get(r).copied().unwrap_or(0));
+        causal_softmax(&mut p, t, scale, s.prefix);
         gemm_raw(ds.as_mut_ptr(), t, (t, t, dh), dyh, v.t(), false);
         for (g, pr) in ds.chunks_exact_mut(t).zip(p.chunks_exact(t)) {
             let row = dot(pr, g);
@@ -709,28 +750,28 @@ fn attention_grad_item(qkv: &[f32], dy: &[f32], dqkv: Shared, item: usize, heads
     }
 }
 
-/// Causal attention of packed `qkv [B, T, 3d]` to `[B, T, d]`, one (row, head) per item; each
-/// row's first `prefix[r]` positions attend to each other in full.
-fn attention_fwd(qkv: &[f32], (b, t, d): (usize, usize, usize), heads: usize, prefix: &[usize]) -> Vec<f32> {
-    let mut y = vec![0f32; b * t * d];
+/// Causal attention of packed `qkv [N, 3d]` to `[N, d]`, one (sequence, head) per item;
+/// positions no span covers stay zero.
+fn attention_fwd(qkv: &[f32], d: usize, heads: usize, spans: &[Span]) -> Vec<f32> {
+    let mut y = vec![0f32; qkv.len() / 3];
     let out = Shared(y.as_mut_ptr());
-    par_items(b * heads, |item| {
+    par_items(spans.len() * heads, |item| {
         wide(
             #[inline(always)]
-            || attention_item(qkv, out, item, heads, prefix, (t, d, d / heads)),
+            || attention_item(qkv, out, item, heads, spans, (d, d / heads)),
         )
     });
     y
 }
 
 /// The gradient at `qkv` of [`attention_fwd`], given `dy` at its output.
-fn attention_bwd(qkv: &[f32], dy: &[f32], (b, t, d): (usize, usize, usize), heads: usize, prefix: &[usize]) -> Vec<f32> {
+fn attention_bwd(qkv: &[f32], dy: &[f32], d: usize, heads: usize, spans: &[Span]) -> Vec<f32> {
     let mut dqkv = vec![0f32; qkv.len()];
     let out = Shared(dqkv.as_mut_ptr());
-    par_items(b * heads, |item| {
+    par_items(spans.len() * heads, |item| {
         wide(
             #[inline(always)]
-            || attention_grad_item(qkv, dy, out, item, heads, prefix, (t, d, d / heads)),
+            || attention_grad_item(qkv, dy, out, item, heads, spans, (d, d / heads)),
         )
     });
     dqkv
@@ -743,7 +784,8 @@ impl CustomOp1 for CausalAttention {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, t, d, _) = attention_dims(l, self.heads)?;
-        Ok((CpuStorage::F32(attention_fwd(slice(s, l, self.name())?, (b, t, d), self.heads, &self.prefix)), Shape::from((b, t, d))))
+        let spans = Span::padded(b, t, &self.prefix);
+        Ok((CpuStorage::F32(attention_fwd(slice(s, l, self.name())?, d, self.heads, &spans)), Shape::from((b, t, d))))
     }
 
     fn bwd(&self, qkv: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -758,7 +800,8 @@ impl CustomOp2 for CausalAttentionGrad {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, t, d, _) = attention_dims(l1, self.heads)?;
-        Ok((CpuStorage::F32(attention_bwd(slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, (b, t, d), self.heads, &self.prefix)), l1.shape().clone()))
+        let spans = Span::padded(b, t, &self.prefix);
+        Ok((CpuStorage::F32(attention_bwd(slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, d, self.heads, &spans)), l1.shape().clone()))
     }
 }
 
