@@ -144,6 +144,13 @@ impl Conv {
         self.run_2d(x, true)
     }
 
+    /// The convolution of input already laid out as its windows, `[n, h_out, w_out, k · k ·
+    /// c_in]` (offsets major, channels minor, as [`crate::fused::unfold`] lays them), on any
+    /// device.
+    pub fn forward_windows(&self, windows: &Tensor, relu: bool) -> candle_core::Result<Tensor> {
+        self.dense(windows, relu)
+    }
+
     fn dense(&self, cols: &Tensor, relu: bool) -> candle_core::Result<Tensor> {
         if relu { self.dense.forward_relu(cols) } else { self.dense.forward(cols) }
     }
@@ -154,6 +161,9 @@ impl Conv {
             let y = self.candle_conv(&x.reshape((n, 1, t, c))?, (0, 0))?.squeeze(1)?;
             return if relu { y.relu() } else { Ok(y) };
         }
+        if self.kernel == 1 && self.pad == (0, 0) {
+            return self.dense(x, relu);
+        }
         let cols = crate::fused::unfold(&x.reshape((n, 1, t, c))?, 1, self.kernel, 1, (0, 0), self.pad)?;
         let (_, _, t_out, width) = cols.dims4()?;
         self.dense(&cols.reshape((n, t_out, width))?, relu)
@@ -161,6 +171,10 @@ impl Conv {
 
     fn run_2d(&self, x: &Tensor, relu: bool) -> candle_core::Result<Tensor> {
         let k = self.kernel;
+        // A pointwise convolution is its matrix product: no windows to lay out.
+        if k == 1 && self.stride == 1 && self.pad == (0, 0) {
+            return self.dense(x, relu);
+        }
         if !x.device().is_cpu() {
             let y = self.candle_conv(x, self.pad)?;
             return if relu { y.relu() } else { Ok(y) };

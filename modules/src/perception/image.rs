@@ -5,7 +5,9 @@
 //!   the world's renderer draws that cell's figures: a square in TopView, the perspective's
 //!   box in SideView, [`coin_env::Renderer::cell_regions`]) is resampled to one patch, and the
 //!   7×7 patches go through a patch convolution (kernel and stride one patch) and a pointwise
-//!   layer, both with ReLU, then a 3×3 convolution over the cells (→ 7×7 vectors);
+//!   layer, both with ReLU, then a 3×3 convolution over the cells (→ 7×7 vectors). The
+//!   patches are gathered straight into the patch convolution's windows, so it is one matrix
+//!   product with no unfold;
 //! - `resnet18`: a frozen ResNet-18 trunk with a trainable projection ([`super::resnet`],
 //!   64 px → 4×4 vectors), when `resnet18_weights` is given.
 
@@ -108,7 +110,7 @@ impl ImageEncoder {
             }
             Backbone::Cells { mosaic, patch, point, mix } => {
                 let x = channels_last(pixels, n, size, self.background.as_deref(), Some(mosaic), dev)?;
-                flatten(mix.forward_2d(&point.forward_2d_relu(&patch.forward_2d_relu(&x)?)?)?)?
+                flatten(mix.forward_2d(&point.forward_2d_relu(&patch.forward_windows(&x, true)?)?)?)?
             }
             Backbone::ResNet { trunk, proj } => {
                 let x: Vec<f32> = pixels.iter().map(|&p| p as f32 * (1.0 / 255.0)).collect();
@@ -124,12 +126,13 @@ impl ImageEncoder {
 }
 
 /// Each cell's region of the picture resampled (nearest pixel) to a `side`×`side` patch, the
-/// patches laid out as the cells are: a `[7 · side, 7 · side]` mosaic. `side` is the largest
-/// region's side, so no region loses pixels.
+/// 7×7 patches side by side as the patch convolution's windows: `[7, 7, side · side]` pixels.
+/// `side` is the largest region's side, so no region loses pixels.
 #[derive(Debug, Clone)]
 struct Mosaic {
     side: usize,
-    /// The image pixel (`y · size + x`) each mosaic pixel reads, row-major.
+    /// The image pixel (`y · size + x`) each patch pixel reads: cell-major (row-major over
+    /// the cells), then row-major within the patch.
     source: std::sync::Arc<[u32]>,
 }
 
@@ -137,16 +140,14 @@ impl Mosaic {
     fn new(renderer: &Renderer, view: View, size: usize) -> Mosaic {
         let regions = renderer.cell_regions(view);
         let side = regions.iter().map(|&[x0, y0, x1, y1]| (x1 - x0).max(y1 - y0)).max().unwrap_or(1);
-        let width = CELLS * side;
-        let mut source = vec![0u32; width * width];
+        let mut source = vec![0u32; CELLS * CELLS * side * side];
         for (cell, &[x0, y0, x1, y1]) in regions.iter().enumerate() {
-            let (cx, cy) = (cell % CELLS, cell / CELLS);
             for v in 0..side {
                 // The centre of patch pixel v, in the region's pixels.
                 let y = y0 + (2 * v + 1) * (y1 - y0) / (2 * side);
                 for u in 0..side {
                     let x = x0 + (2 * u + 1) * (x1 - x0) / (2 * side);
-                    source[(cy * side + v) * width + cx * side + u] = (y * size + x) as u32;
+                    source[(cell * side + v) * side + u] = (y * size + x) as u32;
                 }
             }
         }
@@ -154,30 +155,58 @@ impl Mosaic {
     }
 }
 
-/// RGB u8 `[n, 3, s, s]` to f32 channels last, `[n, s, s, 3]` or through a mosaic `[n, 7 ·
-/// side, 7 · side, 3]`: in [0, 1], or less a `background` frame in [-1, 1], so that what the
-/// empty world shows reads as zero.
+/// RGB u8 `[n, 3, s, s]` to f32 channels last, `[n, s, s, 3]`, or through a mosaic its
+/// patches `[n, 7, 7, side · side · 3]`: in [0, 1], or less a `background` frame in [-1, 1],
+/// so that what the empty world shows reads as zero.
 fn channels_last(pixels: &[u8], n: usize, size: usize, background: Option<&[u8]>, mosaic: Option<&Mosaic>, dev: &Device) -> Result<Tensor> {
     let plane = size * size;
-    let width = mosaic.map_or(size, |m| CELLS * m.side);
-    let out = width * width;
+    let out = mosaic.map_or(plane, |m| m.source.len());
     let mut x = vec![0f32; n * 3 * out];
-    let value = |img: &[u8], i: usize| (img[i] as f32 - background.map_or(0.0, |b| b[i] as f32)) * (1.0 / 255.0);
-    for (k, img) in pixels.chunks_exact(3 * plane).enumerate() {
-        let dst = &mut x[k * 3 * out..(k + 1) * 3 * out];
-        for c in 0..3 {
-            let channel = dst.iter_mut().skip(c).step_by(3);
-            match mosaic {
-                Some(m) => channel.zip(m.source.iter()).for_each(|(d, &p)| *d = value(img, c * plane + p as usize)),
-                None => channel.enumerate().for_each(|(p, d)| *d = value(img, c * plane + p)),
+    let scale = 1.0 / 255.0;
+    for (img, dst) in pixels.chunks_exact(3 * plane).zip(x.chunks_exact_mut(3 * out)) {
+        for (p, d) in dst.chunks_exact_mut(3).enumerate() {
+            let at = mosaic.map_or(p, |m| m.source[p] as usize);
+            for (c, d) in d.iter_mut().enumerate() {
+                let i = c * plane + at;
+                *d = (img[i] as f32 - background.map_or(0.0, |b| b[i] as f32)) * scale;
             }
         }
     }
-    Ok(Tensor::from_vec(x, (n, width, width, 3), dev)?)
+    let shape = match mosaic {
+        Some(m) => (n, CELLS, CELLS, 3 * m.side * m.side),
+        None => (n, size, size, 3),
+    };
+    Ok(Tensor::from_vec(x, shape, dev)?)
 }
 
 /// `[n, h, w, d]` → `[n, h · w, d]`.
 fn flatten(y: Tensor) -> Result<Tensor> {
     let (n, h, w, d) = y.dims4()?;
     Ok(y.reshape((n, h * w, d))?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_patch_reads_its_own_cell_s_region_row_by_row() {
+        let size = 64;
+        let renderer = Renderer::new(size).unwrap();
+        for view in [View::Top, View::Side] {
+            let regions = renderer.cell_regions(view);
+            let m = Mosaic::new(&renderer, view, size);
+            let patch = m.side * m.side;
+            for (cell, &[x0, y0, x1, y1]) in regions.iter().enumerate() {
+                let pixels = &m.source[cell * patch..(cell + 1) * patch];
+                let at = |i: usize| ((pixels[i] as usize) % size, (pixels[i] as usize) / size);
+                for i in 0..patch {
+                    let (x, y) = at(i);
+                    assert!((x0..x1.max(x0 + 1)).contains(&x) && (y0..y1.max(y0 + 1)).contains(&y), "{view:?} cell {cell} pixel {i} at ({x}, {y})");
+                }
+                // Row-major within the patch: x grows along a row, y down the rows.
+                assert!(at(0).0 <= at(m.side - 1).0 && at(0).1 <= at(patch - 1).1, "{view:?} cell {cell}");
+            }
+        }
+    }
 }
