@@ -134,12 +134,21 @@ struct LayerNormGrad {
     eps: f32,
 }
 
-/// Mean and 1/σ of one row.
+/// Mean and 1/σ of one row, summed in eight independent lanes: a plain sum is one chain of
+/// dependent additions, which kept the layer norms at an eighth of a step.
 #[inline(always)]
 fn moments(x: &[f32], eps: f32) -> (f32, f32) {
     let n = x.len() as f32;
-    let mean = x.iter().sum::<f32>() / n;
-    let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    let mean = sum_of(x) / n;
+    let mut lanes = [0f32; 8];
+    let chunks = x.chunks_exact(8);
+    let tail: f32 = chunks.remainder().iter().map(|v| (v - mean) * (v - mean)).sum();
+    for c in chunks {
+        for k in 0..8 {
+            lanes[k] += (c[k] - mean) * (c[k] - mean);
+        }
+    }
+    let var = (lanes.iter().sum::<f32>() + tail) / n;
     (mean, 1.0 / (var + eps).sqrt())
 }
 
@@ -159,19 +168,17 @@ fn layer_norm_rows(x: &[f32], w: &[f32], b: &[f32], eps: f32, y: &mut [f32]) {
 #[inline(always)]
 fn layer_norm_grad_rows(x: &[f32], w: &[f32], g: &[f32], eps: f32, dx: &mut [f32], acc: &mut [f32]) {
     let d = w.len();
-    let (mut gw, mut sums) = (vec![0f32; d], vec![0f64; 2 * d]);
+    let (mut gw, mut xh, mut sums) = (vec![0f32; d], vec![0f32; d], vec![0f64; 2 * d]);
     for ((dx, x), g) in dx.chunks_exact_mut(d).zip(x.chunks_exact(d)).zip(g.chunks_exact(d)) {
         let (mean, rstd) = moments(x, eps);
-        let (mut sum_gw, mut sum_gw_xhat) = (0f32, 0f32);
         for k in 0..d {
             let xhat = (x[k] - mean) * rstd;
             gw[k] = g[k] * w[k];
-            sum_gw += gw[k];
-            sum_gw_xhat += gw[k] * xhat;
+            xh[k] = xhat;
             sums[k] += (g[k] * xhat) as f64;
             sums[d + k] += g[k] as f64;
         }
-        let (m1, m2) = (sum_gw / d as f32, sum_gw_xhat / d as f32);
+        let (m1, m2) = (sum_of(&gw) / d as f32, dot(&gw, &xh) / d as f32);
         for k in 0..d {
             let xhat = (x[k] - mean) * rstd;
             dx[k] = rstd * (gw[k] - m1 - xhat * m2);
