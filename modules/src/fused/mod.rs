@@ -626,7 +626,7 @@ fn wide<R>(f: impl FnOnce() -> R) -> R {
 }
 
 /// Runs `f(k, chunk)` for the `size`-element chunks of `out` on candle's CPU worker pool.
-fn par_chunks(out: &mut [f32], size: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+pub(crate) fn par_chunks(out: &mut [f32], size: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
     let (len, ptr) = (out.len(), Shared(out.as_mut_ptr()));
     par_items(len.div_ceil(size), |k| {
         let start = k * size;

@@ -163,7 +163,9 @@ fn channels_last(pixels: &[u8], n: usize, size: usize, background: Option<&[u8]>
     let out = mosaic.map_or(plane, |m| m.source.len());
     let mut x = vec![0f32; n * 3 * out];
     let scale = 1.0 / 255.0;
-    for (img, dst) in pixels.chunks_exact(3 * plane).zip(x.chunks_exact_mut(3 * out)) {
+    // One image per parallel task.
+    crate::fused::par_chunks(&mut x, 3 * out, |k, dst| {
+        let img = &pixels[k * 3 * plane..(k + 1) * 3 * plane];
         for (p, d) in dst.chunks_exact_mut(3).enumerate() {
             let at = mosaic.map_or(p, |m| m.source[p] as usize);
             for (c, d) in d.iter_mut().enumerate() {
@@ -171,7 +173,7 @@ fn channels_last(pixels: &[u8], n: usize, size: usize, background: Option<&[u8]>
                 *d = (img[i] as f32 - background.map_or(0.0, |b| b[i] as f32)) * scale;
             }
         }
-    }
+    });
     let shape = match mosaic {
         Some(m) => (n, CELLS, CELLS, 3 * m.side * m.side),
         None => (n, size, size, 3),
