@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Gpt2Config;
 use crate::error::{ModelError, Result};
-use crate::fused::{Gpt2Block, Span};
+use crate::fused::{Gpt2Block, Span, gpt2_block};
 use crate::nn::{Dense, LayerNorm};
 use crate::perception::Observation;
 use crate::pointer::{Pointer, PointerRead};
@@ -56,8 +56,9 @@ impl Block {
         })
     }
 
-    /// The block on `x` `[N, d]` holding the sequences `spans` (padded ones off the CPU).
-    fn forward(&self, x: &Tensor, spans: &[Span]) -> candle_core::Result<Tensor> {
+    /// The block on `x` `[N, d]` holding the sequences `spans` (padded ones off the CPU); with
+    /// `tail`, the output of each sequence's last `tail` positions alone ([`gpt2_block`]).
+    fn forward(&self, x: &Tensor, spans: &[Span], tail: Option<usize>) -> candle_core::Result<Tensor> {
         if x.device().is_cpu() {
             let params = [
                 &self.ln_1.weight,
@@ -74,11 +75,15 @@ impl Block {
                 &self.mlp_proj.bias,
             ];
             let shape = Gpt2Block { d: self.ln_1.weight.dim(0)?, inner: self.c_fc.weight.dim(1)?, heads: self.attn.heads, eps: self.ln_1.eps as f32 };
-            return crate::fused::gpt2_block(x, &params, shape, spans);
+            return gpt2_block(x, &params, shape, spans, tail);
         }
         let (b, t) = (spans.len(), spans.first().map_or(0, |s| s.len));
         let prefix: Vec<usize> = spans.iter().map(|s| s.prefix).collect();
-        self.forward_composed(&x.reshape((b, t, ()))?, &prefix)?.reshape(x.shape())
+        let z = self.forward_composed(&x.reshape((b, t, ()))?, &prefix)?;
+        match tail {
+            None => z.reshape(x.shape()),
+            Some(q) => z.narrow(1, t - q, q)?.reshape((b * q, ())),
+        }
     }
 
     /// The same block from the single operations (other devices, and the check of the fused one).
@@ -201,15 +206,21 @@ impl Controller {
     pub fn transform(&self, x: &Tensor, prefix: &[usize]) -> candle_core::Result<Tensor> {
         let (b, t, d) = x.dims3()?;
         let positions: Vec<u32> = (0..b).flat_map(|_| 0..t as u32).collect();
-        self.transform_at(&x.reshape((b * t, d))?, &Span::padded(b, t, prefix), &positions)?.reshape((b, t, d))
+        self.transform_at(&x.reshape((b * t, d))?, &Span::padded(b, t, prefix), &positions, None)?.reshape((b, t, d))
     }
 
     /// The final hidden states `[N, d]` of input embeddings `x` `[N, d]` holding the sequences
-    /// `spans`, with each position's position id (`[N]`).
-    fn transform_at(&self, x: &Tensor, spans: &[Span], positions: &[u32]) -> candle_core::Result<Tensor> {
+    /// `spans`, with each position's position id (`[N]`); with `tail`, those of each sequence's
+    /// last `tail` positions alone, `[spans · tail, d]`, where the last block runs on them
+    /// alone past attention.
+    fn transform_at(&self, x: &Tensor, spans: &[Span], positions: &[u32], tail: Option<usize>) -> candle_core::Result<Tensor> {
         let mut h = self.embed_positions(x, positions)?;
-        for b in &self.blocks {
-            h = b.forward(&h, spans)?;
+        for (k, b) in self.blocks.iter().enumerate() {
+            h = b.forward(&h, spans, tail.filter(|_| k + 1 == self.blocks.len()))?;
+        }
+        if let (Some(q), true) = (tail, self.blocks.is_empty()) {
+            let rows: Vec<u32> = spans.iter().flat_map(|s| (s.start + s.len - q..s.start + s.len).map(|i| i as u32)).collect();
+            h = h.index_select(&Tensor::from_vec(rows, spans.len() * q, h.device())?, 0)?;
         }
         self.ln_f.forward(&h)
     }
@@ -236,8 +247,13 @@ impl Controller {
     fn forward_with(&self, obs: &Tensor, prompts: &Prompts, extra: usize) -> Result<Tensor> {
         let (b, _, d) = obs.dims3()?;
         let q = self.action_tokens();
-        let input = self.inputs(obs, prompts, extra, obs.device().is_cpu())?;
-        let hidden = self.transform_at(&input.x, &input.spans, &input.positions)?;
+        let packed = obs.device().is_cpu();
+        let input = self.inputs(obs, prompts, extra, packed)?;
+        // Packed, each row ends with its queries: only they go through the last block's MLP.
+        if packed {
+            return Ok(self.transform_at(&input.x, &input.spans, &input.positions, Some(q))?.reshape((b, q, d))?);
+        }
+        let hidden = self.transform_at(&input.x, &input.spans, &input.positions, None)?;
         Ok(hidden.index_select(&Tensor::from_vec(input.gather, b * q, obs.device())?, 0)?.reshape((b, q, d))?)
     }
 

@@ -22,7 +22,8 @@ pub struct Gpt2Block {
     pub eps: f32,
 }
 
-/// What the forward keeps for the backward (rows: the `N` positions).
+/// What the forward keeps for the backward: `ln1` and `qkv` of the `N` positions, the rest of
+/// the `M` positions the block answers for (all, or each sequence's tail).
 struct Saved {
     ln1: Vec<f32>,
     qkv: Vec<f32>,
@@ -76,13 +77,13 @@ impl Gpt2Block {
     }
 
     /// The forward on `x` `[N, d]` (flat) holding the sequences `spans`, returning the output
-    /// and what the backward needs.
-    fn run(&self, x: &[f32], p: &[&[f32]; 12], spans: &[Span]) -> (Vec<f32>, Saved) {
+    /// (with `tail`, of each sequence's last `tail` positions alone) and what the backward needs.
+    fn run(&self, x: &[f32], p: &[&[f32]; 12], spans: &[Span], tail: Option<usize>) -> (Vec<f32>, Saved) {
         let ln1 = layer_norm_fwd(x, p[0], p[1], self.eps);
         let qkv = linear_fwd(&ln1, p[2], p[3]);
-        let y = attention_fwd(&qkv, self.d, self.heads, spans);
+        let y = attention_fwd(&qkv, self.d, self.heads, spans, tail);
         let mut x1 = linear_fwd(&y, p[4], p[5]);
-        x1.iter_mut().zip(x).for_each(|(a, b)| *a += b);
+        add_residual(&mut x1, x, spans, tail, self.d);
         let ln2 = layer_norm_fwd(&x1, p[6], p[7], self.eps);
         let u = linear_fwd(&ln2, p[8], p[9]);
         let h = gelu_fwd(&u);
@@ -92,11 +93,36 @@ impl Gpt2Block {
     }
 }
 
+/// `answered += all` at the positions the block answers for: every one, or with `tail` the
+/// last `tail` of each sequence (rows `d` wide), which `answered` holds packed.
+fn add_residual(answered: &mut [f32], all: &[f32], spans: &[Span], tail: Option<usize>, d: usize) {
+    let Some(q) = tail else {
+        return answered.iter_mut().zip(all).for_each(|(a, b)| *a += b);
+    };
+    for (k, s) in spans.iter().enumerate() {
+        let from = &all[(s.start + s.len - q) * d..(s.start + s.len) * d];
+        answered[k * q * d..(k + 1) * q * d].iter_mut().zip(from).for_each(|(a, b)| *a += b);
+    }
+}
+
+/// `all += answered` at the positions [`add_residual`] reads: the residual's gradient.
+fn add_residual_grad(all: &mut [f32], answered: &[f32], spans: &[Span], tail: Option<usize>, d: usize) {
+    let Some(q) = tail else {
+        return all.iter_mut().zip(answered).for_each(|(a, b)| *a += b);
+    };
+    for (k, s) in spans.iter().enumerate() {
+        let to = &mut all[(s.start + s.len - q) * d..(s.start + s.len) * d];
+        to.iter_mut().zip(&answered[k * q * d..(k + 1) * q * d]).for_each(|(a, b)| *a += b);
+    }
+}
+
 /// The operation: a block and, once the forward has run, what it saved.
 struct BlockOp {
     block: Gpt2Block,
     /// The sequences of the input's positions.
     spans: Vec<Span>,
+    /// Only the last `tail` positions of each sequence wanted.
+    tail: Option<usize>,
     saved: Mutex<Option<Saved>>,
     keep: bool,
 }
@@ -123,11 +149,15 @@ impl CustomOp2 for BlockOp {
         let x = slice(s1, l1, self.name())?;
         let p = self.block.split(slice(s2, l2, self.name())?)?;
         Span::check(&self.spans, positions_of(l1, self.block.d)?)?;
-        let (z, saved) = self.block.run(x, &p, &self.spans);
+        let (z, saved) = self.block.run(x, &p, &self.spans, self.tail);
         if self.keep {
             *self.saved.lock().expect("not poisoned") = Some(saved);
         }
-        Ok((CpuStorage::F32(z), l1.shape().clone()))
+        let shape = match self.tail {
+            None => l1.shape().clone(),
+            Some(q) => Shape::from((self.spans.len() * q, self.block.d)),
+        };
+        Ok((CpuStorage::F32(z), shape))
     }
 
     fn bwd(&self, x: &Tensor, packed: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
@@ -151,7 +181,7 @@ impl candle_core::CustomOp3 for BlockGrad<'_> {
         // The forward's buffers, or the forward again when it did not keep them.
         let s = match self.op.saved.lock().expect("not poisoned").take() {
             Some(s) => s,
-            None => blk.run(x, &p, &self.op.spans).1,
+            None => blk.run(x, &p, &self.op.spans, self.op.tail).1,
         };
         let sizes = blk.sizes();
         let mut out = vec![0f32; x.len() + sizes.iter().sum::<usize>()];
@@ -164,7 +194,7 @@ impl candle_core::CustomOp3 for BlockGrad<'_> {
             rest = r;
         }
         let [g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11]: [&mut [f32]; 12] = grads.try_into().expect("twelve");
-        let rows = x.len() / blk.d;
+        let rows = dz.len() / blk.d;
         // z = x₁ + h W₁₀ + b₁₁.
         let mut dh = vec![0f32; rows * blk.inner];
         linear_bwd(&s.h, p[10], dz, &mut dh, g10, g11);
@@ -180,13 +210,13 @@ impl candle_core::CustomOp3 for BlockGrad<'_> {
         // x₁ = x + y W₄ + b₅, y = attention(qkv), qkv = ln₁(x) W₂ + b₃.
         let mut dy = vec![0f32; rows * blk.d];
         linear_bwd(&s.y, p[4], &dx1, &mut dy, g4, g5);
-        let dqkv = attention_bwd(&s.qkv, &dy, blk.d, blk.heads, &self.op.spans);
-        let mut dln1 = vec![0f32; rows * blk.d];
+        let dqkv = attention_bwd(&s.qkv, &dy, blk.d, blk.heads, &self.op.spans, self.op.tail);
+        let mut dln1 = vec![0f32; x.len()];
         linear_bwd(&s.ln1, p[2], &dqkv, &mut dln1, g2, g3);
         layer_norm_bwd(x, p[0], &dln1, blk.eps, dx, &mut sums);
         g0.copy_from_slice(&sums[..blk.d]);
         g1.copy_from_slice(&sums[blk.d..]);
-        dx.iter_mut().zip(&dx1).for_each(|(a, b)| *a += b);
+        add_residual_grad(dx, &dx1, &self.op.spans, self.op.tail, blk.d);
         let len = out.len();
         Ok((CpuStorage::F32(out), Shape::from(len)))
     }
@@ -194,14 +224,22 @@ impl candle_core::CustomOp3 for BlockGrad<'_> {
 
 /// The block on `x` `[.., d]`, whose positions hold the sequences `spans` (padded
 /// [`Span::padded`] or packed [`Span::packed`]), with `params` in [`Gpt2Block::PARAMS`] order.
-/// CPU only: the controller composes candle's operations on other devices.
-pub fn gpt2_block(x: &Tensor, params: &[&Tensor; 12], block: Gpt2Block, spans: &[Span]) -> Result<Tensor> {
+/// With `tail`, the output is the last `tail` positions of each sequence alone, `[spans ·
+/// tail, d]`: past attention, the block runs on those alone (a last block whose other
+/// outputs nothing reads). CPU only: the controller composes candle's operations on other
+/// devices.
+pub fn gpt2_block(x: &Tensor, params: &[&Tensor; 12], block: Gpt2Block, spans: &[Span], tail: Option<usize>) -> Result<Tensor> {
     Span::check(spans, x.elem_count() / block.d.max(1))?;
+    if let Some(q) = tail
+        && let Some(s) = spans.iter().find(|s| s.len < q)
+    {
+        return Err(candle_core::Error::Msg(format!("the span {s:?} is shorter than the tail of {q} positions")));
+    }
     let flat = params.iter().map(|p| p.flatten_all()).collect::<Result<Vec<_>>>()?;
     let packed = Tensor::cat(&flat, 0)?;
     // Keep the activations only when a backward may follow.
     let keep = x.track_op() || packed.track_op();
-    x.contiguous()?.apply_op2(&packed, BlockOp { block, spans: spans.to_vec(), saved: Mutex::new(None), keep })
+    x.contiguous()?.apply_op2(&packed, BlockOp { block, spans: spans.to_vec(), tail, saved: Mutex::new(None), keep })
 }
 
 #[cfg(test)]
@@ -234,7 +272,7 @@ mod tests {
         let p: Vec<&Tensor> = params.iter().map(|v| v.as_tensor()).collect();
         let x = var(&[2, 7, d], 1.0, 20);
         let prefix = [5, 0];
-        let z = gpt2_block(x.as_tensor(), &p.clone().try_into().unwrap(), block, &Span::padded(2, 7, &prefix)).unwrap();
+        let z = gpt2_block(x.as_tensor(), &p.clone().try_into().unwrap(), block, &Span::padded(2, 7, &prefix), None).unwrap();
         let xt = x.as_tensor();
         let a = linear(&prefix_attention(&linear(&layer_norm(xt, p[0], p[1], 1e-5).unwrap(), p[2], p[3]).unwrap(), 3, &prefix).unwrap(), p[4], p[5]).unwrap();
         let x1 = (xt + a).unwrap();
@@ -267,8 +305,8 @@ mod tests {
         let keep: Vec<u32> = lens.iter().enumerate().flat_map(|(r, &n)| (0..n).map(move |k| (r * t + k) as u32)).collect();
         let keep = Tensor::new(keep.as_slice(), &Device::Cpu).unwrap();
         let packed = Var::from_tensor(&padded.as_tensor().reshape((3 * t, d)).unwrap().index_select(&keep, 0).unwrap()).unwrap();
-        let z_padded = gpt2_block(padded.as_tensor(), &p, block, &Span::padded(3, t, &prefix)).unwrap().reshape((3 * t, d)).unwrap();
-        let z_packed = gpt2_block(packed.as_tensor(), &p, block, &Span::packed(&lens, &prefix)).unwrap();
+        let z_padded = gpt2_block(padded.as_tensor(), &p, block, &Span::padded(3, t, &prefix), None).unwrap().reshape((3 * t, d)).unwrap();
+        let z_packed = gpt2_block(packed.as_tensor(), &p, block, &Span::packed(&lens, &prefix), None).unwrap();
         let z_kept = z_padded.index_select(&keep, 0).unwrap();
         assert!(rel(&z_packed, &z_kept) < 1e-6, "output: {}", rel(&z_packed, &z_kept));
         // A loss on the kept positions alone: padding gets no gradient, so the parameters' match.
@@ -283,7 +321,40 @@ mod tests {
             let e = rel(ours.get(v.as_tensor()).unwrap(), theirs.get(v.as_tensor()).unwrap());
             assert!(e < 1e-5, "d {name}: {e}");
         }
-        let bad = gpt2_block(packed.as_tensor(), &p, block, &Span::packed(&[7, 3, 6], &prefix)).unwrap_err().to_string();
+        let bad = gpt2_block(packed.as_tensor(), &p, block, &Span::packed(&[7, 3, 6], &prefix), None).unwrap_err().to_string();
         assert!(bad.contains("does not fit in 15 positions"), "{bad}");
+    }
+
+    #[test]
+    fn a_block_asked_for_the_tails_gives_the_full_block_s_last_positions_and_the_same_gradients() {
+        let block = Gpt2Block { d: 24, inner: 40, heads: 3, eps: 1e-5 };
+        let (d, i) = (block.d, block.inner);
+        let shapes: [Vec<usize>; 12] =
+            [vec![d], vec![d], vec![d, 3 * d], vec![3 * d], vec![d, d], vec![d], vec![d], vec![d], vec![d, i], vec![i], vec![i, d], vec![d]];
+        let params: Vec<Var> = shapes.iter().enumerate().map(|(k, s)| var(s, 0.4, k + 5)).collect();
+        let p: [&Tensor; 12] = params.iter().map(|v| v.as_tensor()).collect::<Vec<_>>().try_into().unwrap();
+        let (lens, prefix, q) = ([7usize, 3, 5], [5usize, 0, 2], 2);
+        let spans = Span::packed(&lens, &prefix);
+        let x = var(&[15, d], 1.0, 40);
+        let tails: Vec<u32> = spans.iter().flat_map(|s| (s.start + s.len - q..s.start + s.len).map(|k| k as u32)).collect();
+        let tails = Tensor::new(tails.as_slice(), &Device::Cpu).unwrap();
+        let full = gpt2_block(x.as_tensor(), &p, block, &spans, None).unwrap().index_select(&tails, 0).unwrap();
+        let tail = gpt2_block(x.as_tensor(), &p, block, &spans, Some(q)).unwrap();
+        assert_eq!(tail.dims(), &[3 * q, d]);
+        assert!(rel(&tail, &full) < 1e-6, "output: {}", rel(&tail, &full));
+        let g: Vec<f32> = (0..tail.elem_count()).map(|k| (k as f32 * 0.41).cos()).collect();
+        let g = Tensor::from_vec(g, tail.shape(), &Device::Cpu).unwrap();
+        let ours = (tail * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        let theirs = (full * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        let e = rel(ours.get(x.as_tensor()).unwrap(), theirs.get(x.as_tensor()).unwrap());
+        assert!(e < 1e-5, "dx: {e}");
+        for (name, v) in Gpt2Block::PARAMS.iter().zip(&params) {
+            let e = rel(ours.get(v.as_tensor()).unwrap(), theirs.get(v.as_tensor()).unwrap());
+            // The products run in other shapes, and ln_1's small gradients sum terms that
+            // cancel: float noise reaches a few 1e-5 of them.
+            assert!(e < 1e-4, "d {name}: {e}");
+        }
+        let bad = gpt2_block(x.as_tensor(), &p, block, &spans, Some(4)).unwrap_err().to_string();
+        assert!(bad.contains("shorter than the tail of 4"), "{bad}");
     }
 }

@@ -695,12 +695,13 @@ fn head_views(qkv: *const f32, start: usize, h: usize, (d, dh): (usize, usize)) 
     [0, 1, 2].map(|k| Mat(unsafe { base.add(k * d) }, 3 * d, 1))
 }
 
-/// `S ← softmax(scale · S)` row by row over the keys `0..=i` of `S [T, T]`, zero above the
-/// diagonal (the causal mask), or over the first `prefix` keys where `i` is inside them.
+/// `S ← softmax(scale · S)` row by row over the keys `0..=i` of `S [rows, T]`, row `r` being
+/// query position `i = first + r`, zero past them (the causal mask), or over the first
+/// `prefix` keys where `i` is inside them.
 #[inline(always)]
-fn causal_softmax(s: &mut [f32], t: usize, scale: f32, prefix: usize) {
-    for (i, row) in s.chunks_exact_mut(t).enumerate() {
-        let (seen, masked) = row.split_at_mut((i + 1).max(prefix).min(t));
+fn causal_softmax(s: &mut [f32], t: usize, scale: f32, prefix: usize, first: usize) {
+    for (r, row) in s.chunks_exact_mut(t).enumerate() {
+        let (seen, masked) = row.split_at_mut((first + r + 1).max(prefix).min(t));
         for v in seen.iter_mut() {
             *v *= scale;
         }
@@ -709,20 +710,31 @@ fn causal_softmax(s: &mut [f32], t: usize, scale: f32, prefix: usize) {
     }
 }
 
-/// Sequence `item / heads`, head `item % heads` of [`CausalAttention`]: `P = softmax(Q Kᵀ/√dh)`,
-/// `Y = P V`, written into `y` `[N, d]`.
+/// Which queries of sequence `s` (number `index`) attention answers: from position `first`
+/// of it, `rows` of them, written from output row `out`. Every position (`tail` `None`), or
+/// its last `tail` alone, packed `tail` a sequence.
 #[inline(always)]
-fn attention_item(qkv: &[f32], y: Shared, item: usize, heads: usize, spans: &[Span], (d, dh): (usize, usize)) {
+fn queries_of(s: Span, index: usize, tail: Option<usize>) -> (usize, usize, usize) {
+    match tail {
+        None => (0, s.len, s.start),
+        Some(q) => (s.len - q, q, index * q),
+    }
+}
+
+/// Sequence `item / heads`, head `item % heads` of [`CausalAttention`]: `P = softmax(Q Kᵀ/√dh)`,
+/// `Y = P V`, written into `y`.
+#[inline(always)]
+fn attention_item(qkv: &[f32], y: Shared, item: usize, spans: &[Span], tail: Option<usize>, (heads, d, dh): (usize, usize, usize)) {
     let (s, h) = (spans[item / heads], item % heads);
-    let t = s.len;
+    let (t, (first, rows, out_row)) = (s.len, queries_of(s, item / heads, tail));
     let [q, k, v] = head_views(qkv.as_ptr(), s.start, h, (d, dh));
-    let mut p = vec![0f32; t * t];
+    let mut p = vec![0f32; rows * t];
     let out = y;
     // SAFETY: the views lie inside qkv; item (s, h) alone writes head h's columns of s's rows of y.
     unsafe {
-        gemm_raw(p.as_mut_ptr(), t, (t, t, dh), q, k.t(), false);
-        causal_softmax(&mut p, t, 1.0 / (dh as f32).sqrt(), s.prefix);
-        gemm_raw(out.0.add(s.start * d + h * dh), d, (t, dh, t), Mat(p.as_ptr(), t, 1), v, false);
+        gemm_raw(p.as_mut_ptr(), t, (rows, t, dh), q.rows_from(first), k.t(), false);
+        causal_softmax(&mut p, t, 1.0 / (dh as f32).sqrt(), s.prefix, first);
+        gemm_raw(out.0.add(out_row * d + h * dh), d, (rows, dh, t), Mat(p.as_ptr(), t, 1), v, false);
     }
 }
 
@@ -730,20 +742,21 @@ fn attention_item(qkv: &[f32], y: Shared, item: usize, heads: usize, spans: &[Sp
 /// recomputed, `dP = dY Vᵀ`, `dS = P ∘ (dP − rowsum(P ∘ dP)) / √dh`, then `dQ = dS K`,
 /// `dK = dSᵀ Q`, `dV = Pᵀ dY`, written into `dqkv` `[N, 3d]`.
 #[inline(always)]
-fn attention_grad_item(qkv: &[f32], dy: &[f32], dqkv: Shared, item: usize, heads: usize, spans: &[Span], (d, dh): (usize, usize)) {
+fn attention_grad_item(qkv: &[f32], dy: &[f32], dqkv: Shared, item: usize, spans: &[Span], tail: Option<usize>, (heads, d, dh): (usize, usize, usize)) {
     let (s, h) = (spans[item / heads], item % heads);
-    let t = s.len;
+    let (t, (first, rows, out_row)) = (s.len, queries_of(s, item / heads, tail));
     let scale = 1.0 / (dh as f32).sqrt();
     let [q, k, v] = head_views(qkv.as_ptr(), s.start, h, (d, dh));
-    let dyh = Mat(dy[s.start * d + h * dh..].as_ptr(), d, 1);
-    let (mut p, mut ds) = (vec![0f32; t * t], vec![0f32; t * t]);
+    let q = q.rows_from(first);
+    let dyh = Mat(dy[out_row * d + h * dh..].as_ptr(), d, 1);
+    let (mut p, mut ds) = (vec![0f32; rows * t], vec![0f32; rows * t]);
     let [dq, dk, dv] = head_views(dqkv.0, s.start, h, (d, dh));
     // SAFETY: the views lie inside their buffers; item (s, h) alone writes head h's columns of
     // s's rows of dqkv.
     unsafe {
-        gemm_raw(p.as_mut_ptr(), t, (t, t, dh), q, k.t(), false);
-        causal_softmax(&mut p, t, scale, s.prefix);
-        gemm_raw(ds.as_mut_ptr(), t, (t, t, dh), dyh, v.t(), false);
+        gemm_raw(p.as_mut_ptr(), t, (rows, t, dh), q, k.t(), false);
+        causal_softmax(&mut p, t, scale, s.prefix, first);
+        gemm_raw(ds.as_mut_ptr(), t, (rows, t, dh), dyh, v.t(), false);
         for (g, pr) in ds.chunks_exact_mut(t).zip(p.chunks_exact(t)) {
             let row = dot(pr, g);
             for (g, &pj) in g.iter_mut().zip(pr) {
@@ -751,34 +764,36 @@ fn attention_grad_item(qkv: &[f32], dy: &[f32], dqkv: Shared, item: usize, heads
             }
         }
         let (ps, dss) = (Mat(p.as_ptr(), t, 1), Mat(ds.as_ptr(), t, 1));
-        gemm_raw(dq.0 as *mut f32, 3 * d, (t, dh, t), dss, k, false);
-        gemm_raw(dk.0 as *mut f32, 3 * d, (t, dh, t), dss.t(), q, false);
-        gemm_raw(dv.0 as *mut f32, 3 * d, (t, dh, t), ps.t(), dyh, false);
+        gemm_raw(dq.rows_from(first).0 as *mut f32, 3 * d, (rows, dh, t), dss, k, false);
+        gemm_raw(dk.0 as *mut f32, 3 * d, (t, dh, rows), dss.t(), q, false);
+        gemm_raw(dv.0 as *mut f32, 3 * d, (t, dh, rows), ps.t(), dyh, false);
     }
 }
 
-/// Causal attention of packed `qkv [N, 3d]` to `[N, d]`, one (sequence, head) per item;
-/// positions no span covers stay zero.
-fn attention_fwd(qkv: &[f32], d: usize, heads: usize, spans: &[Span]) -> Vec<f32> {
-    let mut y = vec![0f32; qkv.len() / 3];
+/// Causal attention of packed `qkv [N, 3d]`, one (sequence, head) per item: `[N, d]`
+/// (positions no span covers stay zero), or with `tail` the last `tail` positions of each
+/// sequence alone, `[spans · tail, d]`.
+fn attention_fwd(qkv: &[f32], d: usize, heads: usize, spans: &[Span], tail: Option<usize>) -> Vec<f32> {
+    let rows = tail.map_or(qkv.len() / (3 * d), |q| spans.len() * q);
+    let mut y = vec![0f32; rows * d];
     let out = Shared(y.as_mut_ptr());
     par_items(spans.len() * heads, |item| {
         wide(
             #[inline(always)]
-            || attention_item(qkv, out, item, heads, spans, (d, d / heads)),
+            || attention_item(qkv, out, item, spans, tail, (heads, d, d / heads)),
         )
     });
     y
 }
 
 /// The gradient at `qkv` of [`attention_fwd`], given `dy` at its output.
-fn attention_bwd(qkv: &[f32], dy: &[f32], d: usize, heads: usize, spans: &[Span]) -> Vec<f32> {
+fn attention_bwd(qkv: &[f32], dy: &[f32], d: usize, heads: usize, spans: &[Span], tail: Option<usize>) -> Vec<f32> {
     let mut dqkv = vec![0f32; qkv.len()];
     let out = Shared(dqkv.as_mut_ptr());
     par_items(spans.len() * heads, |item| {
         wide(
             #[inline(always)]
-            || attention_grad_item(qkv, dy, out, item, heads, spans, (d, d / heads)),
+            || attention_grad_item(qkv, dy, out, item, spans, tail, (heads, d, d / heads)),
         )
     });
     dqkv
@@ -792,7 +807,7 @@ impl CustomOp1 for CausalAttention {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, t, d, _) = attention_dims(l, self.heads)?;
         let spans = Span::padded(b, t, &self.prefix);
-        Ok((CpuStorage::F32(attention_fwd(slice(s, l, self.name())?, d, self.heads, &spans)), Shape::from((b, t, d))))
+        Ok((CpuStorage::F32(attention_fwd(slice(s, l, self.name())?, d, self.heads, &spans, None)), Shape::from((b, t, d))))
     }
 
     fn bwd(&self, qkv: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -808,7 +823,7 @@ impl CustomOp2 for CausalAttentionGrad {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, t, d, _) = attention_dims(l1, self.heads)?;
         let spans = Span::padded(b, t, &self.prefix);
-        Ok((CpuStorage::F32(attention_bwd(slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, d, self.heads, &spans)), l1.shape().clone()))
+        Ok((CpuStorage::F32(attention_bwd(slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, d, self.heads, &spans, None)), l1.shape().clone()))
     }
 }
 
