@@ -266,9 +266,13 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     }
     let parameters = CoinModel::build(&cfg, &obs, &acts, Source::Fresh, &Learning::none(), &Device::Cpu)?.parameter_count();
     let mut result = json!({"preset": args.preset.to_string(), "parameters": parameters, "rounds": args.rounds, "batches": rows, "inference": inference_rows});
+    let mut machine = cpu_name();
     if let Some(first) = theirs.first() {
         result["torch_version"] = first["torch_version"].clone();
+        let version = first["torch_version"].as_str().unwrap_or("?");
+        machine += &format!(", PyTorch {} with 2 threads", version.split('+').next().unwrap_or(version));
     }
+    result["machine"] = json!(machine);
     if let Some(e) = torch_error {
         result["torch_error"] = json!(e);
     }
@@ -278,6 +282,17 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         std::fs::write(&p, &text)?;
     }
     Ok(())
+}
+
+/// This machine's CPU as the results name it: cores, model and whether it has AVX-512 (which
+/// PyTorch's kernels use and the `gemm` crate's do not), from /proc/cpuinfo.
+fn cpu_name() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |name: &str| info.lines().find(|l| l.starts_with(name)).and_then(|l| l.split_once(':')).map(|(_, v)| v.trim().to_string());
+    let model = field("model name").unwrap_or_else(|| "an unknown CPU".into());
+    let avx512 = field("flags").is_some_and(|f| f.split_whitespace().any(|x| x == "avx512f"));
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    format!("{cores} cores of {model}{}", if avx512 { " (AVX-512)" } else { "" })
 }
 
 /// One round of our side: a fresh model and optimizer per batch size trained on its batches
