@@ -2,7 +2,7 @@
 //! `docs/performance.md` between `<!-- bench:NAME -->` and `<!-- /bench:NAME -->` whose
 //! `bench/results/NAME.json` exists is written anew from that file, as one line naming the
 //! machine and the benchmark's tables. The machine is the JSON's own (`machine`, `cpu` or `host`,
-//! where one is a string); no result file records one yet, so the block's `Measured on` line is
+//! where one is a string); where the file records none, the block's `Measured on` line is
 //! kept. A table no result holds (training's forward and backward per module, printed only under
 //! `COIN_BENCH_PARTS=1`) is kept as the block has it. Blocks without a result file (the world,
 //! the process graph) are left as they are.
@@ -89,7 +89,7 @@ fn remake(doc: &str, results: &Path) -> anyhow::Result<Remade> {
             Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
         };
         let json: Value = serde_json::from_str(&json).with_context(|| format!("{}: not JSON", path.display()))?;
-        let new = block(&b.name, &json, old, &path).with_context(|| format!("{}: the {} tables", path.display(), b.name))?;
+        let new = block(&b.name, &json, old).with_context(|| format!("{}: the {} tables", path.display(), b.name))?;
         if new != old {
             let line = old.lines().zip(new.lines()).position(|(o, n)| o != n).unwrap_or(old.lines().count().min(new.lines().count()));
             eprintln!(
@@ -151,7 +151,7 @@ fn blocks(doc: &str) -> anyhow::Result<Vec<Block>> {
 }
 
 /// A block's new text: the machine's line, then the tables, a blank line between each two.
-fn block(name: &str, json: &Value, old: &str, path: &Path) -> anyhow::Result<String> {
+fn block(name: &str, json: &Value, old: &str) -> anyhow::Result<String> {
     let j = J { v: json, at: String::new() };
     let (tables, keep): (Vec<String>, &[&str]) = match name {
         "train" => (train(&j)?, &["| module"]),
@@ -164,7 +164,8 @@ fn block(name: &str, json: &Value, old: &str, path: &Path) -> anyhow::Result<Str
     };
     let machine = ["machine", "cpu", "host"].iter().find_map(|k| json[*k].as_str());
     let machine = match machine {
-        Some(m) => format!("Measured on {m} ({}).", path.display()),
+        // Named as the guide's reader finds it, wherever `--results` pointed.
+        Some(m) => format!("Measured on {m} (bench/results/{name}.json)."),
         None => old
             .lines()
             .find(|l| l.starts_with("Measured on"))

@@ -261,14 +261,20 @@ mod tests {
         num / b.iter().map(|y| y * y).sum::<f32>().sqrt().max(1e-12)
     }
 
-    #[test]
-    fn the_block_matches_its_single_operations_and_their_gradients() {
-        // Widths that are no multiples of the vector lanes.
+    /// A block with widths that are no multiples of the vector lanes, and its parameters, each
+    /// drawn at `scale(k)` from seed `seed + k`.
+    fn block_and_params(scale: impl Fn(usize, &[usize]) -> f32, seed: usize) -> (Gpt2Block, Vec<Var>) {
         let block = Gpt2Block { d: 24, inner: 40, heads: 3, eps: 1e-5 };
         let (d, i) = (block.d, block.inner);
         let shapes: [Vec<usize>; 12] =
             [vec![d], vec![d], vec![d, 3 * d], vec![3 * d], vec![d, d], vec![d], vec![d], vec![d], vec![d, i], vec![i], vec![i, d], vec![d]];
-        let params: Vec<Var> = shapes.iter().enumerate().map(|(k, s)| var(s, if s.len() == 1 && k % 2 == 0 && k != 4 { 1.0 } else { 0.3 }, k + 1)).collect();
+        (block, shapes.iter().enumerate().map(|(k, s)| var(s, scale(k, s), seed + k)).collect())
+    }
+
+    #[test]
+    fn the_block_matches_its_single_operations_and_their_gradients() {
+        let (block, params) = block_and_params(|k, s| if s.len() == 1 && k % 2 == 0 && k != 4 { 1.0 } else { 0.3 }, 1);
+        let d = block.d;
         let p: Vec<&Tensor> = params.iter().map(|v| v.as_tensor()).collect();
         let x = var(&[2, 7, d], 1.0, 20);
         let prefix = [5, 0];
@@ -293,11 +299,8 @@ mod tests {
 
     #[test]
     fn packed_sequences_give_what_their_padded_rows_give_and_the_same_gradients() {
-        let block = Gpt2Block { d: 24, inner: 40, heads: 3, eps: 1e-5 };
-        let (d, i) = (block.d, block.inner);
-        let shapes: [Vec<usize>; 12] =
-            [vec![d], vec![d], vec![d, 3 * d], vec![3 * d], vec![d, d], vec![d], vec![d], vec![d], vec![d, i], vec![i], vec![i, d], vec![d]];
-        let params: Vec<Var> = shapes.iter().enumerate().map(|(k, s)| var(s, 0.4, k + 3)).collect();
+        let (block, params) = block_and_params(|_, _| 0.4, 3);
+        let d = block.d;
         let p: [&Tensor; 12] = params.iter().map(|v| v.as_tensor()).collect::<Vec<_>>().try_into().unwrap();
         let (lens, prefix, t) = ([7usize, 3, 5], [5usize, 0, 2], 7);
         let padded = var(&[3, t, d], 1.0, 30);
@@ -327,11 +330,8 @@ mod tests {
 
     #[test]
     fn a_block_asked_for_the_tails_gives_the_full_block_s_last_positions_and_the_same_gradients() {
-        let block = Gpt2Block { d: 24, inner: 40, heads: 3, eps: 1e-5 };
-        let (d, i) = (block.d, block.inner);
-        let shapes: [Vec<usize>; 12] =
-            [vec![d], vec![d], vec![d, 3 * d], vec![3 * d], vec![d, d], vec![d], vec![d], vec![d], vec![d, i], vec![i], vec![i, d], vec![d]];
-        let params: Vec<Var> = shapes.iter().enumerate().map(|(k, s)| var(s, 0.4, k + 5)).collect();
+        let (block, params) = block_and_params(|_, _| 0.4, 5);
+        let d = block.d;
         let p: [&Tensor; 12] = params.iter().map(|v| v.as_tensor()).collect::<Vec<_>>().try_into().unwrap();
         let (lens, prefix, q) = ([7usize, 3, 5], [5usize, 0, 2], 2);
         let spans = Span::packed(&lens, &prefix);
