@@ -96,7 +96,8 @@ fn same_episodes_as_the_evaluator(run: &Path, name: &str) {
 fn ctrl_c_stops_every_process_and_leaves_nothing_in_shared_memory() {
     let dir = tempfile::tempdir().unwrap();
     let graph = graph_name("ctrlc");
-    let (mut child, mut log) = spawn_logged(&mut launch(&graph, &every_space(), 200, 64, &dir.path().join("e.jsonl")));
+    // Interrupted at its first progress line, so its length costs nothing: long enough anywhere.
+    let (mut child, mut log) = spawn_logged(&mut launch(&graph, &every_space(), 5000, 64, &dir.path().join("e.jsonl")));
     log.wait_for("steps/s", Duration::from_secs(120));
     assert!(graph_process(&graph, &["controller"]).is_some(), "the graph runs");
     signal(child.id(), "INT");
@@ -125,7 +126,7 @@ fn a_killed_module_whose_policy_is_never_ends_the_launch_with_its_status() {
     let dir = tempfile::tempdir().unwrap();
     let graph = graph_name("never");
     // Untrained combinations play all 100 steps: the graph is still running when the kill comes.
-    let file = graph_file(dir.path(), &graph, "grid:rotations:bring_shape,text:move_nw:pickup_n", 500, "never");
+    let file = graph_file(dir.path(), &graph, "grid:rotations:bring_shape,text:move_nw:pickup_n", 5000, "never");
     let (mut child, mut log) = spawn_logged(coin().arg("launch").arg(&file));
     log.wait_for("steps/s", Duration::from_secs(120));
     signal(graph_process(&graph, &["controller"]).expect("the controller"), "KILL");
@@ -162,10 +163,11 @@ fn a_text_of_too_many_sentences_is_refused_by_a_pointing_graph() {
 
     let dir = tempfile::tempdir().unwrap();
     let graph = graph_name("sentences");
-    // An untrained combination plays all its steps: the graph runs long enough.
+    // An untrained combination plays all its steps, 1000 episodes of them: the graph runs long
+    // enough on a fast machine (100 ended before the rogue's services opened).
     let combos = "text:move_nw:pickup_n";
-    let expected = eval_episodes_of(pointer_run(), combos, 100, &dir.path().join("eval.jsonl"));
-    let (mut child, mut log) = spawn_logged(&mut launch_run(pointer_run(), &graph, combos, 100, 8, &dir.path().join("graph.jsonl")));
+    let expected = eval_episodes_of(pointer_run(), combos, 1000, &dir.path().join("eval.jsonl"));
+    let (mut child, mut log) = spawn_logged(&mut launch_run(pointer_run(), &graph, combos, 1000, 8, &dir.path().join("graph.jsonl")));
     log.wait_for("steps/s", Duration::from_secs(120));
 
     let rogue = Ports::new(&graph, "rogue").unwrap();
@@ -202,8 +204,8 @@ fn malformed_messages_from_a_rogue_process_are_refused_with_a_reason_and_change_
     let graph = graph_name("rogue");
     // Untrained combinations play all 100 steps: the graph runs long enough to be attacked.
     let combos = "grid:cardinals:go_to,grid:rotations:bring_shape,text:move_nw:pickup_n";
-    let expected = eval_episodes(combos, 250, &dir.path().join("eval.jsonl"));
-    let (mut child, mut log) = spawn_logged(&mut launch(&graph, combos, 250, 16, &dir.path().join("graph.jsonl")));
+    let expected = eval_episodes(combos, 600, &dir.path().join("eval.jsonl"));
+    let (mut child, mut log) = spawn_logged(&mut launch(&graph, combos, 600, 16, &dir.path().join("graph.jsonl")));
     log.wait_for("steps/s", Duration::from_secs(120));
 
     let rogue = Ports::new(&graph, "rogue").unwrap();
